@@ -1,0 +1,90 @@
+"""Every Zenoh key expression of the system, built from one namespace.
+
+Nothing outside this module spells a key by hand. A namespace (default
+``aav/0``) prefixes every key so that many vehicles, or many trials at once,
+share one Zenoh network without crosstalk.
+
+| key                               | publisher            | message          |
+|-----------------------------------|----------------------|------------------|
+| ``{ns}/sim/frame``                | sim                  | Frame            |
+| ``{ns}/sim/state``                | sim                  | VehicleState     |
+| ``{ns}/sim/event``                | sim                  | Event            |
+| ``{ns}/sim/reset``  (queryable)   | sim                  | ResetRequest/Reply |
+| ``{ns}/expert/far/detections``    | far_expert           | Detections       |
+| ``{ns}/expert/near/detections``   | near_expert          | Detections       |
+| ``{ns}/fusion/target``            | fusion               | Target           |
+| ``{ns}/controller/cmd``           | controller           | VelocityCommand  |
+| ``{ns}/controller/event``         | controller           | Event            |
+| ``{ns}/alive/<service>``          | every service        | liveliness token |
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+DEFAULT_NAMESPACE = "aav/0"
+EXPERTS = ("far", "near")
+SERVICES = ("sim", "far_expert", "near_expert", "fusion", "controller")
+
+# Chunks of a key expression: no wildcards, no '$', no empty chunks.
+_CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
+
+
+def validate_namespace(ns: str) -> str:
+    """Return ``ns`` unchanged, or raise ValueError naming what is wrong."""
+    if not ns or ns.startswith("/") or ns.endswith("/"):
+        raise ValueError(f"namespace {ns!r}: must be non-empty chunks separated by '/'")
+    for chunk in ns.split("/"):
+        if not _CHUNK.match(chunk):
+            raise ValueError(f"namespace {ns!r}: chunk {chunk!r} may only hold letters, digits, '_', '-', '.'")
+    return ns
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions of one vehicle's namespace."""
+
+    ns: str = DEFAULT_NAMESPACE
+
+    def __post_init__(self) -> None:
+        validate_namespace(self.ns)
+
+    @property
+    def frame(self) -> str:
+        return f"{self.ns}/sim/frame"
+
+    @property
+    def state(self) -> str:
+        return f"{self.ns}/sim/state"
+
+    @property
+    def event(self) -> str:
+        return f"{self.ns}/sim/event"
+
+    @property
+    def reset(self) -> str:
+        return f"{self.ns}/sim/reset"
+
+    def detections(self, expert: str) -> str:
+        if expert not in EXPERTS:
+            raise ValueError(f"unknown expert {expert!r}; expected one of {EXPERTS}")
+        return f"{self.ns}/expert/{expert}/detections"
+
+    @property
+    def target(self) -> str:
+        return f"{self.ns}/fusion/target"
+
+    @property
+    def cmd(self) -> str:
+        return f"{self.ns}/controller/cmd"
+
+    @property
+    def controller_event(self) -> str:
+        return f"{self.ns}/controller/event"
+
+    def alive(self, service: str) -> str:
+        return f"{self.ns}/alive/{service}"
+
+    @property
+    def alive_any(self) -> str:
+        return f"{self.ns}/alive/*"

@@ -1,0 +1,363 @@
+"""Every message type of the system, with msgpack encoding and validated decoding.
+
+Each message is a msgpack map. Every message carries a header:
+
+| field      | type  | meaning                                              |
+|------------|-------|------------------------------------------------------|
+| ``v``      | int   | schema version (:data:`SCHEMA_VERSION`)              |
+| ``seq``    | int   | frame sequence number the message belongs to         |
+| ``t``      | float | simulation time, s                                   |
+| ``stamp_ns`` | int | wall clock (``time.time_ns()``) when published       |
+| ``trial``  | str   | id of the trial the message belongs to               |
+
+Units are SI (m, s, rad, m/s) unless the field name says otherwise
+(``_px`` pixels, ``_deg`` degrees, ``_ms`` milliseconds). A schema only ever
+gains fields: decoding ignores unknown fields, and a message with a newer
+``v`` than this code knows is rejected.
+
+World frame: x east, y north, z up, metres (the frame of the paper's numbers;
+helipad at (-80, 75) by default).
+
+Decoding never raises anything but :class:`MessageError`, whose text names
+the key and the reason.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, get_type_hints
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message. ``str()`` names key and reason."""
+
+    def __init__(self, key: str, reason: str):
+        super().__init__(f"{key}: {reason}")
+        self.key = key
+        self.reason = reason
+
+
+Box = list  # [u_px, v_px, w_px, h_px] (centre, size) in camera-frame pixels
+
+
+@dataclass
+class Message:
+    seq: int = 0
+    t: float = 0.0
+    trial: str = ""
+    stamp_ns: int = 0
+    v: int = SCHEMA_VERSION
+
+    KIND: ClassVar[str] = "message"
+
+    def encode(self) -> bytes:
+        d = dataclasses.asdict(self)
+        d["v"] = SCHEMA_VERSION
+        d["stamp_ns"] = self.stamp_ns or time.time_ns()
+        return msgpack.packb(d, use_bin_type=True)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview, key: str = "?"):
+        try:
+            d = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+        except Exception as e:  # msgpack raises many types; all mean "not msgpack"
+            raise MessageError(key, f"not a msgpack {cls.KIND}: {type(e).__name__}") from None
+        if not isinstance(d, dict):
+            raise MessageError(key, f"expected a map for {cls.KIND}, got {type(d).__name__}")
+        v = d.get("v")
+        if type(v) is not int:
+            raise MessageError(key, f"{cls.KIND}: missing or non-integer schema version 'v'")
+        if v > SCHEMA_VERSION or v < 1:
+            raise MessageError(key, f"{cls.KIND}: schema version {v} not supported (this code knows 1..{SCHEMA_VERSION})")
+        kwargs = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                if f.name != "v" and f.name not in _OPTIONAL.get(cls, ()):
+                    raise MessageError(key, f"{cls.KIND}: missing field {f.name!r}")
+                continue
+            kwargs[f.name] = _check(key, cls.KIND, f.name, _hints(cls)[f.name], d[f.name])
+        msg = cls(**kwargs)
+        msg.validate(key)
+        return msg
+
+    def validate(self, key: str) -> None:
+        """Cross-field checks; subclasses override. Raise MessageError."""
+
+
+_OPTIONAL: dict[type, tuple[str, ...]] = {}
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls) -> dict[str, Any]:
+    if cls not in _HINTS:
+        _HINTS[cls] = get_type_hints(cls)
+    return _HINTS[cls]
+
+
+def _check(key: str, kind: str, name: str, typ: Any, value: Any) -> Any:
+    where = f"{kind}.{name}"
+    if typ is bool:
+        if type(value) is not bool:
+            raise MessageError(key, f"{where}: expected bool, got {type(value).__name__}")
+        return value
+    if typ is int:
+        if type(value) is not int:
+            raise MessageError(key, f"{where}: expected int, got {type(value).__name__}")
+        if not -(2**63) <= value < 2**63:
+            raise MessageError(key, f"{where}: integer out of range")
+        return value
+    if typ is float:
+        if type(value) not in (int, float):
+            raise MessageError(key, f"{where}: expected a number, got {type(value).__name__}")
+        if not math.isfinite(value):
+            raise MessageError(key, f"{where}: not finite ({value})")
+        return float(value)
+    if typ is str:
+        if type(value) is not str:
+            raise MessageError(key, f"{where}: expected str, got {type(value).__name__}")
+        return value
+    if typ is bytes:
+        if type(value) is not bytes:
+            raise MessageError(key, f"{where}: expected bytes, got {type(value).__name__}")
+        return value
+    if typ == list[float]:
+        return _numbers(key, where, value)
+    if typ == list[list[float]]:
+        if not isinstance(value, list):
+            raise MessageError(key, f"{where}: expected a list of rows, got {type(value).__name__}")
+        if len(value) > MAX_BOXES:
+            raise MessageError(key, f"{where}: {len(value)} rows, at most {MAX_BOXES}")
+        return [_numbers(key, f"{where}[{i}]", row) for i, row in enumerate(value)]
+    if typ == dict[str, float]:
+        if not isinstance(value, dict) or not all(type(k) is str for k in value):
+            raise MessageError(key, f"{where}: expected a map of str to number")
+        return {k: _check(key, kind, f"{name}.{k}", float, x) for k, x in value.items()}
+    raise TypeError(f"no checker for {where}: {typ}")  # a bug in this module, not bad input
+
+
+def _numbers(key: str, where: str, value: Any) -> list[float]:
+    if not isinstance(value, list):
+        raise MessageError(key, f"{where}: expected a list of numbers, got {type(value).__name__}")
+    out = []
+    for x in value:
+        if type(x) not in (int, float) or not math.isfinite(x):
+            raise MessageError(key, f"{where}: element {x!r} is not a finite number")
+        out.append(float(x))
+    return out
+
+
+def _box(key: str, where: str, box: list[float], n: int) -> None:
+    if box and len(box) != n:
+        raise MessageError(key, f"{where}: expected {n} numbers or none, got {len(box)}")
+
+
+@dataclass
+class Frame(Message):
+    """A camera image. ``data`` is ``height*width*3`` bytes for ``rgb8``
+    (row-major, RGB) or a JPEG file for ``jpeg``. Intrinsics in pixels."""
+
+    width: int = 448
+    height: int = 448
+    encoding: str = "rgb8"
+    data: bytes = b""
+    fx: float = 224.0
+    fy: float = 224.0
+    cx: float = 224.0
+    cy: float = 224.0
+    KIND: ClassVar[str] = "Frame"
+    ENCODINGS: ClassVar[tuple[str, ...]] = ("rgb8", "jpeg")
+    MAX_SIDE: ClassVar[int] = 4096
+
+    def validate(self, key: str) -> None:
+        if not (0 < self.width <= self.MAX_SIDE and 0 < self.height <= self.MAX_SIDE):
+            raise MessageError(key, f"Frame: size {self.width}x{self.height} outside 1..{self.MAX_SIDE}")
+        if self.encoding not in self.ENCODINGS:
+            raise MessageError(key, f"Frame.encoding: {self.encoding!r} not one of {self.ENCODINGS}")
+        if self.encoding == "rgb8" and len(self.data) != self.width * self.height * 3:
+            raise MessageError(key, f"Frame.data: {len(self.data)} bytes, expected {self.width}x{self.height}x3 = {self.width * self.height * 3}")
+        if self.fx <= 0 or self.fy <= 0:
+            raise MessageError(key, "Frame: focal lengths must be positive")
+
+    @classmethod
+    def from_image(cls, img: np.ndarray, encoding: str = "rgb8", **kw) -> "Frame":
+        h, w = img.shape[:2]
+        if encoding == "jpeg":
+            import cv2
+
+            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 90])
+            data = buf.tobytes()
+        else:
+            data = np.ascontiguousarray(img, dtype=np.uint8).tobytes()
+        return cls(width=w, height=h, encoding=encoding, data=data, **kw)
+
+    def image(self, key: str = "?") -> np.ndarray:
+        """The picture as an (height, width, 3) uint8 RGB array."""
+        if self.encoding == "rgb8":
+            return np.frombuffer(self.data, np.uint8).reshape(self.height, self.width, 3)
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+        if img is None or img.shape[:2] != (self.height, self.width):
+            raise MessageError(key, "Frame.data: JPEG does not decode to the stated size")
+        return img[..., ::-1]
+
+
+@dataclass
+class VehicleState(Message):
+    """Vehicle pose and motion in the world frame (x east, y north, z up)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0  # altitude above the world ground plane, m
+    vx: float = 0.0
+    vy: float = 0.0
+    vz: float = 0.0  # m/s, up positive
+    roll: float = 0.0  # rad, right wing down positive
+    pitch: float = 0.0  # rad, nose up positive
+    yaw: float = 0.0  # rad, heading: 0 = facing east (+x), CCW positive
+    agl: float = 0.0  # height of the vehicle above whatever surface is below it, m
+    on_ground: bool = False
+    KIND: ClassVar[str] = "VehicleState"
+
+
+@dataclass
+class Detections(Message):
+    """Every box of one expert on one frame, after NMS, in frame pixels.
+    Each row is ``[u_px, v_px, w_px, h_px, conf]`` (centre, size, 0..1)."""
+
+    expert: str = ""
+    boxes: list[list[float]] = field(default_factory=list)
+    inference_ms: float = 0.0
+    input_size: int = 0
+    KIND: ClassVar[str] = "Detections"
+
+    def validate(self, key: str) -> None:
+        for i, row in enumerate(self.boxes):
+            if len(row) != 5:
+                raise MessageError(key, f"Detections.boxes[{i}]: expected 5 numbers (u, v, w, h, conf), got {len(row)}")
+            if row[2] < 0 or row[3] < 0 or not 0.0 <= row[4] <= 1.0:
+                raise MessageError(key, f"Detections.boxes[{i}]: negative size or confidence outside 0..1")
+
+    def best(self) -> list[float] | None:
+        """The highest-confidence box, or None."""
+        return max(self.boxes, key=lambda b: b[4]) if self.boxes else None
+
+
+@dataclass
+class Target(Message):
+    """Fusion's output: which expert was chosen, its raw box, the smoothed box.
+    Boxes are ``[u_px, v_px, w_px, h_px]`` or empty when there is none."""
+
+    mode: str = "dual"
+    expert: str = "none"  # "far", "near" or "none"
+    raw_box: list[float] = field(default_factory=list)
+    box: list[float] = field(default_factory=list)  # smoothed
+    conf: float = 0.0
+    distances_px: dict[str, float] = field(default_factory=dict)  # D_k per expert with a candidate
+    valid: bool = False
+    width: int = 448  # camera frame size, px
+    height: int = 448
+    KIND: ClassVar[str] = "Target"
+
+    def validate(self, key: str) -> None:
+        _box(key, "Target.raw_box", self.raw_box, 4)
+        _box(key, "Target.box", self.box, 4)
+        if self.valid and len(self.box) != 4:
+            raise MessageError(key, "Target: valid but no smoothed box")
+
+
+@dataclass
+class VelocityCommand(Message):
+    """Velocity set-point in the vehicle's level heading frame (FLU):
+    ``vx`` forward, ``vy`` left, ``vz`` up, m/s; ``yaw_rate`` rad/s, CCW."""
+
+    vx: float = 0.0
+    vy: float = 0.0
+    vz: float = 0.0
+    yaw_rate: float = 0.0
+    phase: str = ""
+    KIND: ClassVar[str] = "VelocityCommand"
+
+
+EVENT_KINDS = ("reset", "touchdown", "crash", "timeout", "lost", "abort", "cmd_timeout")
+FAILURE_KINDS = ("crash", "timeout", "lost", "abort")
+
+
+@dataclass
+class Event(Message):
+    """Something that happened to a trial. Position in the world frame at the
+    moment of the event; ``error_m`` is the horizontal distance to the pad
+    centre (sim events only; -1 when unknown); ``vz`` the vertical speed."""
+
+    kind: str = "reset"
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    vz: float = 0.0
+    error_m: float = -1.0
+    reason: str = ""
+    source: str = ""  # publishing service
+    KIND: ClassVar[str] = "Event"
+
+    def validate(self, key: str) -> None:
+        if self.kind not in EVENT_KINDS:
+            raise MessageError(key, f"Event.kind: {self.kind!r} not one of {EVENT_KINDS}")
+
+
+MODES = ("lockstep", "realtime")
+WEATHERS = ("clear", "haze", "dusk", "noise")
+
+
+@dataclass
+class ResetRequest(Message):
+    """Start a trial. Position in the world frame, m; yaw in rad."""
+
+    x: float = -80.0
+    y: float = 75.0
+    z: float = 80.0
+    yaw: float = 0.0
+    scene_seed: int = 0
+    helipad_x: float = -80.0
+    helipad_y: float = 75.0
+    wind_mps: float = 0.0  # steady wind speed
+    wind_dir_deg: float = 0.0  # direction the wind blows towards, deg from +x, CCW
+    gust_mps: float = 0.0  # turbulence intensity (JSBSim Milspec), m/s
+    weather: str = "clear"
+    mode: str = "lockstep"
+    camera_hz: float = 10.0
+    time_limit_s: float = 300.0
+    KIND: ClassVar[str] = "ResetRequest"
+
+    def validate(self, key: str) -> None:
+        if self.mode not in MODES:
+            raise MessageError(key, f"ResetRequest.mode: unknown mode {self.mode!r}; expected one of {MODES}")
+        if self.weather not in WEATHERS:
+            raise MessageError(key, f"ResetRequest.weather: unknown weather {self.weather!r}; expected one of {WEATHERS}")
+        if self.z <= 0:
+            raise MessageError(key, f"ResetRequest.z: {self.z} m is below ground")
+        if not 0.5 <= self.camera_hz <= 100:
+            raise MessageError(key, f"ResetRequest.camera_hz: {self.camera_hz} outside 0.5..100 Hz")
+        if self.time_limit_s <= 0:
+            raise MessageError(key, f"ResetRequest.time_limit_s: must be positive, got {self.time_limit_s}")
+        if self.wind_mps < 0 or self.gust_mps < 0:
+            raise MessageError(key, "ResetRequest: wind_mps and gust_mps must be >= 0")
+
+
+@dataclass
+class ResetReply(Message):
+    ok: bool = False
+    error: str = ""
+    KIND: ClassVar[str] = "ResetReply"
+
+
+# Fields that may be absent: those added after version 1 (none yet), and every
+# field of a ResetRequest, whose defaults are the paper's trial settings.
+_OPTIONAL[ResetRequest] = tuple(f.name for f in dataclasses.fields(ResetRequest))
