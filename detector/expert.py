@@ -1,0 +1,258 @@
+"""One helipad expert: weights file I/O, the shared preprocessing, and ``Expert.detect``.
+
+Weights file (``torch.save`` of a plain dict, loadable with ``weights_only=True``):
+
+| key          | type  | meaning                                                   |
+|--------------|-------|-----------------------------------------------------------|
+| format       | str   | always ``"dual-expert-landing/detector"``                 |
+| version      | int   | ``1``                                                     |
+| config       | dict  | ``dataclasses.asdict(DetectorConfig)``                    |
+| input_size   | int   | side of the square network input, px (512 near, 832 far)  |
+| state_dict   | dict  | the *unfused* model's tensors                             |
+| meta         | dict  | free-form plain data (epochs, metrics, dataset, ...)      |
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import os
+from dataclasses import asdict, fields, replace
+
+import cv2
+import numpy as np
+import torch
+
+from detector.model import Detector, DetectorConfig, build_model, fuse_for_inference
+from detector.postprocess import postprocess
+
+log = logging.getLogger(__name__)
+
+WEIGHTS_FORMAT = "dual-expert-landing/detector"
+WEIGHTS_VERSION = 1
+FRAME_SIZE = 448  # default camera frame side, px
+EXPERT_INPUT_SIZE = {"near": 512, "far": 832}  # network input side per expert, px
+
+# Chosen for the per-frame budget on one CPU thread (near <= 30 ms, far <= 80 ms,
+# see bench/detector.py): YOLOv8 layout at width 0.125 with slim head branches;
+# the far expert, with more time, gets a wider box branch for small targets.
+_DEFAULT_CONFIGS = {
+    "near": DetectorConfig(width_multiple=0.125, depth_multiple=0.33, box_channels=32, cls_channels=32),
+    "far": DetectorConfig(width_multiple=0.125, depth_multiple=0.33, box_channels=48, cls_channels=32),
+}
+
+
+class WeightsError(ValueError):
+    """A weights file is missing, unreadable, of another format, or does not fit the architecture."""
+
+
+def default_config(expert: str) -> DetectorConfig:
+    """A fresh copy of the default architecture of expert ``"near"`` or ``"far"``."""
+    if expert not in _DEFAULT_CONFIGS:
+        raise ValueError(f"unknown expert {expert!r}; expected one of {tuple(_DEFAULT_CONFIGS)}")
+    return replace(_DEFAULT_CONFIGS[expert])
+
+
+# --------------------------------------------------------------------------- weights I/O
+
+
+def save_weights(path, model: Detector, cfg: DetectorConfig, input_size: int, meta: dict | None = None) -> None:
+    """Write ``model``'s unfused state_dict with its config to ``path`` (see module docstring)."""
+    if getattr(model, "is_fused", False):
+        raise ValueError("cannot save a BN-fused model: save the training model instead")
+    payload = {
+        "format": WEIGHTS_FORMAT,
+        "version": WEIGHTS_VERSION,
+        "config": asdict(cfg),
+        "input_size": int(input_size),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "meta": dict(meta or {}),
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)  # atomic: a crash mid-save never leaves a truncated weights file
+
+
+def load_weights(path) -> tuple[Detector, DetectorConfig, int, dict]:
+    """Read a weights file; returns ``(fused eval model, cfg, input_size, meta)``.
+
+    Raises:
+        WeightsError: one-line reason if the file is missing, not a torch file,
+            corrupt or truncated, of the wrong format/version, or its
+            state_dict does not match the architecture in its config.
+    """
+    payload = _read_payload(path)
+    cfg = _parse_config(path, payload)
+    input_size = payload.get("input_size")
+    if not isinstance(input_size, int) or input_size <= 0 or input_size % 32:
+        raise WeightsError(f"{path}: input_size {input_size!r} is not a positive multiple of 32")
+    model = build_model(cfg)
+    _load_state(path, model, payload.get("state_dict"))
+    meta = payload.get("meta") or {}
+    return fuse_for_inference(model), cfg, input_size, meta
+
+
+def _one_line(exc: BaseException) -> str:
+    """``Type: first sentence`` of an exception; torch's messages run to many lines of advice."""
+    text = str(exc).strip().splitlines()
+    first = text[0].split(". ")[0][:160] if text else ""
+    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+
+
+def _read_payload(path) -> dict:
+    if not os.path.isfile(path):
+        raise WeightsError(f"weights file not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for bad bytes: UnpicklingError, RuntimeError, EOFError...
+        raise WeightsError(f"{path}: not a readable torch weights file (corrupt, truncated or not from torch.save): {_one_line(exc)}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise WeightsError(f"{path}: wrong format {found!r}, expected {WEIGHTS_FORMAT!r}")
+    if payload.get("version") != WEIGHTS_VERSION:
+        raise WeightsError(f"{path}: unsupported version {payload.get('version')!r}, expected {WEIGHTS_VERSION}")
+    return payload
+
+
+def _parse_config(path, payload: dict) -> DetectorConfig:
+    raw = payload.get("config")
+    if not isinstance(raw, dict):
+        raise WeightsError(f"{path}: missing config dict")
+    known = {f.name for f in fields(DetectorConfig)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise WeightsError(f"{path}: config has unknown fields {unknown}")
+    try:
+        return DetectorConfig(**raw)
+    except (TypeError, ValueError) as exc:
+        raise WeightsError(f"{path}: invalid config: {_one_line(exc)}") from exc
+
+
+def _load_state(path, model: Detector, state) -> None:
+    if not isinstance(state, dict):
+        raise WeightsError(f"{path}: missing state_dict")
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    bad_shape = [
+        f"{k} file {tuple(getattr(state[k], 'shape', ()))} vs model {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in state and (not torch.is_tensor(state[k]) or state[k].shape != v.shape)
+    ]
+    if missing or unexpected or bad_shape:
+        problems = [
+            f"{len(lst)} {what} (e.g. {lst[0]})"
+            for lst, what in ((missing, "missing keys"), (unexpected, "unexpected keys"), (bad_shape, "shape mismatches"))
+            if lst
+        ]
+        raise WeightsError(f"{path}: state_dict does not match the architecture: {'; '.join(problems)}")
+    model.load_state_dict(state)
+
+
+# --------------------------------------------------------------------------- inference
+
+
+def validate_frame(image_rgb) -> None:
+    """Raise ValueError unless ``image_rgb`` is a non-empty HxWx3 uint8 array."""
+    if not isinstance(image_rgb, np.ndarray):
+        raise ValueError(f"image must be a numpy array, got {type(image_rgb).__name__}")
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ValueError(f"image must have shape (H, W, 3), got {image_rgb.shape}")
+    if image_rgb.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {image_rgb.dtype}")
+    if image_rgb.shape[0] == 0 or image_rgb.shape[1] == 0:
+        raise ValueError(f"image is empty: shape {image_rgb.shape}")
+
+
+def preprocess(image_rgb: np.ndarray, input_size: int) -> torch.Tensor:
+    """Camera frame -> network input; the same for training data and inference.
+
+    Args:
+        image_rgb: ``(H, W, 3)`` RGB uint8 frame, any size.
+        input_size: side of the square network input, px (a multiple of 32).
+    Returns:
+        ``(1, 3, S, S)`` float32 in 0..1 (RGB), resized with ``cv2.INTER_LINEAR``
+        without keeping the aspect ratio. Its memory is NHWC (channels_last),
+        which the fused model runs fastest on; values are independent of layout.
+    """
+    resized = cv2.resize(image_rgb, (input_size, input_size), interpolation=cv2.INTER_LINEAR)
+    # HWC -> CHW as a view keeps NHWC memory: no copy besides the float conversion.
+    return torch.from_numpy(resized).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
+
+
+class Expert:
+    """A helipad detector for one range: camera frame in, boxes in frame px out.
+
+    Args:
+        weights_path: a weights file (see module docstring); None uses ``model``,
+            or a randomly initialised model of ``cfg`` (for benchmarks/tests).
+        input_size: network input side, px, a multiple of 32; None takes it from
+            the weights file. A value that differs from the file's raises ValueError
+            (it usually means near and far files were swapped).
+        conf_threshold: minimum confidence of a returned box, 0..1.
+        nms_iou: IoU above which a lower-confidence overlapping box is dropped, 0..1.
+        threads: torch intra-op threads to set (process-wide); None leaves them.
+        model: a Detector to use instead of a file; it is copied, fused and put in eval.
+        cfg: architecture for a random model; defaults to ``DetectorConfig()``.
+    """
+
+    def __init__(
+        self,
+        weights_path=None,
+        *,
+        input_size,
+        conf_threshold: float = 0.25,
+        nms_iou: float = 0.5,
+        threads: int | None = 1,
+        model: Detector | None = None,
+        cfg: DetectorConfig | None = None,
+    ):
+        self.meta: dict = {}
+        if weights_path is not None:
+            self.model, self.cfg, file_size, self.meta = load_weights(weights_path)
+            if input_size is not None and int(input_size) != file_size:
+                raise ValueError(f"{weights_path}: trained for input {file_size} px, but input_size={input_size}")
+            input_size = file_size
+        else:
+            self.model, self.cfg = self._model_without_file(model, cfg)
+        if input_size is None or int(input_size) <= 0 or int(input_size) % 32:
+            raise ValueError(f"input_size {input_size!r}: expected a positive multiple of 32 px")
+        self.input_size = int(input_size)
+        self.conf_threshold, self.nms_iou = float(conf_threshold), float(nms_iou)
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+
+    @staticmethod
+    def _model_without_file(model, cfg):
+        if model is not None:
+            return fuse_for_inference(copy.deepcopy(model)), cfg or model.cfg
+        cfg = cfg or DetectorConfig()
+        log.warning("expert has no weights: using a randomly initialised model (%s)", cfg)
+        return fuse_for_inference(build_model(cfg)), cfg
+
+    def detect(self, image_rgb: np.ndarray) -> np.ndarray:
+        """Helipad boxes in one camera frame.
+
+        Args:
+            image_rgb: ``(H, W, 3)`` RGB uint8 frame (default 448x448).
+        Returns:
+            float32 ``(N, 5)`` rows ``[u, v, w, h, conf]``: box centre (u, v) and
+            size (w, h) in frame px, confidence 0..1, sorted by conf descending.
+        """
+        validate_frame(image_rgb)
+        x = preprocess(image_rgb, self.input_size)
+        with torch.inference_mode():
+            outputs = self.model(x)
+        boxes = postprocess(
+            outputs, reg_max=self.cfg.reg_max, strides=self.model.strides,
+            conf_threshold=self.conf_threshold, nms_iou=self.nms_iou,
+        )[0]
+        return scale_boxes(boxes, self.input_size, image_rgb.shape[:2])
+
+
+def scale_boxes(boxes: np.ndarray, input_size: int, frame_hw: tuple[int, int]) -> np.ndarray:
+    """``(N, 5)`` [u, v, w, h, conf] from network-input px to frame px (in place, returned)."""
+    sy, sx = frame_hw[0] / input_size, frame_hw[1] / input_size
+    boxes[:, [0, 2]] *= sx
+    boxes[:, [1, 3]] *= sy
+    return boxes

@@ -1,0 +1,170 @@
+"""Render a scale-specialised YOLO dataset from the project's own city scene.
+
+    python -m experiments.make_dataset --regime far|near --n N --out DIR [--split train|val|test]
+
+Writes ``DIR/images/*.png`` (448x448 frames from the sim's own camera),
+``DIR/labels/*.txt`` (YOLO: ``0 cx cy w h`` normalised to the frame; empty
+for pad-free images), ``DIR/data.yaml`` and ``DIR/manifest.jsonl`` (per
+image: altitude above the pad, scene seed, weather, pose, box in pixels).
+
+Regimes (height of the camera above the pad's roof, m):
+far 40-130 (small pads), near 3-50 (large pads). Frames are stored at the
+camera's 448x448; each expert resizes them to its own input (832 or 512)
+exactly as it resizes live frames (``detector.expert.preprocess``).
+
+Scene seeds are split so that nothing seen in training is ever tested on:
+train, validation and test draw from disjoint ranges, and the closed-loop
+landing trials use seeds below :data:`TRIAL_SEEDS_END`, which no split uses.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from services.sim.camera import CameraModel, Renderer, Weather, pad_box
+from services.sim.scene import make_scene
+
+log = logging.getLogger("make_dataset")
+
+REGIMES = {"far": (40.0, 130.0), "near": (3.0, 50.0)}  # height above the pad, m
+TRIAL_SEEDS_END = 10_000  # landing trials use scene seeds 0..9999
+SPLIT_SEEDS = {"train": 100_000, "val": 200_000, "test": 300_000}  # first scene seed of each split
+NEGATIVE_FRACTION = 0.25  # share of pad-free frames (decoys and clutter only)
+IMAGES_PER_SCENE = 12
+MIN_VISIBLE = 0.3  # a pad cut by the frame edge is labelled if this much of its box is inside
+
+
+@dataclass
+class Sample:
+    image: np.ndarray  # (448, 448, 3) uint8 RGB
+    box: tuple | None  # (u, v, w, h) px or None when the pad is not in view
+    meta: dict
+
+
+def random_weather(rng: np.random.Generator) -> tuple[str, Weather]:
+    """Lighting, haze, noise, blur and exposure drawn for one frame."""
+    kind = rng.choice(["clear", "haze", "dusk", "noise"], p=[0.4, 0.2, 0.2, 0.2])
+    w = Weather(light=rng.uniform(0.8, 1.15), noise=rng.uniform(0.5, 4), exposure=rng.uniform(0.85, 1.2),
+                blur_px=rng.choice([0.0, rng.uniform(1.5, 4.0)], p=[0.7, 0.3]), shadow=rng.uniform(0.25, 0.55))
+    if kind == "haze":
+        w = Weather(**{**asdict(w), "haze": rng.uniform(4, 14)})
+    elif kind == "dusk":
+        w = Weather(**{**asdict(w), "light": rng.uniform(0.45, 0.7), "tint": (1.08, 0.86, 0.7)})
+    elif kind == "noise":
+        w = Weather(**{**asdict(w), "noise": rng.uniform(6, 12)})
+    return str(kind), w
+
+
+class SampleSource:
+    """Draws frames of one regime from a stream of scene seeds."""
+
+    def __init__(self, regime: str, first_seed: int, rng: np.random.Generator, cam: CameraModel = CameraModel()):
+        if regime not in REGIMES:
+            raise ValueError(f"unknown regime {regime!r}; expected one of {tuple(REGIMES)}")
+        self.regime, self.rng, self.cam = regime, rng, cam
+        self.seed, self.used = first_seed - 1, IMAGES_PER_SCENE
+        self.renderer = None
+
+    def _scene(self):
+        if self.used >= IMAGES_PER_SCENE:
+            self.seed += 1
+            pad_xy = tuple(self.rng.uniform(-150, 150, 2))
+            self.renderer = Renderer(make_scene(self.seed, pad_xy), self.cam, noise_seed=self.seed)
+            self.used = 0
+        self.used += 1
+        return self.renderer
+
+    def draw(self, negative: bool | None = None) -> Sample:
+        r = self._scene()
+        rng = self.rng
+        negative = rng.random() < NEGATIVE_FRACTION if negative is None else negative
+        lo, hi = REGIMES[self.regime]
+        for _ in range(50):
+            pose, h = self._pose(r.scene, lo, hi, negative)
+            box = pad_box(r.scene.pad, pose, self.cam, MIN_VISIBLE)
+            partial = box is None and pad_box(r.scene.pad, pose, self.cam, 0.0) is not None
+            if (box is None) == negative and not partial:
+                break
+        kind, weather = random_weather(rng)
+        img = r.render(pose, weather, rng)
+        meta = {"regime": self.regime, "scene_seed": self.seed, "altitude_m": round(h, 3), "weather": kind,
+                "pose": [round(float(p), 4) for p in pose], "pad_style": r.scene.pad.style,
+                "box_px": None if box is None else [round(float(b), 2) for b in box]}
+        return Sample(img, box, meta)
+
+    def _pose(self, scene, lo, hi, negative):
+        """A camera pose at height ``lo..hi`` above the pad roof (log-uniform)."""
+        rng, pad = self.rng, scene.pad
+        h = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        reach = h * np.tan(np.radians(self.cam.fov_deg) / 2)  # half-width of the view at the pad, m
+        if negative and scene.decoys and rng.random() < 0.6:
+            d = scene.decoys[int(rng.integers(len(scene.decoys)))]
+            cx, cy = d.x + rng.uniform(-0.5, 0.5) * reach, d.y + rng.uniform(-0.5, 0.5) * reach
+        elif negative:
+            ang = rng.uniform(0, 2 * np.pi)
+            dist = rng.uniform(1.6, 2.5) * reach + pad.size
+            cx, cy = pad.x + dist * np.cos(ang), pad.y + dist * np.sin(ang)
+        else:
+            cx, cy = pad.x + rng.uniform(-0.85, 0.85) * reach, pad.y + rng.uniform(-0.85, 0.85) * reach
+        # Height is above whatever lies below (the pad roof for positives), so
+        # a low pad-free view never puts the camera inside a building.
+        ground = pad.z if not negative else max(scene.surface_height(cx, cy), pad.z)
+        tilt = np.clip(rng.normal(0, np.radians(5), 2), -np.radians(15), np.radians(15))
+        return (cx, cy, ground + h, tilt[0], tilt[1], rng.uniform(-np.pi, np.pi)), h
+
+
+def label_line(box, cam: CameraModel) -> str:
+    u, v, w, h = box
+    return f"0 {u / cam.width:.6f} {v / cam.height:.6f} {w / cam.width:.6f} {h / cam.height:.6f}\n"
+
+
+def write_dataset(regime: str, n: int, out: Path, split: str = "train", seed: int = 0, first_scene_seed: int | None = None) -> Path:
+    """Render ``n`` frames of ``regime`` into ``out`` (YOLO layout); returns ``out``."""
+    cam = CameraModel()
+    first = SPLIT_SEEDS[split] + (0 if regime == "far" else 50_000) if first_scene_seed is None else first_scene_seed
+    src = SampleSource(regime, first, np.random.default_rng([seed, first]), cam)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "labels").mkdir(parents=True, exist_ok=True)
+    with open(out / "manifest.jsonl", "w") as manifest:
+        for i in tqdm(range(n), desc=f"{regime}/{split}", unit="img"):
+            s = src.draw()
+            name = f"{regime}_{split}_{i:06d}"
+            cv2.imwrite(str(out / "images" / f"{name}.png"), s.image[..., ::-1])
+            (out / "labels" / f"{name}.txt").write_text("" if s.box is None else label_line(s.box, cam))
+            manifest.write(json.dumps({"image": f"images/{name}.png", **s.meta}) + "\n")
+    (out / "data.yaml").write_text(
+        f"# {regime} regime, {split} split, scene seeds {first}..{src.seed}\n"
+        f"path: {out.resolve()}\n{split}: images\nnames:\n  0: helipad\nnc: 1\n"
+        f"frame_size: [{cam.width}, {cam.height}]\nregime: {regime}\naltitude_m: {list(REGIMES[regime])}\n")
+    log.info("wrote %d images to %s (scene seeds %d..%d)", n, out, first, src.seed)
+    return out
+
+
+def positive_int(text: str) -> int:
+    v = int(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return v
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.make_dataset", description=__doc__.splitlines()[0])
+    p.add_argument("--regime", required=True, choices=tuple(REGIMES), help="far (40-130 m) or near (3-50 m)")
+    p.add_argument("--n", required=True, type=positive_int, help="number of images")
+    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument("--split", default="train", choices=tuple(SPLIT_SEEDS), help="which disjoint scene-seed range")
+    p.add_argument("--seed", type=int, default=0, help="random seed of poses and weather")
+    return p.parse_args(argv)
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    a = parse_args()
+    write_dataset(a.regime, a.n, a.out, a.split, a.seed)

@@ -1,0 +1,289 @@
+"""Train one helipad expert on its scale regime.
+
+    python -m experiments.train_expert --expert far|near --data DIR --val DIR --epochs E --out weights/far.pt
+
+As the paper: SGD, batch 16, flips / random crops / rotation / colour jitter;
+plus a linear warm-up, a cosine learning-rate schedule, an EMA of the
+weights (what is saved and validated), a fixed seed, a checkpoint after every
+epoch (``--resume`` continues from it), a tqdm bar with the losses, and
+COCO mAP on the validation set after each epoch.
+
+Frames (448x448) are resized to the expert's input (832 far, 512 near) with
+the same function the expert uses live; to fit two CPU cores, each step
+trains on a random crop of that resized image (``--crop``), centred on the
+pad or away from it. The network is fully convolutional, so it still runs on
+the whole 832 or 512 image at inference.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import logging
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from detector.expert import EXPERT_INPUT_SIZE, Expert, default_config, save_weights
+from detector.loss import DetectionLoss
+from detector.model import build_model, count_parameters
+from experiments.coco import coco_map
+
+log = logging.getLogger("train_expert")
+
+DEFAULT_CROP = {"far": 320, "near": 352}  # training crop side, px of the expert's input
+
+
+def load_split(root: Path) -> tuple[list[np.ndarray], list[list]]:
+    """All frames (RGB uint8) and their boxes (u, v, w, h, frame px) of a YOLO dataset."""
+    images, boxes = [], []
+    files = sorted((root / "images").glob("*.png"))
+    if not files:
+        raise SystemExit(f"--data/--val: no images under {root / 'images'}")
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if img is None:
+            raise SystemExit(f"{f}: not a readable image")
+        h, w = img.shape[:2]
+        lab = root / "labels" / (f.stem + ".txt")
+        rows = [list(map(float, line.split()[1:])) for line in lab.read_text().splitlines() if line.strip()]
+        images.append(img[..., ::-1].copy())
+        boxes.append([[r[0] * w, r[1] * h, r[2] * w, r[3] * h] for r in rows])
+    return images, boxes
+
+
+class Augment:
+    """Resize to the expert's input, crop, flip, rotate by quarter turns, jitter colour."""
+
+    def __init__(self, input_size: int, crop: int, rng: np.random.Generator):
+        self.s, self.c, self.rng = input_size, crop, rng
+
+    def __call__(self, img: np.ndarray, boxes: list) -> tuple[np.ndarray, np.ndarray]:
+        rng, s, c = self.rng, self.s, self.c
+        scale = s / img.shape[1]
+        big = cv2.resize(img, (s, s), interpolation=cv2.INTER_LINEAR)  # == detector.expert.preprocess
+        b = np.array(boxes, np.float32).reshape(-1, 4) * scale
+        x0, y0 = self._crop_origin(b)
+        out = big[y0:y0 + c, x0:x0 + c]
+        b = self._clip(b, x0, y0)
+        if rng.random() < 0.5:  # horizontal flip
+            out, b[:, 0] = out[:, ::-1], c - b[:, 0]
+        k = int(rng.integers(4))  # rotation by k quarter turns (counter-clockwise)
+        for _ in range(k):
+            out = np.rot90(out)
+            b = np.stack([b[:, 1], c - b[:, 0], b[:, 3], b[:, 2]], 1) if len(b) else b
+        out = self._jitter(np.ascontiguousarray(out))
+        return out, b
+
+    def _crop_origin(self, b):
+        rng, s, c = self.rng, self.s, self.c
+        if c >= s:
+            return 0, 0
+        if len(b) and rng.random() < 0.75:
+            u, v, w, h = b[0]
+            # Keep the whole box in the crop when it fits, else a window inside it.
+            lo_x, hi_x = (u + w / 2 - c, u - w / 2) if w < c else (u - w / 2, u + w / 2 - c)
+            lo_y, hi_y = (v + h / 2 - c, v - h / 2) if h < c else (v - h / 2, v + h / 2 - c)
+            x0 = rng.uniform(min(lo_x, hi_x), max(lo_x, hi_x))
+            y0 = rng.uniform(min(lo_y, hi_y), max(lo_y, hi_y))
+        else:
+            x0, y0 = rng.uniform(0, s - c, 2)
+        return int(np.clip(x0, 0, s - c)), int(np.clip(y0, 0, s - c))
+
+    def _clip(self, b, x0, y0):
+        c = self.c
+        if not len(b):
+            return b
+        x_lo = np.clip(b[:, 0] - b[:, 2] / 2 - x0, 0, c)
+        x_hi = np.clip(b[:, 0] + b[:, 2] / 2 - x0, 0, c)
+        y_lo = np.clip(b[:, 1] - b[:, 3] / 2 - y0, 0, c)
+        y_hi = np.clip(b[:, 1] + b[:, 3] / 2 - y0, 0, c)
+        area = (x_hi - x_lo) * (y_hi - y_lo)
+        # A box cut to a sliver is dropped: too little of the pad is left to learn from.
+        keep = (area >= 0.3 * b[:, 2] * b[:, 3]) | ((x_hi - x_lo) >= 0.5 * c) | ((y_hi - y_lo) >= 0.5 * c)
+        keep &= (x_hi - x_lo >= 2) & (y_hi - y_lo >= 2)
+        out = np.stack([(x_lo + x_hi) / 2, (y_lo + y_hi) / 2, x_hi - x_lo, y_hi - y_lo], 1)
+        return out[keep]
+
+    def _jitter(self, img):
+        rng = self.rng
+        gain = rng.uniform(0.7, 1.3) * rng.uniform(0.92, 1.08, 3)
+        contrast = rng.uniform(0.75, 1.25)
+        f = img.astype(np.float32)
+        mean = f.mean()
+        f = (f - mean) * contrast + mean
+        return np.clip(f * gain, 0, 255).astype(np.uint8)
+
+
+def make_batch(aug: Augment, images, boxes, idx) -> tuple[torch.Tensor, torch.Tensor]:
+    ims, targets = [], []
+    for j, i in enumerate(idx):
+        im, b = aug(images[i], boxes[i])
+        ims.append(im)
+        c = aug.c
+        for u, v, w, h in b:
+            targets.append([j, 0, u / c, v / c, w / c, h / c])
+    x = torch.from_numpy(np.stack(ims)).permute(0, 3, 1, 2).float().div_(255.0)
+    t = torch.tensor(targets, dtype=torch.float32).reshape(-1, 6)
+    return x.contiguous(memory_format=torch.channels_last), t
+
+
+class ModelEMA:
+    """Exponential moving average of the weights; ramps up so early updates count."""
+
+    def __init__(self, model, decay: float = 0.999, tau: float = 300.0):
+        self.ema = copy.deepcopy(model).eval()
+        self.decay, self.tau, self.updates = decay, tau, 0
+        for p in self.ema.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model) -> None:
+        self.updates += 1
+        d = self.decay * (1 - math.exp(-self.updates / self.tau))
+        msd = model.state_dict()
+        for k, v in self.ema.state_dict().items():
+            if v.dtype.is_floating_point:
+                v.mul_(d).add_(msd[k].detach(), alpha=1 - d)
+            else:
+                v.copy_(msd[k])
+
+
+def validate(model, input_size: int, images, boxes, conf: float = 0.001) -> dict:
+    """COCO mAP of a model (full-size inference, as live) on frames with boxes."""
+    expert = Expert(model=model, cfg=model.cfg, input_size=input_size, conf_threshold=conf, threads=torch.get_num_threads())
+    dets = [expert.detect(im) for im in images]
+    m = coco_map(boxes, dets)
+    m.pop("precision_curve", None)
+    return m
+
+
+def lr_at(it: int, total: int, warmup: int, lr0: float, lrf: float) -> float:
+    if it < warmup:
+        return lr0 * (it + 1) / warmup
+    p = (it - warmup) / max(1, total - warmup)
+    return lr0 * (lrf + (1 - lrf) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def make_optimizer(model, lr: float, momentum: float, weight_decay: float):
+    decay, no_decay = [], []
+    for n, p in model.named_parameters():
+        (no_decay if p.ndim <= 1 else decay).append(p)  # no decay on biases and BN
+    return torch.optim.SGD([{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+                           lr=lr, momentum=momentum, nesterov=True)
+
+
+def train(args) -> dict:
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    size = EXPERT_INPUT_SIZE[args.expert]
+    crop = args.crop or DEFAULT_CROP[args.expert]
+    images, boxes = load_split(args.data)
+    val = load_split(args.val) if args.val else None
+    if args.val_n and val:
+        val = (val[0][: args.val_n], val[1][: args.val_n])
+    cfg = default_config(args.expert)
+    model = build_model(cfg).train()
+    log.info("%s expert: %d parameters, input %d, crop %d, %d train images%s", args.expert, count_parameters(model),
+             size, crop, len(images), f", {len(val[0])} val" if val else "")
+    loss_fn = DetectionLoss(model)
+    opt = make_optimizer(model, args.lr, args.momentum, args.weight_decay)
+    ema = ModelEMA(model)
+    per_epoch = max(1, len(images) // args.batch)
+    total = per_epoch * args.epochs
+    warmup = min(args.warmup_iters, total // 3)
+    ckpt_path = Path(str(args.out) + ".ckpt")
+    start_epoch, history, t_spent = 0, [], 0.0
+    if args.resume and ckpt_path.exists():
+        ck = torch.load(ckpt_path, weights_only=False)
+        model.load_state_dict(ck["model"])
+        ema.ema.load_state_dict(ck["ema"])
+        ema.updates = ck["ema_updates"]
+        opt.load_state_dict(ck["opt"])
+        start_epoch, history, t_spent = ck["epoch"], ck["history"], ck.get("time_s", 0.0)
+        rng = np.random.default_rng([args.seed, start_epoch])
+        torch.manual_seed(args.seed + start_epoch)
+        log.info("resumed from %s at epoch %d", ckpt_path, start_epoch)
+    aug = Augment(size, crop, rng)
+    for epoch in range(start_epoch, args.epochs):
+        t0 = time.time()
+        model.train()
+        order = rng.permutation(len(images))
+        bar = tqdm(range(per_epoch), desc=f"{args.expert} epoch {epoch + 1}/{args.epochs}", unit="it")
+        for k in bar:
+            it = epoch * per_epoch + k
+            for g in opt.param_groups:
+                g["lr"] = lr_at(it, total, warmup, args.lr, args.lrf)
+            x, t = make_batch(aug, images, boxes, order[k * args.batch:(k + 1) * args.batch])
+            loss, parts = loss_fn(model(x), t, crop)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            ema.update(model)
+            bar.set_postfix(box=f"{parts['box']:.3f}", cls=f"{parts['cls']:.3f}", dfl=f"{parts['dfl']:.3f}",
+                            lr=f"{opt.param_groups[0]['lr']:.4f}")
+        entry = {"epoch": epoch + 1, "loss": {k: float(v) for k, v in parts.items()}}
+        if val and ((epoch + 1) % args.val_every == 0 or epoch + 1 == args.epochs):
+            entry["val"] = validate(ema.ema, size, *val)
+            log.info("epoch %d: val mAP50 %.3f mAP50-95 %.3f", epoch + 1, entry["val"]["map50"], entry["val"]["map50_95"])
+        t_spent += time.time() - t0
+        history.append(entry)
+        torch.save({"model": model.state_dict(), "ema": ema.ema.state_dict(), "ema_updates": ema.updates,
+                    "opt": opt.state_dict(), "epoch": epoch + 1, "history": history, "time_s": t_spent}, ckpt_path)
+        _save(args, ema.ema, cfg, size, crop, history, t_spent, len(images))
+    return {"history": history, "time_s": t_spent}
+
+
+def _save(args, model, cfg, size, crop, history, t_spent, n_train):
+    meta = {"expert": args.expert, "epochs": len(history), "batch": args.batch, "crop": crop, "lr": args.lr,
+            "optimizer": "SGD nesterov", "seed": args.seed, "train_images": n_train, "data": str(args.data),
+            "val": str(args.val), "train_time_s": round(t_spent, 1), "history": history,
+            "command": f"python -m experiments.train_expert --expert {args.expert} --data {args.data} --val {args.val} "
+                       f"--epochs {args.epochs} --out {args.out}"}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    save_weights(args.out, model, cfg, size, meta)
+
+
+def _positive(kind):
+    def parse(text):
+        v = kind(text)
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        return v
+    return parse
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.train_expert", description=__doc__.splitlines()[0])
+    p.add_argument("--expert", required=True, choices=tuple(EXPERT_INPUT_SIZE))
+    p.add_argument("--data", required=True, type=Path, help="training dataset directory (make_dataset output)")
+    p.add_argument("--val", type=Path, default=None, help="validation dataset directory")
+    p.add_argument("--val-n", type=int, default=0, help="use only the first N validation images (0 = all)")
+    p.add_argument("--val-every", type=_positive(int), default=1, help="validate every N epochs")
+    p.add_argument("--epochs", type=_positive(int), default=10)
+    p.add_argument("--out", type=Path, required=True, help="weights file to write (EMA weights, after every epoch)")
+    p.add_argument("--batch", type=_positive(int), default=16, help="images per step (paper: 16)")
+    p.add_argument("--crop", type=int, default=0, help="training crop side in input px (0 = expert default)")
+    p.add_argument("--lr", type=_positive(float), default=0.01, help="peak SGD learning rate")
+    p.add_argument("--lrf", type=float, default=0.02, help="final learning rate as a fraction of --lr")
+    p.add_argument("--momentum", type=float, default=0.937)
+    p.add_argument("--weight-decay", type=float, default=5e-4)
+    p.add_argument("--warmup-iters", type=int, default=200)
+    p.add_argument("--threads", type=_positive(int), default=2, help="torch threads")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
+    a = p.parse_args(argv)
+    if a.crop and (a.crop % 32 or a.crop < 64):
+        p.error(f"--crop must be a multiple of 32 and >= 64, got {a.crop}")
+    return a
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    train(parse_args())

@@ -1,0 +1,287 @@
+"""The downward camera: a body-fixed pinhole that draws a :class:`Scene`.
+
+Frames and conventions
+----------------------
+* World: x east, y north, z up (m). Vehicle pose: position and roll, pitch,
+  yaw (rad; yaw 0 faces east, CCW; roll right-wing-down +; pitch nose-up +).
+* Body: FLU (forward, left, up); ``R_world_body = Rz(yaw) Ry(-pitch) Rx(roll)``.
+* Camera (OpenCV): X right, Y down, Z along the optical axis. It looks
+  straight down the body's -up axis with image UP = vehicle FORWARD and image
+  RIGHT = vehicle RIGHT, so ``X_c = -left, Y_c = -forward, Z_c = -up``.
+* Pixels: ``u = fx X/Z + cx``, ``v = fy Y/Z + cy`` with
+  ``fx = fy = (W/2) / tan(fov/2)``.
+
+Every polygon is projected and filled at the frame's resolution (sub-pixel,
+anti-aliased markings), so the picture is as sharp at 1 m as at 120 m.
+Weather (light, haze, noise, blur, exposure) is applied after drawing.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from services.sim.scene import Scene
+
+SHIFT = 4  # fractional bits of the fixed-point vertices handed to OpenCV
+_ONE = 1 << SHIFT
+_NEAR = 0.02  # near clipping plane, m
+_R_CAM_BODY = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole intrinsics. ``fov_deg`` is the horizontal field of view."""
+
+    width: int = 448
+    height: int = 448
+    fov_deg: float = 90.0
+
+    @property
+    def fx(self) -> float:
+        return (self.width / 2) / np.tan(np.radians(self.fov_deg) / 2)
+
+    @property
+    def fy(self) -> float:
+        return self.fx
+
+    @property
+    def cx(self) -> float:
+        return self.width / 2
+
+    @property
+    def cy(self) -> float:
+        return self.height / 2
+
+
+@dataclass(frozen=True)
+class Weather:
+    """Image conditions of a scenario (all unitless factors unless stated)."""
+
+    light: float = 1.0  # overall brightness of the scene
+    tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-channel colour of the light
+    haze: float = 0.0  # haze density, 1/km: fraction of haze colour = 1 - exp(-haze * range_km)
+    haze_rgb: tuple[int, int, int] = (200, 205, 212)
+    noise: float = 2.0  # sensor noise standard deviation, grey levels
+    exposure: float = 1.0  # camera gain
+    blur_px_per_mps: float = 0.0  # motion blur length per m/s of image-plane motion at 1 m range... see blur_px
+    blur_px: float = 0.0  # motion-blur streak length, px (set per frame by the sim from the motion)
+    shadow: float = 0.45  # how much light a shadow takes away, 0..1
+
+
+WEATHER_PRESETS = {
+    "clear": Weather(),
+    "haze": Weather(light=0.95, haze=9.0, noise=3.0),
+    "dusk": Weather(light=0.55, tint=(1.08, 0.86, 0.7), noise=4.0, exposure=1.15, shadow=0.3),
+    "noise": Weather(noise=9.0, blur_px=2.0),
+}
+
+
+def rotation_world_body(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    ry = np.array([[cp, 0, -sp], [0, 1, 0], [sp, 0, cp]])  # Ry(-pitch): nose-up positive
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    return rz @ ry @ rx
+
+
+def world_to_camera(points: np.ndarray, pose) -> np.ndarray:
+    """(N,3) world points -> (N,3) camera coordinates for pose (x,y,z,roll,pitch,yaw)."""
+    x, y, z, roll, pitch, yaw = pose
+    r_cw = _R_CAM_BODY @ rotation_world_body(roll, pitch, yaw).T
+    return (points - np.array([x, y, z])) @ r_cw.T
+
+
+def project(points: np.ndarray, pose, cam: CameraModel) -> np.ndarray:
+    """(N,3) world points -> (N,2) pixel coordinates (points must be in front)."""
+    pc = world_to_camera(points, pose)
+    return np.stack([cam.fx * pc[:, 0] / pc[:, 2] + cam.cx, cam.fy * pc[:, 1] / pc[:, 2] + cam.cy], 1)
+
+
+def clip_near(pc: np.ndarray, near: float = _NEAR) -> np.ndarray:
+    """Sutherland-Hodgman clip of a camera-space polygon against Z >= near."""
+    out = []
+    n = len(pc)
+    for i in range(n):
+        a, b = pc[i], pc[(i + 1) % n]
+        ina, inb = a[2] >= near, b[2] >= near
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (near - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.array(out) if out else np.zeros((0, 3))
+
+
+class Renderer:
+    """Draws one scene through one camera. Geometry is flattened once, so a
+    frame costs one matrix product plus one fill per visible polygon."""
+
+    def __init__(self, scene: Scene, cam: CameraModel = CameraModel(), noise_seed: int = 0):
+        self.scene, self.cam = scene, cam
+        polys = scene.polys
+        self.counts = np.array([len(p[0]) for p in polys])
+        self.starts = np.concatenate([[0], np.cumsum(self.counts)[:-1]])
+        self.verts = np.concatenate([p[0] for p in polys])
+        self.colors = [tuple(int(c) for c in p[1]) for p in polys]
+        self.layers = np.array([p[2] for p in polys])
+        n = len(polys)
+        self.is_wall = np.zeros(n, bool)
+        self.wall_n = np.zeros((n, 3))
+        self.wall_p = np.zeros((n, 3))
+        for k, nrm in scene.wall_normals.items():
+            self.is_wall[k] = True
+            self.wall_n[k] = nrm
+            self.wall_p[k] = polys[k][0][0]
+        self.fine = self.counts >= 12  # curved pad markings and letters: anti-alias them
+        # Radius of each polygon (m), for level of detail.
+        # Half the middle extent: a thin road dash or a low wall counts as small.
+        self.radius = np.array([np.sort(np.ptp(p[0], axis=0))[1] / 2 for p in polys])
+        # Consecutive polygons of one colour, layer and line type form a run: one fill call.
+        keys = {}
+        self.style_id = np.array([keys.setdefault((self.colors[k], self.layers[k], self.fine[k]), len(keys))
+                                  for k in range(n)])
+        self.flat_idx = np.arange(scene.n_flat)
+        self.span_idx = [np.arange(a, b) for a, b in scene.spans]
+        rng = np.random.default_rng(noise_seed)
+        # A bank of noise images, picked at random offsets: fresh-looking noise
+        # per frame without drawing 600k normals per frame.
+        self.noise_bank = rng.standard_normal((cam.height * 2, cam.width * 2, 3)).astype(np.float32)
+
+    def render(self, pose, weather: Weather = Weather(), rng: np.random.Generator | None = None) -> np.ndarray:
+        """Draw the view from ``pose`` (x, y, z, roll, pitch, yaw) as (H, W, 3) uint8 RGB."""
+        cam = self.cam
+        img = np.empty((cam.height, cam.width, 3), np.uint8)
+        img[:] = self.scene.ground_rgb
+        pc = world_to_camera(self.verts, pose)
+        z = pc[:, 2]
+        zs = np.maximum(z, _NEAR)
+        g = 8.0 * max(cam.width, cam.height)  # guard band: fixed point must not overflow
+        uv = np.empty((len(pc), 2), np.int32)
+        uv[:, 0] = (np.clip(cam.fx * pc[:, 0] / zs + cam.cx, -g, g) * _ONE)
+        uv[:, 1] = (np.clip(cam.fy * pc[:, 1] / zs + cam.cy, -g, g) * _ONE)
+        needs_clip = np.minimum.reduceat(z, self.starts) < _NEAR
+        shadow_mask = None
+        for k, pts in self._visible_runs(pc, uv, needs_clip, np.asarray(pose[:3], float)):
+            if self.layers[k] == 1:
+                shadow_mask = np.zeros(img.shape[:2], np.uint8)
+                cv2.fillPoly(shadow_mask, pts, 255, cv2.LINE_8, SHIFT)
+                continue
+            if shadow_mask is not None and self.layers[k] == 2:
+                self._apply_shadows(img, shadow_mask, weather.shadow)  # before anything raised
+                shadow_mask = None
+            cv2.fillPoly(img, pts, self.colors[k], cv2.LINE_AA if self.fine[k] else cv2.LINE_8, SHIFT)
+        if shadow_mask is not None:
+            self._apply_shadows(img, shadow_mask, weather.shadow)
+        return self._weather(img, weather, float(pose[2]), rng)
+
+    def _visible_runs(self, pc, uv, needs_clip, cam_pos):
+        """Yield (first polygon index, [pixel polygons]) for each run of visible
+        polygons that share colour and layer: one fill call per run."""
+        vis = self._visible(pc, cam_pos)
+        idx = self._draw_order(cam_pos)
+        idx = idx[vis[idx]]
+        if len(idx) == 0:
+            return
+        cuts = np.flatnonzero(np.diff(self.style_id[idx])) + 1
+        for group in np.split(idx, cuts):
+            pts = []
+            for k in group:
+                s, c = self.starts[k], self.counts[k]
+                if needs_clip[k]:
+                    p = self._clipped_pixels(pc[s:s + c])
+                    if p is not None:
+                        pts.append(p)
+                else:
+                    pts.append(uv[s:s + c])
+            if pts:
+                yield group[0], pts
+
+    def _draw_order(self, cam_pos: np.ndarray) -> np.ndarray:
+        """Ground first, then buildings from the farthest footprint to the nearest."""
+        b = self.scene.span_boxes
+        dx = np.maximum(np.maximum(b[:, 0] - cam_pos[0], cam_pos[0] - b[:, 2]), 0)
+        dy = np.maximum(np.maximum(b[:, 1] - cam_pos[1], cam_pos[1] - b[:, 3]), 0)
+        far_first = np.argsort(-(dx * dx + dy * dy), kind="stable")
+        return np.concatenate([self.flat_idx] + [self.span_idx[i] for i in far_first])
+
+    def _visible(self, pc: np.ndarray, cam_pos: np.ndarray) -> np.ndarray:
+        """Polygons in front of the camera, touching a widened frustum, and
+        larger than a fraction of a pixel."""
+        z = pc[:, 2]
+        front = z > _NEAR
+        zs = np.maximum(z, _NEAR)
+        xs, ys = pc[:, 0] / zs, pc[:, 1] / zs
+        hx = 1.6 * self.cam.width / (2 * self.cam.fx)  # half-width of the test window in X/Z
+        hy = 1.6 * self.cam.height / (2 * self.cam.fy)
+        st = self.starts
+        # Bounding box of each polygon in normalised image coordinates must meet the window.
+        meets = (np.maximum.reduceat(xs, st) >= -hx) & (np.minimum.reduceat(xs, st) <= hx) & \
+                (np.maximum.reduceat(ys, st) >= -hy) & (np.minimum.reduceat(ys, st) <= hy)
+        vis = np.maximum.reduceat(front, st) & meets
+        # Level of detail: skip polygons smaller than ~0.6 px (road paint from high up).
+        big = self.radius * self.cam.fx / np.maximum(np.maximum.reduceat(zs, st), _NEAR) > 0.3
+        # Back-face culling of walls: draw only walls facing the camera.
+        facing = np.einsum("ij,ij->i", self.wall_n, cam_pos - self.wall_p) > 0
+        return vis & big & (~self.is_wall | facing)
+
+    def _clipped_pixels(self, pc: np.ndarray):
+        pc = clip_near(pc)
+        if len(pc) < 3:
+            return None
+        cam = self.cam
+        g = 8.0 * max(cam.width, cam.height)
+        u = cam.fx * pc[:, 0] / pc[:, 2] + cam.cx
+        v = cam.fy * pc[:, 1] / pc[:, 2] + cam.cy
+        return (np.clip(np.stack([u, v], 1), -g, g) * _ONE).astype(np.int32)
+
+    @staticmethod
+    def _apply_shadows(img, mask, strength):
+        dark = cv2.multiply(img, np.full(3, 1.0 - strength))
+        cv2.copyTo(dark, mask, img)
+
+    def _weather(self, img: np.ndarray, w: Weather, height_m: float, rng) -> np.ndarray:
+        gain = w.light * w.exposure
+        scale = np.array(w.tint) * gain
+        if not np.allclose(scale, 1.0):
+            img = cv2.multiply(img, (*scale.tolist(), 0.0))
+        if w.haze > 0:
+            a = 1.0 - np.exp(-w.haze * max(height_m, 0.0) / 1000.0)
+            img = cv2.addWeighted(img, 1.0 - a, np.full_like(img, w.haze_rgb), a, 0.0)
+        if w.blur_px >= 1.5:
+            k = int(round(w.blur_px)) | 1
+            kernel = np.zeros((k, k), np.float32)
+            kernel[k // 2, :] = 1.0 / k
+            img = cv2.filter2D(img, -1, kernel)
+        if w.noise > 0:
+            rng = rng or np.random.default_rng()
+            oy, ox = rng.integers(0, self.cam.height), rng.integers(0, self.cam.width)
+            n = self.noise_bank[oy:oy + self.cam.height, ox:ox + self.cam.width]
+            img = cv2.add(img.astype(np.float32), n * w.noise, dtype=cv2.CV_8U)
+        return img
+
+
+def pad_box(scene_pad, pose, cam: CameraModel, min_visible: float = 0.0):
+    """The pad's label box (u, v, w, h) px, clipped to the frame, or None.
+
+    The box is the projected outline of the pad marking (circle, square or
+    the H's extent), after near-plane clipping. ``min_visible`` is the least
+    fraction of the unclipped box area that must lie inside the frame.
+    """
+    pc = world_to_camera(scene_pad.outline, pose)
+    if (pc[:, 2] < _NEAR).all():
+        return None
+    if (pc[:, 2] < _NEAR).any():
+        pc = clip_near(pc)
+    u = cam.fx * pc[:, 0] / pc[:, 2] + cam.cx
+    v = cam.fy * pc[:, 1] / pc[:, 2] + cam.cy
+    x0, x1, y0, y1 = u.min(), u.max(), v.min(), v.max()
+    cx0, cx1 = np.clip([x0, x1], 0, cam.width)
+    cy0, cy1 = np.clip([y0, y1], 0, cam.height)
+    if cx1 - cx0 < 1 or cy1 - cy0 < 1:
+        return None
+    full = max((x1 - x0) * (y1 - y0), 1e-9)
+    if (cx1 - cx0) * (cy1 - cy0) / full < min_visible:
+        return None
+    return ((cx0 + cx1) / 2, (cy0 + cy1) / 2, cx1 - cx0, cy1 - cy0)
