@@ -381,10 +381,30 @@ class _Process:
         log.info("started %s (pid %d): %s", self.spec.name, self.popen.pid, " ".join(self.spec.argv[1:]))
 
     def running(self) -> bool:
-        return self.popen is not None and self.popen.poll() is None
+        return not self.exited()
+
+    def exited(self) -> bool:
+        """Whether the child has exited; reaps it, after clearing its group.
+
+        The exit is seen without reaping (WNOWAIT): while the zombie exists
+        its pid, which is the group id, cannot be reused, so the SIGKILL to
+        the group reaches only what the child left behind, never a stranger.
+        """
+        if self.popen is None or self.popen.returncode is not None:
+            return True
+        try:
+            info = os.waitid(os.P_PID, self.popen.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
+        except ChildProcessError:
+            info = "reaped elsewhere"
+        if info is None:
+            return False
+        self.signal_group(signal.SIGKILL)
+        self.popen.wait()
+        return True
 
     def signal_group(self, sig: int) -> None:
-        if self.popen is None:
+        """Signal the child's process group, only while the child is not reaped."""
+        if self.popen is None or self.popen.returncode is not None:
             return
         try:
             os.killpg(self.popen.pid, sig)
@@ -394,19 +414,17 @@ class _Process:
     def kill(self) -> None:
         """SIGKILL the whole group and reap the child."""
         self.signal_group(signal.SIGKILL)
-        if self.popen is not None:
-            self.popen.wait()
+        while not self.exited():
+            time.sleep(0.01)
         self._join_reader()
 
     def wait_or_kill(self, deadline: float) -> None:
         """Wait until ``deadline`` for the child to exit, then SIGKILL its group."""
-        if self.popen is None:
-            return
-        try:
-            self.popen.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            log.warning("%s did not stop within the grace period after SIGTERM; killing it", self.spec.name)
-        # Also clears anything the child spawned and left behind in its group.
+        while not self.exited():
+            if time.monotonic() >= deadline:
+                log.warning("%s did not stop within the grace period after SIGTERM; killing it", self.spec.name)
+                break
+            time.sleep(0.02)
         self.kill()
 
     def terminate(self, grace_s: float | None = None) -> None:
@@ -569,7 +587,7 @@ class Stack:
                     self._tick(p, now)
 
     def _tick(self, p: _Process, now: float) -> None:
-        if p.state == "running" and p.popen is not None and p.popen.poll() is not None:
+        if p.state == "running" and p.exited():
             p._join_reader()  # its last lines first, then ours
             self._on_exit(p, now)
         elif p.state == "waiting" and now >= p.next_start:

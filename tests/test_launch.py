@@ -10,6 +10,7 @@ crash it, and check that nothing outlives the stack.
 from __future__ import annotations
 
 import ast
+import functools
 import importlib
 import importlib.metadata
 import importlib.util
@@ -36,6 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "compose.yaml"
 # Light services the live tests may run: no torch, no JSBSim.
 LIGHT = ("fusion", "controller")
+# Services whose shell imports quickly (no torch), so their parser can be run in-process.
+QUICK_IMPORT = ("sim", "fusion", "controller")
 TOKEN_WAIT_S = 20.0  # start-up of a service on 2 shared cores, with margin
 ENV_NAME = re.compile(r"^[A-Z][A-Z0-9_]*$")
 
@@ -94,6 +97,15 @@ def _project_imports(path: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module)
     return {n for n in names if n.split(".")[0] in ("common", "services", "detector")}
+
+
+@functools.lru_cache(maxsize=None)
+def help_text(module: str) -> str:
+    """``python -m module --help``, for env names that code builds instead of spelling."""
+    out = subprocess.run([sys.executable, "-m", module, "--help"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, f"python -m {module} --help failed: {out.stderr[-500:]}"
+    return out.stdout
 
 
 def wait_token(session: zenoh.Session, key: str, present: bool, timeout_s: float = TOKEN_WAIT_S) -> bool:
@@ -172,14 +184,16 @@ def test_compose_env_names_are_read_by_the_service(compose, name):
     assert env, f"{name}: no environment in compose"
     for key in env:
         assert ENV_NAME.match(key), f"{name}: {key!r} is not an environment variable name"
-        assert re.search(rf"[\"']{key}[\"']", text), f"{name}: compose sets {key} but no code of {module} reads it"
+        # A name built in code (CONTROLLER_<FIELD>) is not in the source; the help lists it.
+        assert re.search(rf"[\"']{key}[\"']", text) or re.search(rf"\b{key}\b", help_text(module)), \
+            f"{name}: compose sets {key} but neither the code of {module} nor its --help names it"
 
 
-@pytest.mark.parametrize("name", LIGHT)
+@pytest.mark.parametrize("name", QUICK_IMPORT)
 def test_compose_env_values_parse(compose, name, monkeypatch):
     """The values compose gives are accepted by the service's own option parser.
 
-    Only the light services: importing an expert's shell imports torch.
+    Not the experts: importing their shell imports torch.
     """
     if not runnable(f"services.{name}"):
         pytest.skip(f"services.{name} not written yet")

@@ -1,0 +1,111 @@
+# The whole system, wired in one place.
+#
+#   docker compose up                      # every service in its own container
+#   python -m common.launch compose.yaml   # the same stack as local processes
+#
+# Every project service is built from the one Dockerfile and configured only
+# through `environment:` (the same variables its --help lists). Services reach
+# the router at tcp/router:7447; common.launch rewrites that endpoint to
+# 127.0.0.1 (and its --port) when it runs the stack without Docker.
+
+x-service: &service
+  build: .
+  depends_on: [router]
+  # A crashed service comes back; the sessions retry until the router answers.
+  restart: unless-stopped
+  # PID 1 that reaps and forwards SIGTERM, so `docker compose down` is prompt.
+  init: true
+
+x-session-env: &session-env
+  ZENOH_CONNECT: tcp/router:7447
+  ZENOH_MODE: client
+  AAV_NAMESPACE: aav/0
+  LOG_LEVEL: INFO
+
+# Health = the service's liveliness token {ns}/alive/<service> is on the network.
+x-health: &health
+  interval: 10s
+  timeout: 8s
+  retries: 3
+  start_period: 60s   # the experts load torch and their weights first
+
+services:
+  router:
+    image: eclipse/zenoh:1.10.2   # matches eclipse-zenoh==1.10.2 in pyproject.toml
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./zenoh/router.json5:/etc/zenoh/router.json5:ro
+    ports:
+      - "7447:7447"
+    restart: unless-stopped
+    init: true
+
+  sim:
+    <<: *service
+    command: ["python", "-m", "services.sim"]
+    environment:
+      <<: *session-env
+      SIM_PHYSICS_HZ: "300"     # JSBSim + rate-loop rate, Hz (>= 250)
+      SIM_CMD_TIMEOUT_S: "5"    # lock-step: wait this long for command k, s
+      SIM_ENCODING: rgb8        # rgb8 (raw) | jpeg (for links between machines)
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "common.health", "sim", "--timeout", "5"]
+
+  far_expert:
+    <<: *service
+    command: ["python", "-m", "services.far_expert"]
+    environment:
+      <<: *session-env
+      EXPERT_WEIGHTS: weights/far.pt   # baked into the image
+      EXPERT_CONF: "0.25"              # confidence threshold, 0..1
+      EXPERT_NMS_IOU: "0.5"            # NMS IoU threshold, 0..1
+      EXPERT_THREADS: "1"              # torch intra-op threads (two experts share 2 cores)
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "common.health", "far_expert", "--timeout", "5"]
+
+  near_expert:
+    <<: *service
+    command: ["python", "-m", "services.near_expert"]
+    environment:
+      <<: *session-env
+      EXPERT_WEIGHTS: weights/near.pt
+      EXPERT_CONF: "0.25"
+      EXPERT_NMS_IOU: "0.5"
+      EXPERT_THREADS: "1"
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "common.health", "near_expert", "--timeout", "5"]
+
+  fusion:
+    <<: *service
+    command: ["python", "-m", "services.fusion"]
+    environment:
+      <<: *session-env
+      FUSION_MODE: dual         # dual | near | far (the paper's baselines)
+      FUSION_GATE: paper        # paper (argmin D_k, L1 to the image centre) | confidence | tracked
+      FUSION_SMOOTHING: ma5     # ma5 (moving average over FUSION_WINDOW) | kalman | none
+      FUSION_WINDOW: "5"        # N frames of smoothing (paper: 5)
+      FUSION_DEADLINE_S: "0.25" # wall time a frame waits for the slower expert, s
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "common.health", "fusion", "--timeout", "5"]
+
+  controller:
+    <<: *service
+    command: ["python", "-m", "services.controller"]
+    environment:
+      <<: *session-env
+      CONTROLLER_A_REF_PX2: "40000.0"        # A_ref at which FINAL starts, px^2
+      CONTROLLER_KP_LAT_MPS: "1.5"           # lateral P gain, m/s per pad width of error
+      CONTROLLER_KI_LAT_MPS_S: "0.08"        # lateral I gain, m/s per pad width per s
+      CONTROLLER_KPX_MAX_MPS_PER_PX: "0.015" # cap on the effective lateral gain, (m/s)/px
+      CONTROLLER_MAX_LATERAL_MPS: "3.0"      # horizontal speed clip, m/s
+      CONTROLLER_MAX_DESCENT_MPS: "4.0"      # descent rate clip, m/s
+      CONTROLLER_FINAL_DESCENT_MPS: "0.6"    # descent rate in FINAL, m/s
+      CONTROLLER_T_LOST_S: "3.0"             # no valid target this long -> LOST, s
+      CONTROLLER_MAX_RETRIES: "3"            # LOST entries allowed before ABORT
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "common.health", "controller", "--timeout", "5"]

@@ -1,0 +1,91 @@
+"""One landing, end to end, through the launcher (lock-step).
+
+    python -m experiments.land --model dual|near|far --start X,Y,Z [--helipad X,Y] [--scene-seed S] [--wind MPS]
+
+Starts the router and the model's services from compose.yaml, flies one
+trial, prints the touchdown error and the controller's state timeline, and
+ends with ``touchdown_error_m=<number>`` or ``failed=<reason>``; the exit
+status is non-zero on failure.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+from pathlib import Path
+
+from common.messages import WEATHERS, ResetRequest
+from experiments.runner import MODELS, LandingRunner, ModelConfig
+
+log = logging.getLogger("land")
+
+
+def floats(n: int, name: str):
+    def parse(text: str) -> list[float]:
+        try:
+            vals = [float(v) for v in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not {n} comma-separated numbers") from None
+        if len(vals) != n or not all(math.isfinite(v) for v in vals):
+            raise argparse.ArgumentTypeError(f"{name}: expected {n} finite comma-separated numbers, got {text!r}")
+        return vals
+    return parse
+
+
+def non_negative(name: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
+        if not (math.isfinite(v) and v >= 0):
+            raise argparse.ArgumentTypeError(f"{name}: must be >= 0, got {text}")
+        return v
+    return parse
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m experiments.land", description=__doc__.splitlines()[0])
+    p.add_argument("--model", choices=MODELS, default="dual", help="fusion mode (default dual)")
+    p.add_argument("--start", type=floats(3, "--start"), required=True, help="start X,Y,Z in the world frame, m")
+    p.add_argument("--yaw-deg", type=float, default=0.0, help="start heading, deg from +x (east), CCW")
+    p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0], help="pad centre X,Y, m")
+    p.add_argument("--scene-seed", type=int, default=7, help="city seed (default 7)")
+    p.add_argument("--wind", type=non_negative("--wind"), default=0.0, help="steady wind, m/s")
+    p.add_argument("--gust", type=non_negative("--gust"), default=0.0, help="turbulence intensity, m/s")
+    p.add_argument("--weather", choices=WEATHERS, default="clear")
+    p.add_argument("--gate", choices=("paper", "confidence", "tracked"), default="paper")
+    p.add_argument("--smoothing", choices=("ma5", "kalman", "none"), default="ma5")
+    p.add_argument("--time-limit-s", type=non_negative("--time-limit-s"), default=300.0)
+    p.add_argument("--log", type=Path, default=Path("runs/land.log"), help="service logs go here")
+    a = p.parse_args(argv)
+    if a.start[2] <= 0:
+        p.error(f"--start: Z must be above ground, got {a.start[2]}")
+    if not 0 <= a.scene_seed < 2**32:
+        p.error(f"--scene-seed: {a.scene_seed} outside 0..2^32-1")
+    return a
+
+
+def main(a: argparse.Namespace) -> int:
+    a.log.parent.mkdir(parents=True, exist_ok=True)
+    model = ModelConfig(a.model, a.model, a.gate, a.smoothing)
+    req = ResetRequest(trial=f"land-{a.model}", x=a.start[0], y=a.start[1], z=a.start[2], yaw=math.radians(a.yaw_deg),
+                       scene_seed=a.scene_seed, helipad_x=a.helipad[0], helipad_y=a.helipad[1], wind_mps=a.wind,
+                       gust_mps=a.gust, weather=a.weather, time_limit_s=a.time_limit_s)
+    with LandingRunner(model, log_path=a.log) as runner:
+        r = runner.fly(req)
+    for t, phase in r.phases:
+        print(f"  t={t:7.2f} s  {phase}")
+    print(f"{r.outcome}: {r.reason}; ended at {r.touchdown} after {r.sim_time_s} s sim, {r.wall_time_s} s wall, "
+          f"{r.frames} frames; experts chosen {r.selections}")
+    if r.success:
+        print(f"touchdown_error_m={r.error_m:.3f}")
+        return 0
+    print(f"failed={r.outcome}")
+    return 1
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(main(parse_args()))

@@ -1,0 +1,220 @@
+"""Fly landing trials through the real stack: router, services as processes.
+
+:class:`LandingRunner` starts the services of one model configuration with
+:class:`common.launch.Stack` (wired by compose.yaml), opens a client session,
+and flies trials one after another through the sim's reset queryable,
+recording what every service said until the trial ends.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from common.keys import Keys
+from common.launch import Stack, free_port
+from common.messages import Event, MessageError, ResetReply, ResetRequest, Target, VehicleState, VelocityCommand
+from common.session import make_config, open_session
+
+log = logging.getLogger("runner")
+
+MODELS = ("dual", "near", "far")
+TERMINAL = ("touchdown", "crash", "timeout", "abort")
+SERVICES = {"dual": ["sim", "far_expert", "near_expert", "fusion", "controller"],
+            "near": ["sim", "near_expert", "fusion", "controller"],
+            "far": ["sim", "far_expert", "fusion", "controller"]}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """One configuration to compare: fusion mode, gate and smoothing."""
+
+    name: str
+    mode: str = "dual"  # dual | near | far
+    gate: str = "paper"  # paper | confidence | tracked
+    smoothing: str = "ma5"  # ma5 | kalman | none
+
+    def env(self) -> dict[str, str]:
+        return {"FUSION_MODE": self.mode, "FUSION_GATE": self.gate, "FUSION_SMOOTHING": self.smoothing}
+
+
+@dataclass
+class TrialResult:
+    trial: str
+    model: str
+    start: list[float]
+    outcome: str = "hang"  # touchdown | crash | timeout | abort | hang
+    success: bool = False
+    touchdown: list[float] | None = None  # x, y, z where it ended, m
+    error_m: float = float("nan")  # horizontal distance to the pad where it ended, m
+    touchdown_vz: float = 0.0
+    reason: str = ""
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    frames: int = 0
+    selections: dict = field(default_factory=dict)  # expert -> frames it was chosen
+    track: list = field(default_factory=list)  # [t, x, y, z, agl, phase, expert]
+    phases: list = field(default_factory=list)  # [t, phase] on each change
+    events: list = field(default_factory=list)
+
+
+class _Recorder:
+    """Collects one trial's messages from subscriber callbacks."""
+
+    def __init__(self, trial: str):
+        self.trial = trial
+        self.done = threading.Event()
+        self.lock = threading.Lock()
+        self.last_state: VehicleState | None = None
+        self.expert_by_seq: dict[int, str] = {}
+        self.phase = ""
+        self.result_event: Event | None = None
+        self.r_track, self.r_phases, self.r_events, self.selections = [], [], [], {}
+
+    def on_state(self, st: VehicleState) -> None:
+        if st.trial == self.trial:
+            with self.lock:
+                self.last_state = st
+                self.r_track.append([round(st.t, 2), round(st.x, 3), round(st.y, 3), round(st.z, 3), round(st.agl, 3),
+                                     self.phase, self.expert_by_seq.get(st.seq - 1, "")])
+
+    def on_target(self, tg: Target) -> None:
+        if tg.trial == self.trial:
+            with self.lock:
+                self.expert_by_seq[tg.seq] = tg.expert
+                self.selections[tg.expert] = self.selections.get(tg.expert, 0) + 1
+
+    def on_cmd(self, cmd: VelocityCommand) -> None:
+        if cmd.trial == self.trial and cmd.phase != self.phase:
+            with self.lock:
+                self.phase = cmd.phase
+                self.r_phases.append([round(cmd.t, 2), cmd.phase])
+
+    def on_event(self, ev: Event) -> None:
+        if ev.trial != self.trial:
+            return
+        with self.lock:
+            self.r_events.append({"kind": ev.kind, "t": round(ev.t, 2), "source": ev.source, "reason": ev.reason})
+            if ev.kind in TERMINAL and self.result_event is None:
+                self.result_event = ev
+                self.done.set()
+
+
+class LandingRunner:
+    """A running stack for one model configuration, flying trials on demand."""
+
+    def __init__(self, model: ModelConfig, *, compose: str | Path = "compose.yaml", namespace: str | None = None,
+                 log_path: Path | None = None, extra_env: dict | None = None, ready_timeout_s: float = 120.0):
+        self.model = model
+        self.namespace = namespace or f"trials/{model.name}"
+        self.keys = Keys(self.namespace)
+        env = {**model.env(), **(extra_env or {})}
+        self._log_file = open(log_path, "a") if log_path else None
+        sink = (lambda name, line: (self._log_file.write(f"[{name}] {line}\n"), self._log_file.flush())) \
+            if self._log_file else (lambda name, line: None)
+        self.stack = Stack(compose, port=free_port(), env=env, only=SERVICES[model.mode], namespace=self.namespace,
+                           log_sink=sink)
+        self.stack.start()
+        try:
+            self.session = open_session(make_config("client", [self.stack.endpoint]), max_wait_s=30)
+            self._subscribe()
+            self._wait_ready(SERVICES[model.mode], ready_timeout_s)
+        except BaseException:
+            self.stack.stop()
+            raise
+
+    def _subscribe(self) -> None:
+        self.rec: _Recorder | None = None
+        k = self.keys
+
+        def route(cls, method):
+            def cb(sample):
+                rec = self.rec
+                if rec is None:
+                    return
+                try:
+                    msg = cls.decode(sample.payload.to_bytes(), str(sample.key_expr))
+                except MessageError:
+                    return
+                getattr(rec, method)(msg)
+            return cb
+
+        self.subs = [self.session.declare_subscriber(k.state, route(VehicleState, "on_state")),
+                     self.session.declare_subscriber(k.target, route(Target, "on_target")),
+                     self.session.declare_subscriber(k.cmd, route(VelocityCommand, "on_cmd")),
+                     self.session.declare_subscriber(k.event, route(Event, "on_event")),
+                     self.session.declare_subscriber(k.controller_event, route(Event, "on_event"))]
+
+    def _wait_ready(self, services: list[str], timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        missing = set(services)
+        while missing and time.monotonic() < deadline:
+            for reply in self.session.liveliness().get(self.keys.alive_any, timeout=2.0):
+                if reply.ok is not None:
+                    missing.discard(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+            if missing:
+                dead = [n for n, ok in self.stack.alive().items() if not ok]
+                if dead and time.monotonic() > deadline - timeout_s + 20:
+                    log.warning("not running yet: %s", ", ".join(dead))
+                time.sleep(0.5)
+        if missing:
+            raise RuntimeError(f"services not ready after {timeout_s:.0f} s: {', '.join(sorted(missing))}")
+
+    def reset(self, req: ResetRequest, timeout_s: float = 30.0) -> ResetReply:
+        for reply in self.session.get(self.keys.reset, payload=req.encode(), timeout=timeout_s):
+            if reply.ok is not None:
+                return ResetReply.decode(reply.ok.payload.to_bytes(), self.keys.reset)
+            raise RuntimeError(f"reset failed: {reply.err.payload.to_string()}")
+        raise RuntimeError(f"no answer from the sim on {self.keys.reset} within {timeout_s} s")
+
+    def fly(self, req: ResetRequest, wall_timeout_s: float = 900.0) -> TrialResult:
+        """Fly one trial to its end (or ``wall_timeout_s``) and return what happened."""
+        rec = _Recorder(req.trial)
+        self.rec = rec
+        t0 = time.monotonic()
+        reply = self.reset(req)
+        if not reply.ok:
+            raise ValueError(reply.error)
+        finished = rec.done.wait(wall_timeout_s)
+        self.rec = None
+        res = TrialResult(trial=req.trial, model=self.model.name, start=[req.x, req.y, req.z, req.yaw],
+                          wall_time_s=round(time.monotonic() - t0, 2), track=rec.r_track, phases=rec.r_phases,
+                          events=rec.r_events, selections=rec.selections, frames=len(rec.r_track))
+        ev = rec.result_event
+        if finished and ev is not None:
+            res.outcome, res.reason, res.sim_time_s = ev.kind, ev.reason, round(ev.t, 2)
+            res.success = ev.kind == "touchdown"
+        end = ev if (ev is not None and ev.source == "sim") else rec.last_state
+        if end is not None:
+            res.touchdown = [round(end.x, 3), round(end.y, 3), round(end.z, 3)]
+            res.error_m = math.hypot(end.x - req.helipad_x, end.y - req.helipad_y)
+            res.touchdown_vz = round(getattr(end, "vz", 0.0), 3)
+            if not res.sim_time_s:
+                res.sim_time_s = round(end.t, 2)
+        return res
+
+    def close(self) -> None:
+        try:
+            self.session.close()
+        finally:
+            self.stack.stop()
+            if self._log_file:
+                self._log_file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def result_dict(r: TrialResult, with_track: bool = True) -> dict:
+    d = asdict(r)
+    if not with_track:
+        d.pop("track")
+    return d

@@ -1,0 +1,176 @@
+"""Controller service: one velocity command per Target, until touchdown.
+
+    python -m services.controller [--a-ref-px2 A] [--kp-lat K] [--ki-lat K] [--kpx-max K]
+                                  [--max-lateral-mps V] [--max-descent-mps V] [--final-descent-mps V]
+                                  [--t-lost-s T] [--max-retries N] [--connect ...] [--namespace ...]
+
+Subscribes ``{ns}/fusion/target`` and ``{ns}/sim/state`` (only the newest
+state is kept, and used only for safety limits) and ``{ns}/sim/event``
+(reset); publishes ``{ns}/controller/cmd`` (one VelocityCommand per Target,
+same seq, trial and t) and ``{ns}/controller/event`` (``lost``, ``abort``);
+holds the liveliness token ``{ns}/alive/controller``. The logic is
+:class:`services.controller.core.Controller`; this file only wires it to Zenoh.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import threading
+from collections import Counter
+
+import zenoh
+
+from common.keys import Keys
+from common.messages import Event, Target, VehicleState
+from common.service import Inbox, payload_bytes, stop_on_signals
+from common.session import add_args, config_from_args, keys_from_args, open_session, setup_logging
+from services.controller.core import Controller, ControllerConfig
+
+log = logging.getLogger("controller")
+
+# option -> (ControllerConfig field, type, help); env variable is CONTROLLER_<FIELD in capitals>
+OPTIONS = {
+    "--a-ref-px2": ("a_ref_px2", float, "reference box area A_ref at which FINAL starts, px^2"),
+    "--kp-lat": ("kp_lat_mps", float, "lateral P gain, m/s per pad width of error"),
+    "--ki-lat": ("ki_lat_mps_s", float, "lateral I gain, m/s per pad width per s"),
+    "--kpx-max": ("kpx_max_mps_per_px", float, "cap on the effective lateral gain, (m/s)/px"),
+    "--max-lateral-mps": ("max_lateral_mps", float, "horizontal speed clip, m/s"),
+    "--max-descent-mps": ("max_descent_mps", float, "descent rate clip, m/s"),
+    "--final-descent-mps": ("final_descent_mps", float, "descent rate in FINAL, m/s"),
+    "--t-lost-s": ("t_lost_s", float, "no valid target this long -> LOST, s"),
+    "--max-retries": ("max_retries", int, "LOST entries allowed before ABORT"),
+}
+
+
+def env_name(field_name: str) -> str:
+    return f"CONTROLLER_{field_name.upper()}"
+
+
+def _number(typ: type, low: float):
+    """An argparse type: a finite number of ``typ`` that is >= ``low``."""
+    def parse(text: str):
+        try:
+            value = typ(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a{'n integer' if typ is int else ' number'}") from None
+        if not (value >= low and value != float("inf")):
+            raise argparse.ArgumentTypeError(f"must be a finite number >= {low}, got {text}")
+        return value
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Options; each default also comes from CONTROLLER_<FIELD> in the environment (the option wins)."""
+    d = ControllerConfig()
+    p = argparse.ArgumentParser(prog="python -m services.controller", description=__doc__.splitlines()[0])
+    g = p.add_argument_group("controller")
+    for option, (name, typ, text) in OPTIONS.items():
+        env = env_name(name)
+        default = os.environ.get(env, str(getattr(d, name)))
+        g.add_argument(option, dest=name, type=_number(typ, 0), default=default, metavar="N" if typ is int else "X",
+                       help=f"{text} (env {env}; default %(default)s)")
+    add_args(p)
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Parse and check the options as one ControllerConfig (cross-field errors exit like argparse's)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config_from(args)
+    except ValueError as e:
+        parser.error(str(e))
+    return args
+
+
+def config_from(args: argparse.Namespace) -> ControllerConfig:
+    return dataclasses.replace(ControllerConfig(), **{name: getattr(args, name) for name, _, _ in OPTIONS.values()})
+
+
+class ControllerService:
+    """Wires a :class:`Controller` core to a Zenoh session (callbacks run on Zenoh threads)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, cfg: ControllerConfig):
+        self.core = Controller(cfg)
+        self.inbox = Inbox(log)
+        self.phases: Counter[str] = Counter()
+        self.events: Counter[str] = Counter()
+        self._state: VehicleState | None = None
+        self._lock = threading.Lock()  # the core is not thread-safe; Zenoh calls back from its own threads
+        self._cmd_pub = session.declare_publisher(keys.cmd)
+        self._event_pub = session.declare_publisher(keys.controller_event)
+        self._token = session.liveliness().declare_token(keys.alive("controller"))
+        self._subs = [
+            session.declare_subscriber(keys.state, self._on_state),
+            session.declare_subscriber(keys.event, self._on_event),
+            session.declare_subscriber(keys.target, self._on_target),
+        ]
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        state = self.inbox.decode(VehicleState, payload_bytes(sample), str(sample.key_expr))
+        if state is not None:
+            with self._lock:
+                self._state = state
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        ev = self.inbox.decode(Event, payload_bytes(sample), str(sample.key_expr))
+        if ev is not None and ev.kind == "reset":
+            with self._lock:
+                self.core.on_event(ev)
+
+    def _on_target(self, sample: zenoh.Sample) -> None:
+        target = self.inbox.decode(Target, payload_bytes(sample), str(sample.key_expr))
+        if target is None:
+            return
+        with self._lock:
+            if self.core.is_ended_trial(target.trial):
+                # A late Target of a trial already over: its command would answer a frame of the new one.
+                self.inbox.drop(str(sample.key_expr), f"Target: trial {target.trial!r} has ended")
+                return
+            state = self._state
+            if state is not None and state.trial and target.trial and state.trial != target.trial:
+                state = None  # a state of another trial says nothing about this one
+            cmd, events = self.core.update(target, state, target.t)
+            self._cmd_pub.put(cmd.encode())
+            self.phases[cmd.phase] += 1
+            for ev in events:
+                self._event_pub.put(ev.encode())
+                self.events[ev.kind] += 1
+                log.warning("event %s at t=%.1f s: %s", ev.kind, ev.t, ev.reason)
+
+    def summary(self) -> str:
+        phases = " ".join(f"{k}={v}" for k, v in sorted(self.phases.items()))
+        events = " ".join(f"{k}={v}" for k, v in sorted(self.events.items())) or "none"
+        return (f"commands={sum(self.phases.values())} ({phases or 'none'}) events: {events} "
+                f"state={self.core.state} dropped_bad={self.inbox.dropped}")
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._token.undeclare()
+        self._cmd_pub.undeclare()
+        self._event_pub.undeclare()
+
+
+def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
+    """Run the controller until ``stop`` is set (SIGINT/SIGTERM when None). Returns an exit code."""
+    cfg = config_from(args)
+    keys = keys_from_args(args)
+    stop = stop if stop is not None else stop_on_signals()
+    with open_session(config_from_args(args), stop) as session:
+        svc = ControllerService(session, keys, cfg)
+        log.info("controller up: A_ref=%.0f px^2 kp=%.2f ki=%.3f kpx_max=%.4f, publishing %s",
+                 cfg.a_ref_px2, cfg.kp_lat_mps, cfg.ki_lat_mps_s, cfg.kpx_max_mps_per_px, keys.cmd)
+        stop.wait()
+        log.info("controller stopping: %s", svc.summary())
+        svc.close()
+    return 0
+
+
+if __name__ == "__main__":
+    a = parse_args()
+    setup_logging(a.log_level, "controller")
+    raise SystemExit(main(a))

@@ -1,0 +1,425 @@
+"""Controller core: image-based visual servo with a landing state machine.
+
+No Zenoh inside. One call per Target::
+
+    cmd, events = Controller(cfg).update(target, state, t)
+
+**Errors** (the paper's, on the SMOOTHED box ``(u, v, w, h)``, px)::
+
+    e_x = c_x - u        e_y = c_y - v        e_z = A_ref - A,  A = w h
+
+**Image axes -> vehicle axes.** The camera looks straight down, fixed to the
+body, image UP (v decreasing) = vehicle FORWARD, image RIGHT (u increasing)
+= vehicle RIGHT. Commands are in the level-heading frame FLU (vx forward,
+vy LEFT, vz UP). Hence
+
+| image error              | meaning            | command              |
+|--------------------------|--------------------|----------------------|
+| ``e_x > 0`` (u < c_x)    | pad LEFT of centre | ``vy > 0`` (go left) |
+| ``e_x < 0`` (u > c_x)    | pad RIGHT          | ``vy < 0``           |
+| ``e_y > 0`` (v < c_y)    | pad AHEAD (up)     | ``vx > 0`` (forward) |
+| ``e_y < 0`` (v > c_y)    | pad BEHIND         | ``vx < 0``           |
+
+i.e. ``vy = K e_x / s``, ``vx = K e_y / s``. (The paper's prose says a
+positive ``e_x`` means the pad is to the right; with ``e_x = c_x - u`` it is
+to the left; the table follows the geometry.)
+
+**Lateral gain scheduling.** A pixel error means more metres at altitude:
+with focal length f and pad side S, ``e_px = f * offset_m / height`` and
+``s = sqrt(w h) = f * S / height``, so ``e_px / s = offset_m / S`` does not
+depend on height. The PI acts on this normalised error (in pad widths), so
+one gain gives the same metres-to-m/s response at 100 m and at 10 m. The
+camera is body-fixed: a tilt of theta moves the image by ``f tan(theta)`` px,
+which is ``tan(theta) * height / S`` pad widths, a positive feedback through
+the tilt the command itself causes (accelerating forward pitches the nose
+down, the camera looks back, the pad seems further ahead). It grows with
+height, so the normalised gain is capped at ``kpx_max_mps_per_px`` m/s per
+pixel (``K_eff = min(kp / s, kpx_max)`` m/s/px): high up the loop is a pure
+pixel servo slow enough for the tilt loop, low down the normalised one.
+(Closed loop with the JSBSim F450 and its autopilot, a cap of 0.025 m/s/px
+already limit-cycles at 70-110 m with 22 deg of tilt; 0.015 lands.)
+
+**Descent.** ``sqrt(A_ref / A) = height / height_ref`` (the box side scales
+as 1/height), a monotone function of ``e_z`` that is 1 at ``A = A_ref``. The
+descent rate is ``descent_min + descent_gain * (sqrt(A_ref/A) - 1)``, clipped
+to ``max_descent``: fast high up, slow near ``A_ref``, and scaled down to 0
+as the lateral error grows from ``align_tol`` to ``realign_tol``.
+
+**States** (PX4 precland style: one ``_run_<state>``, one ``_switch_to``):
+
+| state     | command                                   | leaves to                                  |
+|-----------|-------------------------------------------|--------------------------------------------|
+| acquire   | hover                                     | align after ``acquire_frames`` valid;      |
+|           |                                           | lost after ``acquire_timeout_s`` without   |
+| align     | lateral PI, no vertical                   | descend when aligned ``align_frames``;     |
+|           |                                           | lost after ``t_lost_s`` without target     |
+| descend   | lateral PI + descent while aligned        | final when ``A >= A_ref``; align when the  |
+|           |                                           | error exceeds ``realign_tol``; lost        |
+| final     | lateral PI + ``final_descent_mps``; with  | lost only if the target vanished while     |
+|           | no target the last lateral command decays | still small (``final_blind_frac``)         |
+| lost      | hover ``lost_hover_s``, then climb slowly | align after ``reacquire_frames`` valid;    |
+|           |                                           | abort after ``lost_timeout_s``             |
+| abort     | hover (terminal until reset)              | --                                         |
+
+Entering lost emits Event ``lost``; a lost entry beyond ``max_retries``, or a
+lost episode that times out, goes to abort and emits Event ``abort``.
+
+**Safety** (the only use of VehicleState; never the pad's position): descent
+is capped at ``agl_descent_gain * agl`` (not below ``final_descent_mps``) and
+stopped while the tilt exceeds ``max_tilt_descend_deg``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from common.messages import Event, Target, VehicleState, VelocityCommand
+
+log = logging.getLogger("controller")
+
+ACQUIRE, ALIGN, DESCEND, FINAL, LOST, ABORT = "acquire", "align", "descend", "final", "lost", "abort"
+STATES = (ACQUIRE, ALIGN, DESCEND, FINAL, LOST, ABORT)
+ENDED_TRIALS = 32  # trial ids remembered as ended
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains, thresholds and limits. Unit and sane range in each comment.
+
+    "pad widths" is the normalised lateral error ``e_px / sqrt(w h)``
+    (= offset in metres / pad side in metres).
+    """
+
+    # reference area: FINAL starts at A >= a_ref_px2
+    a_ref_px2: float = 40000.0         # A_ref, px^2: a 200x200 px box, 45 % of the 448 px frame width; 5000..150000
+    # lateral PI on the normalised error
+    kp_lat_mps: float = 1.5            # m/s per pad width of error; 0.3..2.5
+    ki_lat_mps_s: float = 0.08         # m/s per pad width per second; 0..0.5
+    int_lat_max_mps: float = 0.8       # clamp on each axis's integral term, m/s; 0..2
+    kpx_max_mps_per_px: float = 0.015  # cap on the effective gain, (m/s)/px, keeps the body-fixed camera's tilt loop stable high up; 0.005..0.02
+    max_lateral_mps: float = 3.0       # clip on the horizontal speed command (norm), m/s; 0.5..5
+    # vertical
+    descent_min_mps: float = 0.5       # descent rate at A = A_ref while aligned, m/s; 0.2..1.5
+    descent_gain_mps: float = 0.7      # extra descent per unit of sqrt(A_ref/A) - 1 (= height/height_ref - 1), m/s; 0.1..2
+    max_descent_mps: float = 4.0       # clip on the descent rate, m/s; 1..6
+    final_descent_mps: float = 0.6     # constant descent in FINAL, m/s; 0.3..1.0 (touchdown above 3 m/s is a crash)
+    # alignment
+    align_tol: float = 0.25            # aligned when the normalised error is below this, pad widths; 0.05..1
+    align_frames: int = 5              # consecutive aligned frames ALIGN needs before DESCEND, frames; >= 1
+    realign_tol: float = 0.6           # DESCEND -> ALIGN above this error (descent fades out before it), pad widths; > align_tol
+    final_stop_tol: float = 1.0        # FINAL holds height while the error is above this, pad widths; > 0
+    # target loss
+    acquire_frames: int = 3            # consecutive valid targets that end ACQUIRE or LOST, frames; >= 1
+    acquire_timeout_s: float = 10.0    # ACQUIRE without any valid target this long -> LOST, s; > 0
+    t_lost_s: float = 3.0              # no valid target this long -> LOST, s; 0.5..10
+    gap_hold_tau_s: float = 0.5        # during a short gap the last lateral command decays with this time constant, s
+    final_hold_tau_s: float = 1.5      # in FINAL without target the last lateral command decays with this, s
+    final_blind_frac: float = 0.7      # FINAL keeps descending blind if the last box side was >= this fraction of the frame width; 0..1
+    lost_hover_s: float = 2.0          # LOST hovers this long before climbing, s; >= 0
+    lost_climb_mps: float = 0.5        # LOST climb rate, m/s; 0..2
+    lost_timeout_s: float = 20.0       # a LOST episode longer than this -> ABORT, s; > lost_hover_s
+    max_retries: int = 3               # LOST entries allowed per trial; the next one -> ABORT; >= 0
+    # safety limits from VehicleState
+    agl_descent_gain: float = 0.3      # descent capped at this * agl, 1/s (never below final_descent_mps); 0.1..1
+    max_tilt_descend_deg: float = 20.0  # no descent while tilted more than this, deg; 5..40
+    max_dt_s: float = 0.5              # longer steps are clamped to this for the integrator and decays, s
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.a_ref_px2 > 0, "a_ref_px2 must be > 0"),
+            (self.kp_lat_mps >= 0 and self.ki_lat_mps_s >= 0, "lateral gains must be >= 0"),
+            (self.kpx_max_mps_per_px > 0, "kpx_max_mps_per_px must be > 0"),
+            (self.max_lateral_mps > 0 and self.max_descent_mps > 0, "speed limits must be > 0"),
+            (0 < self.final_descent_mps <= self.max_descent_mps, "final_descent_mps must be in (0, max_descent_mps]"),
+            (0 < self.align_tol < self.realign_tol, "need 0 < align_tol < realign_tol"),
+            (self.align_frames >= 1 and self.acquire_frames >= 1, "frame counts must be >= 1"),
+            (self.t_lost_s > 0 and self.acquire_timeout_s > 0, "timeouts must be > 0"),
+            (self.lost_timeout_s > self.lost_hover_s >= 0, "need lost_timeout_s > lost_hover_s >= 0"),
+            (self.max_retries >= 0, "max_retries must be >= 0"),
+        ]
+        for ok, why in checks:
+            if not ok:
+                raise ValueError(f"ControllerConfig: {why}")
+
+
+@dataclass
+class Measurement:
+    """One valid smoothed box turned into the controller's quantities."""
+
+    ex_px: float      # c_x - u, px (positive: pad left of centre)
+    ey_px: float      # c_y - v, px (positive: pad ahead)
+    size_px: float    # sqrt(w h), px
+    area_px2: float   # A = w h, px^2
+    width_px: int     # frame width, px
+
+    @property
+    def norm_err(self) -> float:
+        """Lateral error magnitude in pad widths (offset_m / pad side_m)."""
+        return math.hypot(self.ex_px, self.ey_px) / self.size_px
+
+
+def measure(target: Target | None) -> Measurement | None:
+    """The errors of a valid target with a usable box, else None."""
+    if target is None or not target.valid or len(target.box) != 4:
+        return None
+    u, v, w, h = target.box
+    if not (w > 0 and h > 0):
+        return None
+    cx, cy = target.width / 2.0, target.height / 2.0
+    return Measurement(cx - u, cy - v, math.sqrt(w * h), w * h, target.width)
+
+
+def clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+def tilt_deg(state: VehicleState) -> float:
+    """Angle between the body z axis and the vertical, deg."""
+    c = math.cos(state.roll) * math.cos(state.pitch)
+    return math.degrees(math.acos(clip(c, -1.0, 1.0)))
+
+
+class Controller:
+    """The landing controller: ``update(target, state, t) -> (command, events)``.
+
+    ``t`` is the simulation time of the target (s); ``state`` is the latest
+    VehicleState or None (then no safety limits apply). ``phase`` of every
+    command is the state name. ``reset()`` starts a new trial in ACQUIRE.
+    """
+
+    def __init__(self, cfg: ControllerConfig = ControllerConfig()):
+        self.cfg = cfg
+        self.trial = ""
+        self._ended: deque[str] = deque(maxlen=ENDED_TRIALS)  # trials left behind, newest last
+        self.reset()
+
+    def reset(self, trial: str = "") -> None:
+        """Start ``trial`` in ACQUIRE with no memory of the previous one."""
+        if trial != self.trial and self.trial not in self._ended:
+            self._ended.append(self.trial)
+        if trial in self._ended:
+            self._ended.remove(trial)  # an explicit reset may start an old trial id again
+        self.trial = trial
+        self._reset_by = "call"  # "target" or "event": what started the current trial
+        self.state = ACQUIRE
+        self.state_entry_t: float | None = None  # set by the first update
+        self.retries = 0
+        self.transitions: list[tuple[float, str, str]] = []  # (t, from, to)
+        self._t_prev: float | None = None
+        self._events: list[Event] = []
+        self._clear_loop()
+
+    def is_ended_trial(self, trial: str) -> bool:
+        """True for a trial this controller has left behind (its late Targets must not restart it)."""
+        return trial != self.trial and trial in self._ended
+
+    def on_event(self, ev: Event) -> None:
+        """A sim Event: ``reset`` starts its trial (once: not again if its Targets came first)."""
+        if ev.kind != "reset":
+            return
+        if not (ev.trial == self.trial and self._reset_by == "target"):
+            log.info("reset event: trial %r", ev.trial)
+            self.reset(ev.trial)
+        self._reset_by = "event"
+
+    def _clear_loop(self) -> None:
+        """Forget the lateral loop's memory (integrators, held command, counters)."""
+        self._ix = self._iy = 0.0     # integral terms, m/s (vy from e_x, vx from e_y)
+        self._held = (0.0, 0.0)       # last lateral command (vx, vy), m/s
+        self._last_valid_t: float | None = None
+        self._last_size_frac = 0.0    # last box side / frame width
+        self._valid_run = 0           # consecutive valid targets
+        self._aligned_run = 0         # consecutive aligned targets
+
+    # -- the step -----------------------------------------------------------
+
+    def update(self, target: Target | None, state: VehicleState | None, t: float) -> tuple[VelocityCommand, list[Event]]:
+        """One control step for one Target; returns the command and the events it raised.
+
+        A Target of another trial than the current one first resets the controller.
+        """
+        if target is not None and target.trial != self.trial:
+            log.info("target of a new trial %r: reset", target.trial)
+            self.reset(target.trial)
+            self._reset_by = "target"
+        if self.state_entry_t is None:
+            self.state_entry_t = t
+            self._last_valid_t = t
+        dt = 0.0 if self._t_prev is None else clip(t - self._t_prev, 0.0, self.cfg.max_dt_s)
+        self._t_prev = t
+        self._events = []
+        self._state_now, self._t, self._dt = state, t, dt
+        m = measure(target)
+        self._note(m)
+        run = getattr(self, f"_run_{self.state}")
+        vx, vy, vz = run(m)
+        vz = self._limit_descent(vz, state)
+        cmd = VelocityCommand(vx=vx, vy=vy, vz=vz, yaw_rate=0.0, phase=self.state)
+        cmd.t = t
+        if target is not None:
+            cmd.seq, cmd.trial, cmd.t = target.seq, target.trial, target.t
+        for ev in self._events:
+            ev.seq, ev.trial = cmd.seq, cmd.trial
+        return cmd, self._events
+
+    def _note(self, m: Measurement | None) -> None:
+        """Bookkeeping common to all states: valid-target runs and the loss clock."""
+        if m is None:
+            self._valid_run = 0
+            return
+        self._valid_run += 1
+        self._last_valid_t = self._t
+        self._last_size_frac = m.size_px / m.width_px
+
+    def _lost_for(self) -> float:
+        """Seconds since the last valid target (since entering the trial if none yet)."""
+        return self._t - self._last_valid_t
+
+    def _in_state_for(self) -> float:
+        return self._t - self.state_entry_t
+
+    # -- transitions -----------------------------------------------------------
+
+    def _switch_to(self, new: str, why: str) -> None:
+        old = self.state
+        if new == LOST:
+            self.retries += 1
+            if self.retries > self.cfg.max_retries:
+                new, why = ABORT, f"{why}; lost {self.retries} times, max_retries={self.cfg.max_retries}"
+        log.info("%s -> %s at t=%.2f s after %.2f s (%s)", old, new, self._t, self._in_state_for(), why)
+        self.transitions.append((self._t, old, new))
+        self.state, self.state_entry_t = new, self._t
+        self._aligned_run = 0
+        if new in (LOST, ABORT, ACQUIRE):
+            self._ix = self._iy = 0.0
+            self._held = (0.0, 0.0)
+        if new in (LOST, ABORT):
+            self._events.append(self._event(new, why))
+
+    def _event(self, kind: str, reason: str) -> Event:
+        ev = Event(kind=kind, reason=reason, source="controller", t=self._t)
+        s = self._state_now
+        if s is not None:
+            ev.x, ev.y, ev.z, ev.vz = s.x, s.y, s.z, s.vz
+        return ev
+
+    # -- states -----------------------------------------------------------------
+
+    def _run_acquire(self, m: Measurement | None) -> tuple[float, float, float]:
+        if self._valid_run >= self.cfg.acquire_frames:
+            self._switch_to(ALIGN, f"target valid for {self._valid_run} frames")
+        elif m is None and self._lost_for() > self.cfg.acquire_timeout_s:
+            self._switch_to(LOST, f"no target for {self._lost_for():.1f} s")
+        return 0.0, 0.0, 0.0
+
+    def _run_align(self, m: Measurement | None) -> tuple[float, float, float]:
+        if m is None:
+            return self._gap()
+        vx, vy = self._lateral(m)
+        self._aligned_run = self._aligned_run + 1 if m.norm_err < self.cfg.align_tol else 0
+        if self._aligned_run >= self.cfg.align_frames:
+            self._switch_to(DESCEND, f"error < {self.cfg.align_tol} pad widths for {self.cfg.align_frames} frames")
+        return vx, vy, 0.0
+
+    def _run_descend(self, m: Measurement | None) -> tuple[float, float, float]:
+        c = self.cfg
+        if m is None:
+            return self._gap()
+        vx, vy = self._lateral(m)
+        if m.norm_err > c.realign_tol:
+            self._switch_to(ALIGN, f"error {m.norm_err:.2f} > {c.realign_tol} pad widths")
+            return vx, vy, 0.0
+        if m.area_px2 >= c.a_ref_px2:
+            self._switch_to(FINAL, f"A = {m.area_px2:.0f} px^2 >= A_ref = {c.a_ref_px2:.0f}")
+            return vx, vy, -c.final_descent_mps
+        return vx, vy, -self.descent_rate(m.area_px2) * self._align_factor(m.norm_err)
+
+    def _run_final(self, m: Measurement | None) -> tuple[float, float, float]:
+        c = self.cfg
+        s = self._state_now
+        if s is not None and s.on_ground:
+            return 0.0, 0.0, -c.final_descent_mps
+        if m is not None:
+            vx, vy = self._lateral(m)
+            return vx, vy, (0.0 if m.norm_err > c.final_stop_tol else -c.final_descent_mps)
+        if self._last_size_frac < c.final_blind_frac and self._lost_for() > c.t_lost_s:
+            self._switch_to(LOST, f"no target for {self._lost_for():.1f} s in final while the pad was small")
+            return 0.0, 0.0, 0.0
+        vx, vy = self._decay_held(c.final_hold_tau_s)
+        return vx, vy, -c.final_descent_mps
+
+    def _run_lost(self, m: Measurement | None) -> tuple[float, float, float]:
+        c = self.cfg
+        if self._valid_run >= c.acquire_frames:
+            self._switch_to(ALIGN, f"target reacquired ({self._valid_run} valid frames)")
+            return 0.0, 0.0, 0.0
+        if self._in_state_for() > c.lost_timeout_s:
+            self._switch_to(ABORT, f"not reacquired within {c.lost_timeout_s:.0f} s")
+            return 0.0, 0.0, 0.0
+        climb = c.lost_climb_mps if self._in_state_for() >= c.lost_hover_s else 0.0
+        return 0.0, 0.0, climb
+
+    def _run_abort(self, m: Measurement | None) -> tuple[float, float, float]:
+        return 0.0, 0.0, 0.0
+
+    # -- pieces --------------------------------------------------------------------
+
+    def _gap(self) -> tuple[float, float, float]:
+        """No target in ALIGN/DESCEND: no descent, lateral decays; LOST after t_lost."""
+        if self._lost_for() > self.cfg.t_lost_s:
+            self._switch_to(LOST, f"no target for {self._lost_for():.1f} s")
+            return 0.0, 0.0, 0.0
+        vx, vy = self._decay_held(self.cfg.gap_hold_tau_s)
+        return vx, vy, 0.0
+
+    def _decay_held(self, tau_s: float) -> tuple[float, float]:
+        k = math.exp(-self._dt / tau_s) if tau_s > 0 else 0.0
+        self._held = (self._held[0] * k, self._held[1] * k)
+        return self._held
+
+    def lateral_gain(self, size_px: float) -> float:
+        """Effective gain, (m/s) per px of error: kp / s, capped (see module docstring)."""
+        return min(self.cfg.kp_lat_mps / size_px, self.cfg.kpx_max_mps_per_px)
+
+    def _lateral(self, m: Measurement) -> tuple[float, float]:
+        """PI on the normalised error -> (vx, vy), m/s, clipped in norm; remembered as held."""
+        c = self.cfg
+        k = self.lateral_gain(m.size_px)
+        # The integral acts on the error in pad widths, scaled by the same cap as the P term.
+        ki = c.ki_lat_mps_s * (k * m.size_px / c.kp_lat_mps if c.kp_lat_mps > 0 else 1.0)
+        nx, ny = m.ex_px / m.size_px, m.ey_px / m.size_px
+        ix = clip(self._ix + ki * nx * self._dt, -c.int_lat_max_mps, c.int_lat_max_mps)
+        iy = clip(self._iy + ki * ny * self._dt, -c.int_lat_max_mps, c.int_lat_max_mps)
+        vy = k * m.ex_px + ix   # pad left (e_x > 0) -> go left (vy > 0)
+        vx = k * m.ey_px + iy   # pad ahead (e_y > 0) -> go forward (vx > 0)
+        norm = math.hypot(vx, vy)
+        if norm > c.max_lateral_mps:
+            vx, vy = vx * c.max_lateral_mps / norm, vy * c.max_lateral_mps / norm
+        else:
+            self._ix, self._iy = ix, iy  # integrate only when not saturated (anti-windup)
+        self._held = (vx, vy)
+        return vx, vy
+
+    def descent_rate(self, area_px2: float) -> float:
+        """Descent rate (positive, m/s) for box area A: fast high up, slow near A_ref."""
+        c = self.cfg
+        ratio = math.sqrt(c.a_ref_px2 / area_px2)  # = height / height_ref
+        return clip(c.descent_min_mps + c.descent_gain_mps * (ratio - 1.0), c.descent_min_mps, c.max_descent_mps)
+
+    def _align_factor(self, err: float) -> float:
+        """1 below align_tol, fading linearly to 0 at realign_tol."""
+        c = self.cfg
+        return clip((c.realign_tol - err) / (c.realign_tol - c.align_tol), 0.0, 1.0)
+
+    def _limit_descent(self, vz: float, state: VehicleState | None) -> float:
+        """Safety: cap descent near the surface, stop it while tilted (climbs pass)."""
+        c = self.cfg
+        if vz >= 0.0 or state is None:
+            return vz
+        if tilt_deg(state) > c.max_tilt_descend_deg:
+            return 0.0
+        if math.isfinite(state.agl) and state.agl > 0.0:
+            return max(vz, -max(c.final_descent_mps, c.agl_descent_gain * state.agl))
+        return max(vz, -c.max_descent_mps)

@@ -1,0 +1,134 @@
+"""An expert detector service: newest camera frame in, Detections out.
+
+    python -m services.far_expert  [--weights weights/far.pt]  [options]
+    python -m services.near_expert [--weights weights/near.pt] [options]
+
+Reads ``{ns}/sim/frame``; publishes ``{ns}/expert/<far|near>/detections``
+for every frame it processes (boxes in frame pixels, after NMS, with the
+frame's seq and the inference time); holds ``{ns}/alive/<far|near>_expert``.
+
+A slow detector must never work on stale images: the subscriber keeps only
+the newest frame (a ring of one), and frames it overwrote are counted.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import threading
+import time
+
+import numpy as np
+
+from common import session as zs
+from common.keys import Keys
+from common.messages import Detections, Frame, MessageError
+from common.service import Inbox, Latest, payload_bytes, stop_on_signals
+
+log = logging.getLogger("expert")
+
+DEFAULT_WEIGHTS = {"far": "weights/far.pt", "near": "weights/near.pt"}
+
+
+class ExpertCore:
+    """Pure core: Frame -> Detections (no Zenoh)."""
+
+    def __init__(self, name: str, detector):
+        self.name, self.detector = name, detector
+
+    def update(self, frame: Frame, key: str = "frame") -> Detections:
+        img = frame.image(key)
+        t0 = time.perf_counter()
+        boxes = self.detector.detect(img)
+        ms = (time.perf_counter() - t0) * 1000.0
+        rows = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+        rows[:, 4] = np.clip(rows[:, 4], 0.0, 1.0)
+        return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows.tolist(),
+                          inference_ms=ms, input_size=int(self.detector.input_size))
+
+
+class ExpertNode:
+    """Thin Zenoh shell: subscriber -> newest-frame slot -> worker -> publisher."""
+
+    def __init__(self, session, keys: Keys, core: ExpertCore):
+        self.keys, self.core = keys, core
+        self.inbox = Inbox(log)
+        self.slot: Latest[bytes] = Latest()
+        self.pub = session.declare_publisher(keys.detections(core.name))
+        self.sub = session.declare_subscriber(keys.frame, lambda s: self.slot.put(payload_bytes(s)))
+        self.token = session.liveliness().declare_token(keys.alive(f"{core.name}_expert"))
+        self.processed = 0
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            payload = self.slot.take(timeout=0.1)
+            if payload is None:
+                continue
+            frame = self.inbox.decode(Frame, payload, self.keys.frame)
+            if frame is None:
+                continue
+            try:
+                det = self.core.update(frame, self.keys.frame)
+            except (MessageError, ValueError) as e:  # undecodable JPEG, impossible image
+                self.inbox.drop(self.keys.frame, str(e))
+                continue
+            self.pub.put(det.encode())
+            self.processed += 1
+
+
+def load_detector(expert: str, args):
+    """The detector from its weights file; a bad file is a one-line SystemExit."""
+    from detector.expert import Expert, WeightsError  # torch is imported only here
+
+    try:
+        return Expert(args.weights, input_size=None, conf_threshold=args.conf, nms_iou=args.nms_iou, threads=args.threads)
+    except WeightsError as e:
+        raise SystemExit(f"{expert}_expert: --weights: {e}") from None
+
+
+def main(expert: str, args: argparse.Namespace) -> None:
+    keys = zs.keys_from_args(args)
+    detector = load_detector(expert, args)
+    stop = stop_on_signals()
+    with zs.open_session(zs.config_from_args(args), stop) as session:
+        node = ExpertNode(session, keys, ExpertCore(expert, detector))
+        log.info("%s expert ready on %s (input %d, conf %.2f, %d threads, weights %s)", expert, keys.ns,
+                 detector.input_size, args.conf, args.threads, args.weights)
+        node.run(stop)
+        log.info("%s expert stopped: %d frames processed, %d overwritten unseen, %d bad dropped", expert,
+                 node.processed, node.slot.overwritten, node.inbox.dropped)
+
+
+def _unit(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} outside 0..1")
+    return v
+
+
+def _threads(text: str) -> int:
+    v = int(text)
+    if not 1 <= v <= 64:
+        raise argparse.ArgumentTypeError(f"{text} outside 1..64")
+    return v
+
+
+def parse_args(expert: str, argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog=f"python -m services.{expert}_expert",
+                                description=f"The {expert}-range helipad expert: frames in, detections out.")
+    env = os.environ.get
+    p.add_argument("--weights", default=env("EXPERT_WEIGHTS", DEFAULT_WEIGHTS[expert]),
+                   help="weights file (env EXPERT_WEIGHTS; default %(default)s); its input size is the expert's")
+    p.add_argument("--conf", type=_unit, default=env("EXPERT_CONF", "0.25"),
+                   help="confidence threshold 0..1 (env EXPERT_CONF)")
+    p.add_argument("--nms-iou", type=_unit, default=env("EXPERT_NMS_IOU", "0.5"), help="NMS IoU 0..1 (env EXPERT_NMS_IOU)")
+    p.add_argument("--threads", type=_threads, default=env("EXPERT_THREADS", "1"),
+                   help="torch threads (env EXPERT_THREADS)")
+    zs.add_args(p)
+    return p.parse_args(argv)
+
+
+def entry(expert: str) -> None:
+    args = parse_args(expert)
+    zs.setup_logging(args.log_level, f"{expert}_expert")
+    main(expert, args)

@@ -1,0 +1,1 @@
+"""The far-range expert (see services.expert.node)."""

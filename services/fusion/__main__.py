@@ -1,0 +1,220 @@
+"""Fusion service: both experts' detections in, one Target per frame out.
+
+    python -m services.fusion [--mode dual|near|far] [--gate paper|confidence|tracked]
+                              [--smoothing ma5|kalman|none] [--window N] [--deadline-s S]
+                              [--connect ...] [--namespace ...]
+
+Subscribes ``{ns}/expert/{far,near}/detections`` and ``{ns}/sim/event``,
+publishes ``{ns}/fusion/target``, holds the liveliness token
+``{ns}/alive/fusion`` and watches ``{ns}/alive/{far,near}_expert`` so that a
+frame never waits for an expert that is gone. The logic is
+:class:`services.fusion.core.Fusion`; this file only wires it to Zenoh.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import threading
+import time
+
+import zenoh
+
+from common.keys import EXPERTS, Keys
+from common.messages import Detections, Event, Target
+from common.service import Inbox, payload_bytes, stop_on_signals
+from common.session import add_args, config_from_args, keys_from_args, open_session, setup_logging
+from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
+from services.fusion.gates import GATES
+
+log = logging.getLogger("fusion")
+
+POLL_S = 0.01          # deadline poll period, s
+LIVELINESS_GET_S = 1.0  # how long the start-up liveliness query may take, s
+
+
+# -- command line -----------------------------------------------------------------
+
+
+def _choice(choices: tuple[str, ...]):
+    """An argparse type that checks membership (argparse skips ``choices`` for env defaults)."""
+    def parse(text: str) -> str:
+        if text not in choices:
+            raise argparse.ArgumentTypeError(f"{text!r} is not one of {', '.join(choices)}")
+        return text
+    return parse
+
+
+def _int_at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+    return parse
+
+
+def _positive_float():
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not value > 0 or value == float("inf"):
+            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+        return value
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Options; every default also comes from an environment variable (the option wins)."""
+    env = os.environ.get
+    d = FusionConfig()
+    p = argparse.ArgumentParser(prog="python -m services.fusion", description=__doc__.splitlines()[0])
+    g = p.add_argument_group("fusion")
+    g.add_argument("--fusion-mode", "--expert-mode", dest="fusion_mode", type=_choice(MODES),
+                   metavar="{" + ",".join(MODES) + "}",
+                   default=env("FUSION_MODE", d.mode),
+                   help="dual: gate between both experts; near/far: that expert alone (env FUSION_MODE; default %(default)s)")
+    g.add_argument("--gate", type=_choice(GATES), metavar="{" + ",".join(GATES) + "}",
+                   default=env("FUSION_GATE", d.gate),
+                   help="paper: argmin L1 distance to the centre; confidence; tracked: Kalman track with "
+                        "chi-square gate (env FUSION_GATE; default %(default)s)")
+    g.add_argument("--smoothing", type=_choice(SMOOTHINGS), metavar="{" + ",".join(SMOOTHINGS) + "}",
+                   default=env("FUSION_SMOOTHING", d.smoothing),
+                   help="ma5: moving average over --window frames; kalman; none (env FUSION_SMOOTHING; default %(default)s)")
+    g.add_argument("--window", type=_int_at_least(1), default=env("FUSION_WINDOW", str(d.window)),
+                   help="moving-average length N, frames, >= 1 (env FUSION_WINDOW; default %(default)s)")
+    g.add_argument("--deadline-s", type=_positive_float(), default=env("FUSION_DEADLINE_S", str(d.deadline_s)),
+                   help="wall time a frame waits for the slower expert, s, > 0 (env FUSION_DEADLINE_S; default %(default)s)")
+    g.add_argument("--frame-width", type=_int_at_least(1), default=env("FUSION_FRAME_WIDTH", str(d.width)),
+                   help="camera frame width, px; c_x = width/2 (env FUSION_FRAME_WIDTH; default %(default)s)")
+    g.add_argument("--frame-height", type=_int_at_least(1), default=env("FUSION_FRAME_HEIGHT", str(d.height)),
+                   help="camera frame height, px; c_y = height/2 (env FUSION_FRAME_HEIGHT; default %(default)s)")
+    add_args(p)
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Parse and check the options as one FusionConfig (its errors exit like argparse's)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config_from(args)
+    except ValueError as e:
+        parser.error(str(e))
+    return args
+
+
+def config_from(args: argparse.Namespace) -> FusionConfig:
+    return FusionConfig(mode=args.fusion_mode, gate=args.gate, smoothing=args.smoothing, window=args.window,
+                        deadline_s=args.deadline_s, width=args.frame_width, height=args.frame_height)
+
+
+# -- the shell -----------------------------------------------------------------------
+
+
+class FusionService:
+    """Wires a :class:`Fusion` core to a Zenoh session (callbacks run on Zenoh threads)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, cfg: FusionConfig):
+        self.core = Fusion(cfg)
+        self.keys = keys
+        self.inbox = Inbox(log)
+        self.published = 0
+        self._lock = threading.Lock()  # the core is not thread-safe; Zenoh calls back from its own threads
+        self._alive_tokens: set[str] = set()
+        self._liveliness_known = False
+        self._expert_of = {keys.alive(f"{e}_expert"): e for e in EXPERTS}
+        self._pub = session.declare_publisher(keys.target)
+        self._token = session.liveliness().declare_token(keys.alive("fusion"))
+        self._subs = [session.declare_subscriber(keys.detections(e), self._on_detections) for e in EXPERTS]
+        self._subs.append(session.declare_subscriber(keys.event, self._on_event))
+        self._subs.append(session.liveliness().declare_subscriber(keys.alive_any, self._on_liveliness, history=True))
+        self._query_liveliness(session)
+
+    def _query_liveliness(self, session: zenoh.Session) -> None:
+        """Learn which experts are alive now (an expert that never started is then not waited for)."""
+        found = set()
+        for reply in session.liveliness().get(self.keys.alive_any, timeout=LIVELINESS_GET_S):
+            if reply.ok is not None and str(reply.ok.key_expr) in self._expert_of:
+                found.add(self._expert_of[str(reply.ok.key_expr)])
+        with self._lock:
+            self._alive_tokens |= found
+            self._liveliness_known = True
+            self.core.set_expected(self._alive_tokens)
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        expert = self._expert_of.get(str(sample.key_expr))
+        if expert is None:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive_tokens.add(expert)
+            else:
+                self._alive_tokens.discard(expert)
+                log.warning("%s expert's liveliness token is gone; frames no longer wait for it", expert)
+            if self._liveliness_known:
+                self.core.set_expected(self._alive_tokens)
+
+    def _on_detections(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        det = self.inbox.decode(Detections, payload_bytes(sample), key)
+        if det is None:
+            return
+        if det.expert != key.split("/")[-2]:
+            self.inbox.drop(key, f"Detections.expert: {det.expert!r} does not match the key")
+            return
+        with self._lock:
+            self._publish(self.core.on_detections(det, time.monotonic()))
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        ev = self.inbox.decode(Event, payload_bytes(sample), str(sample.key_expr))
+        if ev is not None:
+            with self._lock:
+                self.core.on_event(ev)
+
+    def poll(self) -> None:
+        """Publish the frames whose deadline passed."""
+        with self._lock:
+            self._publish(self.core.poll(time.monotonic()))
+
+    def _publish(self, targets: list[Target]) -> None:
+        for t in targets:
+            self._pub.put(t.encode())
+            self.published += 1
+
+    def summary(self) -> str:
+        return f"published={self.published} {self.core.summary()} dropped_bad={self.inbox.dropped}"
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._token.undeclare()
+        self._pub.undeclare()
+
+
+def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
+    """Run fusion until ``stop`` is set (SIGINT/SIGTERM when None). Returns an exit code."""
+    cfg = config_from(args)
+    keys = keys_from_args(args)
+    stop = stop if stop is not None else stop_on_signals()
+    with open_session(config_from_args(args), stop) as session:
+        svc = FusionService(session, keys, cfg)
+        log.info("fusion up: mode=%s gate=%s smoothing=%s window=%d deadline=%.3f s, publishing %s",
+                 cfg.mode, cfg.gate, cfg.smoothing, cfg.window, cfg.deadline_s, keys.target)
+        while not stop.wait(POLL_S):
+            svc.poll()
+        svc.poll()
+        log.info("fusion stopping: %s", svc.summary())
+        svc.close()
+    return 0
+
+
+if __name__ == "__main__":
+    a = parse_args()
+    setup_logging(a.log_level, "fusion")
+    raise SystemExit(main(a))

@@ -1,0 +1,375 @@
+"""Fusion core: pair the experts' detections by frame, gate, smooth -> Target.
+
+No Zenoh and no clock inside: the shell hands in every message with the
+wall time it arrived (``now_s``, any monotonic clock, s) and calls
+:meth:`Fusion.poll` often; the core returns the Targets to publish.
+
+Per frame seq the core publishes exactly one Target, in increasing seq order,
+valid or not (the lock-step simulator waits for the command of every frame):
+
+1. **pair**: detections are collected per seq until every expected expert
+   has answered, or ``deadline_s`` (wall) has passed since the first one
+   arrived; then the seq is decided with what arrived (dual degrades to one
+   expert, never stalls). Deciding seq k first decides every older pending
+   seq. Detections for a decided seq (stale, or late past the deadline) and
+   repeats are ignored and counted.
+2. **gate** (:mod:`services.fusion.gates`): the paper's ``argmin_k D_k`` by
+   default.
+3. **smooth**: moving average of the last N chosen boxes (paper: N = 5),
+   a constant-velocity Kalman smoother, or none.
+
+State (pending frames, smoothing window, track, last seq) resets on a trial's
+reset Event and when detections of a new trial id arrive; late detections of
+a trial already left behind are ignored (counted as ``old_trial``).
+"""
+from __future__ import annotations
+
+import logging
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+
+from common.keys import EXPERTS
+from common.messages import Detections, Event, Target
+from services.fusion.gates import (GATES, Candidate, TrackedGate, TrackParams, confidence_gate,
+                                   l1_distance, paper_gate)
+
+log = logging.getLogger("fusion")
+
+MODES = ("dual", "near", "far")
+SMOOTHINGS = ("ma5", "kalman", "none")
+ENDED_TRIALS = 32  # trial ids remembered as ended, so their late detections cannot restart them
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Everything fusion can be told. Defaults are the paper's method.
+
+    ``mode``: ``dual`` (both experts, gated), ``near`` or ``far`` (that
+    expert's best box alone, no switching: the paper's baselines).
+    ``gate``: ``paper`` (argmin D_k), ``confidence`` or ``tracked`` (see
+    :mod:`services.fusion.gates`); only ``dual`` has a choice to make between
+    experts, but ``tracked`` also filters a single expert's boxes.
+    ``smoothing``: ``ma5`` (moving average over ``window`` frames, the name
+    keeps the paper's N = 5 but ``window`` sets N), ``kalman`` or ``none``.
+    """
+
+    mode: str = "dual"
+    gate: str = "paper"
+    smoothing: str = "ma5"
+    window: int = 5                   # moving-average length N, frames; >= 1 (paper: 5)
+    deadline_s: float = 0.25          # wall time to wait for the slower expert after the first detections of a frame, s; > 0
+    width: int = 448                  # camera frame width, px (image centre c_x = width / 2)
+    height: int = 448                 # camera frame height, px (c_y = height / 2)
+    reset_after_misses: int = 10      # consecutive frames without a box that clear the smoother, frames; >= 1
+    nominal_dt_s: float = 0.1         # frame interval used when frame times do not advance, s (10 Hz camera)
+    max_dt_s: float = 1.0             # longer frame gaps are treated as nominal_dt_s (a pause, not motion), s
+    # Kalman smoother (smoothing = "kalman"): constant velocity on u, v, w, h independently.
+    kalman_meas_std_px: float = 4.0       # measurement noise of each box coordinate, px; 1..20
+    kalman_accel_std_px_s2: float = 80.0  # white-noise acceleration of each coordinate, px/s^2; 10..500
+    # Tracked gate (gate = "tracked"): noise model, chi-square gate and timeout.
+    track: TrackParams = field(default_factory=TrackParams)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode {self.mode!r}: expected one of {MODES}")
+        if self.gate not in GATES:
+            raise ValueError(f"gate {self.gate!r}: expected one of {GATES}")
+        if self.smoothing not in SMOOTHINGS:
+            raise ValueError(f"smoothing {self.smoothing!r}: expected one of {SMOOTHINGS}")
+        if self.window < 1:
+            raise ValueError(f"window {self.window}: must be >= 1 frame")
+        if not self.deadline_s > 0:
+            raise ValueError(f"deadline_s {self.deadline_s}: must be > 0 s")
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"frame size {self.width}x{self.height}: must be positive")
+        if self.reset_after_misses < 1:
+            raise ValueError(f"reset_after_misses {self.reset_after_misses}: must be >= 1")
+
+    @property
+    def experts(self) -> tuple[str, ...]:
+        """Experts whose boxes this mode uses, in tie-break order."""
+        return EXPERTS if self.mode == "dual" else (self.mode,)
+
+
+# -- smoothers ------------------------------------------------------------------
+
+
+class MovingAverage:
+    """The paper's smoother: mean of the last N chosen boxes (u, v, w, h)."""
+
+    def __init__(self, n: int):
+        self.window: deque[list[float]] = deque(maxlen=n)
+
+    def update(self, box: list[float], dt: float) -> list[float]:
+        self.window.append(box)
+        return [float(x) for x in np.mean(np.asarray(self.window), axis=0)]
+
+    def reset(self) -> None:
+        self.window.clear()
+
+
+class NoSmoothing:
+    def update(self, box: list[float], dt: float) -> list[float]:
+        return list(box)
+
+    def reset(self) -> None:
+        pass
+
+
+class KalmanSmoother:
+    """Constant-velocity Kalman filter on each of u, v, w, h (px), independently.
+
+    ``meas_std_px``: measurement noise, px; ``accel_std_px_s2``: white-noise
+    acceleration, px/s^2 (larger follows faster, smooths less). Returns the
+    filtered position after each measurement.
+    """
+
+    def __init__(self, meas_std_px: float, accel_std_px_s2: float):
+        self.r = meas_std_px ** 2
+        self.q = accel_std_px_s2 ** 2
+        self.x: np.ndarray | None = None  # (4, 2): position, rate per coordinate
+        self.P: np.ndarray | None = None  # (4, 2, 2)
+
+    def reset(self) -> None:
+        self.x = self.P = None
+
+    def update(self, box: list[float], dt: float) -> list[float]:
+        z = np.asarray(box, dtype=float)
+        if self.x is None:
+            self.x = np.stack([z, np.zeros(4)], axis=1)
+            self.P = np.tile(np.diag([self.r, 100.0 ** 2]), (4, 1, 1))
+            return [float(v) for v in z]
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        Q = self.q * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+        x = self.x @ F.T
+        P = F @ self.P @ F.T + Q
+        s = P[:, 0, 0] + self.r
+        k = P[:, :, 0] / s[:, None]                      # (4, 2) gains
+        x = x + k * (z - x[:, 0])[:, None]
+        P = P - k[:, :, None] * P[:, 0, :][:, None, :]   # (I - K H) P with H = [1, 0]
+        self.x, self.P = x, P
+        return [float(v) for v in x[:, 0]]
+
+
+def make_smoother(cfg: FusionConfig):
+    if cfg.smoothing == "ma5":
+        return MovingAverage(cfg.window)
+    if cfg.smoothing == "kalman":
+        return KalmanSmoother(cfg.kalman_meas_std_px, cfg.kalman_accel_std_px_s2)
+    return NoSmoothing()
+
+
+# -- pairing -----------------------------------------------------------------------
+
+
+@dataclass
+class _Pending:
+    """Detections gathered so far for one frame seq."""
+
+    seq: int
+    t: float
+    first_s: float  # wall time the first detections of this seq arrived, s
+    dets: dict[str, Detections] = field(default_factory=dict)
+
+
+class Fusion:
+    """Pair, gate and smooth the experts' detections into one Target per frame.
+
+    ``on_detections(det, now_s)`` and ``poll(now_s)`` return the Targets now
+    decided (seq order); ``on_event(ev)`` / ``reset(trial)`` start a trial;
+    ``set_expected(experts)`` names the experts alive (not waited for
+    otherwise). ``counts`` holds what happened, for the exit summary.
+    """
+
+    def __init__(self, cfg: FusionConfig = FusionConfig()):
+        self.cfg = cfg
+        self.cx = cfg.width / 2.0
+        self.cy = cfg.height / 2.0
+        self.counts: Counter[str] = Counter()
+        self._alive: set[str] = set(EXPERTS)  # optimistic until told otherwise
+        self._warned: set[str] = set()
+        self.trial = ""
+        self._reset_by = ""  # "detections" or "event": what started the current trial
+        self._ended: deque[str] = deque(maxlen=ENDED_TRIALS)  # trials left behind, newest last
+        self._smoother = make_smoother(cfg)
+        self._tracked = TrackedGate(cfg.track) if cfg.gate == "tracked" else None
+        self._clear()
+
+    # -- trial state -----------------------------------------------------------
+
+    def _clear(self) -> None:
+        self._pending: dict[int, _Pending] = {}
+        self._last_seq = -1            # last decided seq; seqs start at 0
+        self._last_t: float | None = None  # frame time of the last decided seq, s
+        self._last_expert = "none"
+        self._misses = 0
+        self._smoother.reset()
+        if self._tracked is not None:
+            self._tracked.reset()
+
+    def reset(self, trial: str = "") -> None:
+        """Forget everything of the previous trial and start ``trial``."""
+        self._clear()
+        if trial != self.trial and self.trial not in self._ended:
+            self._ended.append(self.trial)
+        if trial in self._ended:
+            self._ended.remove(trial)  # an explicit reset may start an old trial id again
+        self.trial = trial
+        self._reset_by = "call"
+        self.counts["resets"] += 1
+        log.info("reset for trial %r", trial)
+
+    def on_event(self, ev: Event) -> None:
+        """A sim Event: ``reset`` starts its trial, other kinds are ignored.
+
+        A reset Event for the trial the core already switched to (its
+        detections came first) does not clear that trial a second time.
+        """
+        if ev.kind != "reset":
+            return
+        if ev.trial == self.trial and self._reset_by == "detections":
+            self._reset_by = "event"
+            return
+        self.reset(ev.trial)
+        self._reset_by = "event"
+
+    def set_expected(self, experts: Iterable[str]) -> None:
+        """The experts alive now; frames do not wait for the others."""
+        alive = {e for e in experts if e in EXPERTS}
+        if alive != self._alive:
+            log.info("experts alive: %s", ", ".join(sorted(alive)) or "none")
+        self._alive = alive
+
+    @property
+    def expected(self) -> set[str]:
+        """Experts a frame waits for: those of the mode that are alive."""
+        return set(self.cfg.experts) & self._alive
+
+    # -- inputs ------------------------------------------------------------------
+
+    def on_detections(self, det: Detections, now_s: float) -> list["Target"]:
+        """Take one expert's detections; return the Targets this decides."""
+        if det.expert not in EXPERTS:
+            self._count_once("unknown_expert", f"detections from unknown expert {det.expert!r} ignored")
+            return []
+        if det.trial != self.trial:
+            if det.trial in self._ended:
+                self._count_once("old_trial", f"detections of {det.expert} for seq {det.seq} of the ended "
+                                              f"trial {det.trial!r} ignored")
+                return []
+            self.reset(det.trial)
+            self._reset_by = "detections"
+        if det.seq <= self._last_seq:
+            self._count_once("stale", f"detections of {det.expert} for seq {det.seq} <= last decided "
+                                      f"seq {self._last_seq} ignored (late or stale)")
+            return []
+        p = self._pending.get(det.seq)
+        if p is None:
+            p = self._pending[det.seq] = _Pending(det.seq, det.t, now_s)
+        if det.expert in p.dets:
+            self._count_once("duplicate", f"second detections of {det.expert} for seq {det.seq} ignored")
+            return []
+        p.dets[det.expert] = det
+        if self.expected <= p.dets.keys():
+            return self._decide_through(det.seq, now_s)
+        return []
+
+    def poll(self, now_s: float) -> list["Target"]:
+        """Decide the frames that are complete or past their deadline."""
+        ready = [s for s, p in self._pending.items()
+                 if self.expected <= p.dets.keys() or now_s - p.first_s >= self.cfg.deadline_s]
+        return self._decide_through(max(ready), now_s) if ready else []
+
+    def _count_once(self, kind: str, msg: str) -> None:
+        """Count an ignored input; log the first of each kind at WARNING."""
+        self.counts[kind] += 1
+        level = logging.DEBUG if kind in self._warned else logging.WARNING
+        self._warned.add(kind)
+        log.log(level, "%s (%s so far: %d)", msg, kind, self.counts[kind])
+
+    # -- deciding ----------------------------------------------------------------
+
+    def _decide_through(self, seq: int, now_s: float) -> list[Target]:
+        """Decide every pending seq <= ``seq``, oldest first."""
+        out = []
+        for s in sorted(k for k in self._pending if k <= seq):
+            p = self._pending.pop(s)
+            missing = self.expected - p.dets.keys()
+            if missing:
+                why = "deadline" if s == seq and now_s - p.first_s >= self.cfg.deadline_s else "overtaken"
+                self.counts[why] += 1
+                self._count_once(f"missing_{why}", f"seq {s} decided without {', '.join(sorted(missing))} ({why})")
+            out.append(self._decide(p))
+        return out
+
+    def _frame_dt(self, t: float) -> float:
+        """Seconds since the previous decided frame (nominal when unknown or odd)."""
+        if self._last_t is None:
+            return self.cfg.nominal_dt_s
+        dt = t - self._last_t
+        return dt if 0.0 < dt <= self.cfg.max_dt_s else self.cfg.nominal_dt_s
+
+    def _candidates(self, p: _Pending) -> tuple[dict[str, Candidate], list[Candidate]]:
+        """Best box per expert in use (fixed order) and every box of those experts."""
+        best: dict[str, Candidate] = {}
+        every: list[Candidate] = []
+        for e in self.cfg.experts:
+            det = p.dets.get(e)
+            if det is None or not det.boxes:
+                continue
+            best[e] = Candidate.from_row(e, det.best())
+            every.extend(Candidate.from_row(e, row) for row in det.boxes)
+        return best, every
+
+    def _gate(self, best: dict[str, Candidate], every: list[Candidate], dt: float, t: float) -> Candidate | None:
+        if self._tracked is not None:
+            return self._tracked.step(every, best, dt, t, self.cx, self.cy)
+        if self.cfg.gate == "confidence":
+            return confidence_gate(best)
+        return paper_gate(best, self.cx, self.cy)
+
+    def _decide(self, p: _Pending) -> Target:
+        dt = self._frame_dt(p.t)
+        best, every = self._candidates(p)
+        chosen = self._gate(best, every, dt, p.t)
+        self._last_seq, self._last_t = p.seq, p.t
+        target = Target(seq=p.seq, t=p.t, trial=self.trial, mode=self.cfg.mode,
+                        distances_px={e: l1_distance(c, self.cx, self.cy) for e, c in best.items()},
+                        width=self.cfg.width, height=self.cfg.height)
+        self.counts["frames"] += 1
+        if chosen is None:
+            self._miss()
+            return target
+        self._misses = 0
+        if self._last_expert not in ("none", chosen.expert):
+            self.counts["switches"] += 1
+        self._last_expert = chosen.expert
+        self.counts["valid"] += 1
+        self.counts[f"chose_{chosen.expert}"] += 1
+        target.expert = chosen.expert
+        target.raw_box = chosen.box
+        target.box = self._smoother.update(chosen.box, dt)
+        target.conf = chosen.conf
+        target.valid = True
+        return target
+
+    def _miss(self) -> None:
+        """A frame without a chosen box; a long run of them clears the smoother."""
+        self._misses += 1
+        if self._misses == self.cfg.reset_after_misses:
+            self._smoother.reset()
+
+    def summary(self) -> str:
+        """One line of counts for the log."""
+        c = self.counts
+        extra = ""
+        if self._tracked is not None:
+            extra = f" track_rejected={self._tracked.rejected} track_drops={self._tracked.drops}"
+        return (f"frames={c['frames']} valid={c['valid']} far={c['chose_far']} near={c['chose_near']} "
+                f"switches={c['switches']} deadline={c['deadline']} overtaken={c['overtaken']} "
+                f"stale={c['stale']} duplicate={c['duplicate']} old_trial={c['old_trial']} "
+                f"unknown_expert={c['unknown_expert']} "
+                f"resets={c['resets']}{extra}")

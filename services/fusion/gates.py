@@ -1,0 +1,256 @@
+"""Expert gates: which box, of which expert, is the helipad on this frame.
+
+Pure functions and one small Kalman track; no Zenoh, no clock.
+
+Boxes are ``(u, v, w, h)`` in camera-frame pixels, ``(u, v)`` the centre,
+``(c_x, c_y)`` the image centre (224, 224 for the paper's 448x448 frame).
+
+| gate         | rule                                                              |
+|--------------|-------------------------------------------------------------------|
+| ``paper``    | each expert's best (highest-confidence) box is its candidate;     |
+|              | ``D_k = |u_k - c_x| + |v_k - c_y|``, ``k* = argmin_k D_k``        |
+| ``confidence`` | the candidate with the highest confidence (beyond the paper)    |
+| ``tracked``  | a constant-velocity Kalman track of the pad in the image; every   |
+|              | box of every expert in use is a candidate, accepted only inside a |
+|              | chi-square gate on the innovation (beyond the paper)              |
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+GATES = ("paper", "confidence", "tracked")
+
+# Chi-square quantiles of the innovation gate, 4 degrees of freedom (u, v, w/h, h).
+CHI2_4DOF_95 = 9.488
+CHI2_4DOF_99 = 13.277
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One box of one expert: centre (u, v), size (w, h), px; conf 0..1."""
+
+    expert: str
+    u: float
+    v: float
+    w: float
+    h: float
+    conf: float
+
+    @classmethod
+    def from_row(cls, expert: str, row: Sequence[float]) -> "Candidate":
+        """From a Detections row ``[u, v, w, h, conf]``."""
+        return cls(expert, float(row[0]), float(row[1]), float(row[2]), float(row[3]), float(row[4]))
+
+    @property
+    def box(self) -> list[float]:
+        return [self.u, self.v, self.w, self.h]
+
+
+def l1_distance(c: Candidate, cx: float, cy: float) -> float:
+    """The paper's D_k: L1 distance of the box centre to (cx, cy), px."""
+    return abs(c.u - cx) + abs(c.v - cy)
+
+
+def paper_gate(cands: Mapping[str, Candidate], cx: float, cy: float) -> Candidate | None:
+    """``argmin_k D_k`` over the experts' candidates (None if there is none).
+
+    Ties go to the expert listed first in ``cands`` (the caller passes them
+    in a fixed order, so the choice is deterministic).
+    """
+    best: Candidate | None = None
+    best_d = math.inf
+    for c in cands.values():
+        d = l1_distance(c, cx, cy)
+        if d < best_d:
+            best, best_d = c, d
+    return best
+
+
+def confidence_gate(cands: Mapping[str, Candidate]) -> Candidate | None:
+    """The candidate with the highest confidence (None if there is none)."""
+    best: Candidate | None = None
+    for c in cands.values():
+        if best is None or c.conf > best.conf:
+            best = c
+    return best
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Noise model and gate of :class:`BoxTrack`. Units per field.
+
+    The measurement is ``z = (u, v, w/h, h)``; the state adds their rates.
+    Measurement noise grows with the box (a large box's centre is less
+    certain in pixels), as PX4's landing-target estimator grows it with
+    altitude.
+    """
+
+    gate_chi2: float = CHI2_4DOF_99      # innovation gate, squared Mahalanobis distance (4 dof); 99 % = 13.28
+    pos_std_px: float = 3.0              # centre measurement noise floor, px; 1..10
+    pos_std_frac: float = 0.05           # centre noise growth, px per px of box height; 0..0.2
+    aspect_std: float = 0.1              # aspect-ratio (w/h) measurement noise, dimensionless; 0.02..0.5
+    size_std_px: float = 3.0             # box-height measurement noise floor, px; 1..10
+    size_std_frac: float = 0.08          # box-height noise growth, px per px of height; 0..0.3
+    accel_std_px_s2: float = 150.0       # centre acceleration (white-noise model), px/s^2; tilting moves the image fast
+    aspect_accel_std_s2: float = 0.5     # aspect-ratio acceleration, 1/s^2
+    size_accel_std_px_s2: float = 60.0   # box-height acceleration, px/s^2
+    init_vel_std_px_s: float = 60.0      # initial uncertainty of the centre and height rates, px/s
+    init_aspect_rate_std_s: float = 0.5  # initial uncertainty of the aspect rate, 1/s
+    timeout_s: float = 1.0               # coasting (no accepted box) longer than this drops the track, s; 0.2..5
+
+
+class BoxTrack:
+    """Constant-velocity Kalman track of the pad's box in the image.
+
+    State ``x = (u, v, a, h, du, dv, da, dh)`` with ``a = w/h``; px, px/s,
+    1/s. One step per frame: :meth:`predict`, then :meth:`mahalanobis2` of
+    each candidate, then :meth:`update` with the accepted one (or none).
+    """
+
+    N = 4  # measured components
+
+    def __init__(self, params: TrackParams, c: Candidate, t: float):
+        self.p = params
+        a = c.w / c.h if c.h > 0 else 1.0
+        self.x = np.array([c.u, c.v, a, c.h, 0.0, 0.0, 0.0, 0.0])
+        r = self._meas_cov(c.h)
+        vel = [params.init_vel_std_px_s ** 2] * 2 + [params.init_aspect_rate_std_s ** 2, params.init_vel_std_px_s ** 2]
+        self.P = np.diag(np.concatenate([r, vel]))
+        self.last_update_t = t
+        self._S_inv: np.ndarray | None = None
+
+    # -- model ---------------------------------------------------------------
+
+    def _meas_cov(self, h: float) -> np.ndarray:
+        """Diagonal of R for a box of height ``h`` px."""
+        p = self.p
+        pos = p.pos_std_px + p.pos_std_frac * abs(h)
+        size = p.size_std_px + p.size_std_frac * abs(h)
+        return np.array([pos ** 2, pos ** 2, p.aspect_std ** 2, size ** 2])
+
+    def _process_cov(self, dt: float) -> np.ndarray:
+        """Discrete white-noise-acceleration Q for a step of ``dt`` s."""
+        p = self.p
+        q = np.array([p.accel_std_px_s2, p.accel_std_px_s2, p.aspect_accel_std_s2, p.size_accel_std_px_s2]) ** 2
+        n = self.N
+        Q = np.zeros((2 * n, 2 * n))
+        Q[:n, :n] = np.diag(q * dt ** 4 / 4.0)
+        Q[:n, n:] = Q[n:, :n] = np.diag(q * dt ** 3 / 2.0)
+        Q[n:, n:] = np.diag(q * dt ** 2)
+        return Q
+
+    # -- one frame -------------------------------------------------------------
+
+    def predict(self, dt: float) -> None:
+        """Advance the state ``dt`` s (constant velocity)."""
+        n = self.N
+        F = np.eye(2 * n)
+        F[:n, n:] = np.eye(n) * dt
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + self._process_cov(dt)
+        self._S_inv = None
+
+    @staticmethod
+    def measurement(c: Candidate) -> np.ndarray | None:
+        """``z = (u, v, w/h, h)``, or None for a degenerate (zero-height) box."""
+        if c.h <= 0:
+            return None
+        return np.array([c.u, c.v, c.w / c.h, c.h])
+
+    def _innovation_cov(self) -> np.ndarray:
+        if self._S_inv is None:
+            n = self.N
+            S = self.P[:n, :n] + np.diag(self._meas_cov(self.x[3]))
+            self._S_inv = np.linalg.inv(S)
+        return self._S_inv
+
+    def mahalanobis2(self, c: Candidate) -> float:
+        """Squared Mahalanobis distance of a candidate's innovation (inf if degenerate)."""
+        z = self.measurement(c)
+        if z is None:
+            return math.inf
+        y = z - self.x[: self.N]
+        return float(y @ self._innovation_cov() @ y)
+
+    def update(self, c: Candidate, t: float) -> None:
+        """Kalman update with an accepted candidate."""
+        n = self.N
+        z = self.measurement(c)
+        y = z - self.x[:n]
+        H = np.zeros((n, 2 * n))
+        H[:, :n] = np.eye(n)
+        S_inv = self._innovation_cov()
+        K = self.P @ H.T @ S_inv
+        self.x = self.x + K @ y
+        self.P = (np.eye(2 * n) - K @ H) @ self.P
+        self.P = 0.5 * (self.P + self.P.T)  # keep it symmetric against round-off
+        self.last_update_t = t
+        self._S_inv = None
+
+    def coasted_s(self, t: float) -> float:
+        """Time since the last accepted candidate, s."""
+        return t - self.last_update_t
+
+    @property
+    def box(self) -> list[float]:
+        """Track estimate as ``[u, v, w, h]``, px."""
+        u, v, a, h = self.x[: self.N]
+        return [float(u), float(v), float(a * h), float(h)]
+
+
+class TrackedGate:
+    """The ``tracked`` gate: follow one pad, ignore look-alikes elsewhere.
+
+    Per frame: predict the track; every box of every expert in use is a
+    candidate; those with squared Mahalanobis distance under
+    ``params.gate_chi2`` are accepted, the nearest updates the track and is
+    the choice. With no track, the paper's gate picks a box and starts one.
+    A track that coasts longer than ``params.timeout_s`` is dropped.
+    """
+
+    def __init__(self, params: TrackParams = TrackParams()):
+        self.params = params
+        self.track: BoxTrack | None = None
+        self.rejected = 0   # candidates outside the gate, summed over frames
+        self.drops = 0      # tracks dropped after coasting too long
+
+    def reset(self) -> None:
+        self.track = None
+
+    def step(self, all_cands: Sequence[Candidate], best: Mapping[str, Candidate],
+             dt: float, t: float, cx: float, cy: float) -> Candidate | None:
+        """Choose this frame's box (or None) and update the track.
+
+        ``all_cands``: every box of the experts in use; ``best``: their best
+        boxes (for the paper's gate when starting a track); ``dt``: s since
+        the previous frame; ``t``: frame time, s.
+        """
+        if self.track is not None:
+            self.track.predict(dt)
+            chosen = self._associate(all_cands, t)
+            if chosen is not None:
+                return chosen
+            if self.track.coasted_s(t) <= self.params.timeout_s:
+                return None
+            self.track = None
+            self.drops += 1
+        start = paper_gate(best, cx, cy)
+        if start is not None and start.h > 0:
+            self.track = BoxTrack(self.params, start, t)
+        return start
+
+    def _associate(self, cands: Sequence[Candidate], t: float) -> Candidate | None:
+        best, best_d2 = None, math.inf
+        for c in cands:
+            d2 = self.track.mahalanobis2(c)
+            if d2 > self.params.gate_chi2:
+                self.rejected += 1
+            elif d2 < best_d2:
+                best, best_d2 = c, d2
+        if best is not None:
+            self.track.update(best, t)
+        return best

@@ -1,0 +1,1 @@
+"""The near-range expert (see services.expert.node)."""

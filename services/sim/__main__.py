@@ -1,0 +1,203 @@
+"""The simulator service: JSBSim flight and the downward camera, over Zenoh.
+
+    python -m services.sim [--connect tcp/HOST:PORT] [--namespace NS] [options]
+
+Reads ``{ns}/controller/cmd`` and answers the ``{ns}/sim/reset`` queryable;
+publishes ``{ns}/sim/state`` then ``{ns}/sim/frame`` for every step, and
+``{ns}/sim/event`` (reset, touchdown, crash, timeout, cmd_timeout).
+
+Lock-step (the default for experiments): frame k is published, and the sim
+advances only when command k of the trial arrives, or after
+``--cmd-timeout-s`` (logged, an Event ``cmd_timeout``, and the vehicle
+hovers for that step). Real time: the sim paces by the wall clock and flies
+the newest command; after 0.5 s without one the autopilot holds a hover.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import time
+
+import zenoh
+
+from common import session as zs
+from common.keys import Keys
+from common.messages import Event, MessageError, ResetReply, ResetRequest, VelocityCommand
+from common.service import Inbox, payload_bytes, stop_on_signals
+from services.sim.core import SimConfig, SimCore
+
+log = logging.getLogger("sim")
+
+HOVER_AFTER_S = 0.5  # real time: hover when the newest command is older than this, s
+
+
+class SimNode:
+    """The thin Zenoh shell around :class:`SimCore`; one thread owns the core."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, core: SimCore, cmd_timeout_s: float):
+        self.keys, self.core, self.cmd_timeout_s = keys, core, cmd_timeout_s
+        self.inbox = Inbox(log)
+        block = zenoh.CongestionControl.BLOCK  # lock-step must never lose a frame
+        self.pub_frame = session.declare_publisher(keys.frame, congestion_control=block)
+        self.pub_state = session.declare_publisher(keys.state, congestion_control=block)
+        self.pub_event = session.declare_publisher(keys.event, congestion_control=block)
+        self.cmds: queue.Queue[VelocityCommand] = queue.Queue()
+        self.sub_cmd = session.declare_subscriber(keys.cmd, self._on_cmd)
+        self.resets = session.declare_queryable(keys.reset)
+        self.token = session.liveliness().declare_token(keys.alive("sim"))
+        self.trial = ""
+        self.generation = 0  # counts accepted resets
+        self.stale = 0
+        self.last_cmd, self.last_cmd_wall = None, 0.0
+
+    def _on_cmd(self, sample) -> None:
+        cmd = self.inbox.decode(VelocityCommand, payload_bytes(sample), self.keys.cmd)
+        if cmd is not None:
+            self.cmds.put(cmd)
+
+    # --- resets -----------------------------------------------------------
+    def poll_reset(self) -> bool:
+        query = self.resets.try_recv()
+        if query is None:
+            return False
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            req = ResetRequest.decode(payload, self.keys.reset)
+            self.core.reset(req, self.keys.reset)
+        except MessageError as e:
+            log.warning("reset refused: %s", e)
+            query.reply(self.keys.reset, ResetReply(ok=False, error=str(e)).encode())
+            return True
+        self.trial = req.trial
+        self.generation += 1
+        self.last_cmd = None
+        self._drain()
+        query.reply(self.keys.reset, ResetReply(ok=True, trial=req.trial).encode())
+        self.pub_event.put(self.core.reset_event().encode())
+        return True
+
+    def _drain(self) -> None:
+        while not self.cmds.empty():
+            self.cmds.get_nowait()
+
+    # --- stepping ---------------------------------------------------------
+    def publish_observation(self) -> None:
+        st, frame = self.core.observe()
+        self.pub_state.put(st.encode())
+        self.pub_frame.put(frame.encode())
+
+    def wait_command(self, stop) -> VelocityCommand | None:
+        """Lock-step: the command for the current seq; None after the timeout
+        or when a reset arrived meanwhile (``self.generation`` changed)."""
+        generation = self.generation
+        deadline = time.monotonic() + self.cmd_timeout_s
+        while not stop.is_set() and time.monotonic() < deadline:
+            if self.poll_reset() and self.generation != generation:
+                return None  # a new trial started: do not wait for the old one
+            try:
+                cmd = self.cmds.get(timeout=0.005)
+            except queue.Empty:
+                continue
+            if cmd.trial == self.trial and cmd.seq == self.core.seq:
+                return cmd
+            self.stale += 1
+            log.log(logging.WARNING if self.stale == 1 else logging.DEBUG,
+                    "ignored command seq %d of trial %r (waiting for seq %d of %r; %d ignored so far)",
+                    cmd.seq, cmd.trial, self.core.seq, self.trial, self.stale)
+        if not stop.is_set():
+            log.warning("trial %s: no command for seq %d within %.1f s; hovering", self.trial, self.core.seq,
+                        self.cmd_timeout_s)
+            self.pub_event.put(Event(kind="cmd_timeout", seq=self.core.seq, t=self.core.t, trial=self.trial,
+                                     reason=f"no command within {self.cmd_timeout_s} s", source="sim").encode())
+        return None
+
+    def latest_command(self) -> VelocityCommand | None:
+        cmd = None
+        while not self.cmds.empty():
+            c = self.cmds.get_nowait()
+            if c.trial == self.trial:
+                cmd = c
+        return cmd
+
+    def run(self, stop) -> None:
+        """Serve resets and fly trials until ``stop`` is set."""
+        while not stop.is_set():
+            self.poll_reset()
+            if self.core.req is None or self.core.done:
+                time.sleep(0.002)
+                continue
+            if self.core.req.mode == "lockstep":
+                self._step_lockstep(stop)
+            else:
+                self._step_realtime()
+
+    def _step_lockstep(self, stop) -> None:
+        generation = self.generation
+        self.publish_observation()
+        cmd = self.wait_command(stop)
+        if self.generation == generation:
+            self._advance(cmd)
+
+    def _step_realtime(self) -> None:
+        t0 = time.monotonic()
+        self.publish_observation()
+        c = self.latest_command()
+        if c is not None:
+            self.last_cmd, self.last_cmd_wall = c, t0
+        fresh = self.last_cmd is not None and t0 - self.last_cmd_wall <= HOVER_AFTER_S
+        self._advance(self.last_cmd if fresh else None)
+        time.sleep(max(0.0, 1.0 / self.core.req.camera_hz - (time.monotonic() - t0)))
+
+    def _advance(self, cmd) -> None:
+        for ev in self.core.advance(cmd):
+            self.pub_event.put(ev.encode())
+
+
+def main(args: argparse.Namespace) -> None:
+    keys = zs.keys_from_args(args)
+    cfg = SimConfig(physics_hz=args.physics_hz, width=args.width, height=args.height, fov_deg=args.fov_deg,
+                    encoding=args.encoding)
+    stop = stop_on_signals()
+    with zs.open_session(zs.config_from_args(args), stop) as session:
+        node = SimNode(session, keys, SimCore(cfg), args.cmd_timeout_s)
+        log.info("sim ready on %s (camera %dx%d, %.0f deg, physics %.0f Hz)", keys.ns, cfg.width, cfg.height,
+                 cfg.fov_deg, cfg.physics_hz)
+        node.run(stop)
+        log.info("sim stopped; %d bad messages dropped, %d stale commands ignored", node.inbox.dropped, node.stale)
+
+
+def _ranged(kind, lo, hi, name):
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{name}: {v} outside {lo}..{hi}")
+        return v
+    return parse
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__.splitlines()[0])
+    env = os.environ.get
+    p.add_argument("--physics-hz", type=_ranged(float, 250, 2000, "--physics-hz"), default=env("SIM_PHYSICS_HZ", "300"),
+                   help="JSBSim rate, Hz (250..2000; env SIM_PHYSICS_HZ)")
+    p.add_argument("--cmd-timeout-s", type=_ranged(float, 0.05, 600, "--cmd-timeout-s"),
+                   default=env("SIM_CMD_TIMEOUT_S", "5"), help="lock-step wait for a command, s (env SIM_CMD_TIMEOUT_S)")
+    p.add_argument("--encoding", choices=("rgb8", "jpeg"), default=env("SIM_ENCODING", "rgb8"),
+                   help="frame encoding (env SIM_ENCODING)")
+    p.add_argument("--width", type=_ranged(int, 32, 4096, "--width"), default=env("SIM_WIDTH", "448"), help="frame width, px")
+    p.add_argument("--height", type=_ranged(int, 32, 4096, "--height"), default=env("SIM_HEIGHT", "448"), help="frame height, px")
+    p.add_argument("--fov-deg", type=_ranged(float, 10, 150, "--fov-deg"), default=env("SIM_FOV_DEG", "90"),
+                   help="horizontal field of view, deg")
+    zs.add_args(p)
+    return p.parse_args(argv)
+
+
+if __name__ == "__main__":
+    a = parse_args()
+    zs.setup_logging(a.log_level, "sim")
+    main(a)

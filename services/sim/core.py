@@ -1,0 +1,148 @@
+"""The simulator's pure core: one trial of JSBSim flight seen by the camera.
+
+No Zenoh in here. :class:`SimCore` takes a :class:`ResetRequest`, then in
+turn hands out the current (VehicleState, Frame) and advances by one camera
+period under a VelocityCommand, returning the Events that happened.
+
+Episode ends (each an Event, after which the core waits for the next reset):
+
+| kind        | when                                                        |
+|-------------|-------------------------------------------------------------|
+| touchdown   | first gear contact at a vertical speed below the crash limit |
+| crash       | contact too fast, too tilted, or into a roof edge            |
+| timeout     | simulation time reached the trial's ``time_limit_s``         |
+
+``error_m`` of a touchdown or crash is the horizontal distance from the
+vehicle to the trial's pad centre ``(helipad_x, helipad_y)``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.messages import Event, Frame, MessageError, ResetRequest, VehicleState, VelocityCommand
+from services.sim.camera import WEATHER_PRESETS, CameraModel, Renderer
+from services.sim.dynamics import Dynamics, DynamicsConfig
+from services.sim.scene import make_scene
+
+log = logging.getLogger("sim.core")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulator parameters."""
+
+    physics_hz: float = 300.0  # JSBSim integration rate, Hz (>= 250)
+    width: int = 448  # camera frame width, px
+    height: int = 448  # camera frame height, px
+    fov_deg: float = 90.0  # horizontal field of view, deg (10..150)
+    encoding: str = "rgb8"  # frame encoding: rgb8 (raw) or jpeg (links between machines)
+    scene_cache: int = 4  # scenes kept built (a scene takes ~0.2 s to build)
+
+
+class SimCore:
+    """One vehicle in one city. ``reset`` -> (``observe``, ``advance``)* -> Event."""
+
+    def __init__(self, cfg: SimConfig = SimConfig()):
+        self.cfg = cfg
+        self.cam = CameraModel(cfg.width, cfg.height, cfg.fov_deg)
+        self.dyn = Dynamics(DynamicsConfig(physics_hz=cfg.physics_hz))
+        self._scenes: dict[tuple, Renderer] = {}
+        self.req: ResetRequest | None = None
+        self.renderer: Renderer | None = None
+        self.seq = 0
+        self.done = True
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, req: ResetRequest, key: str = "reset") -> None:
+        """Start the trial ``req``; raises MessageError naming a bad field, leaving the core as it was."""
+        self._check(req, key)
+        renderer = self._renderer(req.scene_seed, (req.helipad_x, req.helipad_y))
+        ground = renderer.scene.surface_height(req.x, req.y)
+        if req.z <= ground + 1.0:
+            raise MessageError(key, f"ResetRequest.z: {req.z} m is not above the surface ({ground:.1f} m) at ({req.x}, {req.y})")
+        self.renderer, self.req = renderer, req
+        self.dyn.reset(req.x, req.y, req.z, req.yaw, ground_height_fn=renderer.scene.surface_height,
+                       wind_mps=req.wind_mps, wind_dir_deg=req.wind_dir_deg, gust_mps=req.gust_mps,
+                       seed=req.scene_seed)
+        self.rng = np.random.default_rng([req.scene_seed, _trial_hash(req.trial)])
+        self.weather = WEATHER_PRESETS[req.weather]
+        self.seq, self.done = 0, False
+        log.info("trial %s: start (%.1f, %.1f, %.1f) yaw %.2f, scene %d, pad (%.1f, %.1f) %s, wind %.1f m/s, %s, %s",
+                 req.trial, req.x, req.y, req.z, req.yaw, req.scene_seed, req.helipad_x, req.helipad_y,
+                 renderer.scene.pad.style, req.wind_mps, req.weather, req.mode)
+
+    @staticmethod
+    def _check(req: ResetRequest, key: str) -> None:
+        for name in ("x", "y", "z", "yaw", "helipad_x", "helipad_y"):
+            if abs(getattr(req, name)) > 1e5:
+                raise MessageError(key, f"ResetRequest.{name}: {getattr(req, name)} is out of range (|value| <= 1e5)")
+        if not 0 <= req.scene_seed < 2**32:
+            raise MessageError(key, f"ResetRequest.scene_seed: {req.scene_seed} outside 0..2^32-1")
+        if not req.trial:
+            raise MessageError(key, "ResetRequest.trial: empty trial id")
+
+    def _renderer(self, seed: int, pad_xy) -> Renderer:
+        k = (seed, float(pad_xy[0]), float(pad_xy[1]))
+        if k not in self._scenes:
+            if len(self._scenes) >= self.cfg.scene_cache:
+                self._scenes.pop(next(iter(self._scenes)))
+            self._scenes[k] = Renderer(make_scene(seed, pad_xy), self.cam, noise_seed=seed)
+        return self._scenes[k]
+
+    @property
+    def t(self) -> float:
+        return self.dyn.t
+
+    def state(self) -> VehicleState:
+        s = self.dyn.state()
+        return VehicleState(seq=self.seq, t=self.t, trial=self.req.trial, **{k: (bool(v) if k == "on_ground" else float(v))
+                                                                             for k, v in s.items()})
+
+    def observe(self) -> tuple[VehicleState, Frame]:
+        """The state and the camera frame of the current step (seq)."""
+        st = self.state()
+        img = self.renderer.render((st.x, st.y, st.z, st.roll, st.pitch, st.yaw), self.weather, self.rng)
+        frame = Frame.from_image(img, encoding=self.cfg.encoding, seq=self.seq, t=self.t, trial=self.req.trial,
+                                 fx=self.cam.fx, fy=self.cam.fy, cx=self.cam.cx, cy=self.cam.cy)
+        return st, frame
+
+    def advance(self, cmd: VelocityCommand | None) -> list[Event]:
+        """Fly one camera period with ``cmd`` (None: hover) and return what happened."""
+        if self.done:
+            return []
+        c = cmd or VelocityCommand()
+        contact = self.dyn.step(c.vx, c.vy, c.vz, c.yaw_rate, 1.0 / self.req.camera_hz)
+        self.seq += 1
+        if contact:
+            return [self._end(contact, f"{contact} at {-self.dyn.touchdown_vz:.2f} m/s descent")]
+        if self.t >= self.req.time_limit_s - 1e-9:
+            return [self._end("timeout", f"time limit {self.req.time_limit_s:.0f} s reached")]
+        return []
+
+    def _end(self, kind: str, reason: str) -> Event:
+        self.done = True
+        s = self.dyn.state()
+        err = math.hypot(s["x"] - self.req.helipad_x, s["y"] - self.req.helipad_y)
+        vz = self.dyn.touchdown_vz if kind != "timeout" else s["vz"]
+        log.info("trial %s: %s at (%.2f, %.2f, %.2f), %.2f m from the pad, t=%.1f s", self.req.trial, kind,
+                 s["x"], s["y"], s["z"], err, self.t)
+        return Event(kind=kind, seq=self.seq, t=self.t, trial=self.req.trial, x=s["x"], y=s["y"], z=s["z"],
+                     vz=float(vz) if math.isfinite(vz) else 0.0, error_m=err, reason=reason, source="sim")
+
+    def reset_event(self) -> Event:
+        s = self.dyn.state()
+        return Event(kind="reset", seq=0, t=0.0, trial=self.req.trial, x=s["x"], y=s["y"], z=s["z"], source="sim",
+                     reason=f"scene {self.req.scene_seed}")
+
+
+def _trial_hash(trial: str) -> int:
+    """A stable (not Python-hash-randomised) integer of a trial id."""
+    h = 2166136261
+    for ch in trial.encode():
+        h = ((h ^ ch) * 16777619) & 0xFFFFFFFF
+    return h
+
