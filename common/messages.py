@@ -178,13 +178,13 @@ class Frame(Message):
 
     def validate(self, key: str) -> None:
         if not (0 < self.width <= self.MAX_SIDE and 0 < self.height <= self.MAX_SIDE):
-            raise MessageError(key, f"Frame: size {self.width}x{self.height} outside 1..{self.MAX_SIDE}")
+            raise MessageError(key, f"Frame.width/height: {self.width}x{self.height} outside 1..{self.MAX_SIDE}")
         if self.encoding not in self.ENCODINGS:
             raise MessageError(key, f"Frame.encoding: {self.encoding!r} not one of {self.ENCODINGS}")
         if self.encoding == "rgb8" and len(self.data) != self.width * self.height * 3:
             raise MessageError(key, f"Frame.data: {len(self.data)} bytes, expected {self.width}x{self.height}x3 = {self.width * self.height * 3}")
         if self.fx <= 0 or self.fy <= 0:
-            raise MessageError(key, "Frame: focal lengths must be positive")
+            raise MessageError(key, f"Frame.fx/fy: focal lengths must be positive, got {self.fx}, {self.fy}")
 
     @classmethod
     def from_image(cls, img: np.ndarray, encoding: str = "rgb8", **kw) -> "Frame":
@@ -204,7 +204,12 @@ class Frame(Message):
             return np.frombuffer(self.data, np.uint8).reshape(self.height, self.width, 3)
         import cv2
 
-        img = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+        if not self.data:
+            raise MessageError(key, "Frame.data: empty JPEG")
+        try:
+            img = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+        except cv2.error:
+            img = None
         if img is None or img.shape[:2] != (self.height, self.width):
             raise MessageError(key, "Frame.data: JPEG does not decode to the stated size")
         return img[..., ::-1]

@@ -16,33 +16,10 @@ import sys
 from pathlib import Path
 
 from common.messages import WEATHERS, ResetRequest
+from experiments.cli import floats, join_negative_values, non_negative
 from experiments.runner import MODELS, LandingRunner, ModelConfig
 
 log = logging.getLogger("land")
-
-
-def floats(n: int, name: str):
-    def parse(text: str) -> list[float]:
-        try:
-            vals = [float(v) for v in text.split(",")]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not {n} comma-separated numbers") from None
-        if len(vals) != n or not all(math.isfinite(v) for v in vals):
-            raise argparse.ArgumentTypeError(f"{name}: expected {n} finite comma-separated numbers, got {text!r}")
-        return vals
-    return parse
-
-
-def non_negative(name: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
-        if not (math.isfinite(v) and v >= 0):
-            raise argparse.ArgumentTypeError(f"{name}: must be >= 0, got {text}")
-        return v
-    return parse
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -59,7 +36,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--smoothing", choices=("ma5", "kalman", "none"), default="ma5")
     p.add_argument("--time-limit-s", type=non_negative("--time-limit-s"), default=300.0)
     p.add_argument("--log", type=Path, default=Path("runs/land.log"), help="service logs go here")
-    a = p.parse_args(argv)
+    a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     if a.start[2] <= 0:
         p.error(f"--start: Z must be above ground, got {a.start[2]}")
     if not 0 <= a.scene_seed < 2**32:

@@ -77,8 +77,9 @@ class SimCore:
 
     @staticmethod
     def _check(req: ResetRequest, key: str) -> None:
+        req.validate(key)  # a request built in code (not decoded) gets the schema's checks too
         for name in ("x", "y", "z", "yaw", "helipad_x", "helipad_y"):
-            if abs(getattr(req, name)) > 1e5:
+            if not abs(getattr(req, name)) <= 1e5:  # written so that NaN fails too
                 raise MessageError(key, f"ResetRequest.{name}: {getattr(req, name)} is out of range (|value| <= 1e5)")
         if not 0 <= req.scene_seed < 2**32:
             raise MessageError(key, f"ResetRequest.scene_seed: {req.scene_seed} outside 0..2^32-1")

@@ -186,13 +186,17 @@ def _shadow(x0, y0, x1, y1, h, sun_dir):
     return np.column_stack([hull, np.full(len(hull), 0.01)])
 
 
+def _cross2(a, b) -> float:
+    return a[0] * b[1] - a[1] * b[0]
+
+
 def _convex_hull(p: np.ndarray) -> np.ndarray:
     p = p[np.lexsort((p[:, 1], p[:, 0]))]
 
     def half(points):
         h = []
         for q in points:
-            while len(h) >= 2 and np.cross(h[-1] - h[-2], q - h[-2]) <= 0:
+            while len(h) >= 2 and _cross2(h[-1] - h[-2], q - h[-2]) <= 0:
                 h.pop()
             h.append(q)
         return h

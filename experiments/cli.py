@@ -1,0 +1,76 @@
+"""Command-line value parsers shared by the experiment tools.
+
+Each parser raises ``argparse.ArgumentTypeError`` with the option's name, so
+a bad value is one clear line before anything starts.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+
+# Options whose values are comma-separated numbers that may start with '-'.
+VECTOR_OPTIONS = ("--start", "--helipad", "--x0", "--y0")
+
+
+def join_negative_values(argv: list[str]) -> list[str]:
+    """``--start -70,65,40`` -> ``--start=-70,65,40``: argparse would read the
+    value as an unknown option because it starts with '-'."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a in VECTOR_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-") and "," in argv[i + 1]:
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
+def floats(n: int, name: str):
+    """A parser of exactly ``n`` finite comma-separated numbers."""
+    def parse(text: str) -> list[float]:
+        try:
+            vals = [float(v) for v in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not {n} comma-separated numbers") from None
+        if len(vals) != n or not all(math.isfinite(v) for v in vals):
+            raise argparse.ArgumentTypeError(f"{name}: expected {n} finite comma-separated numbers, got {text!r}")
+        return vals
+    return parse
+
+
+def interval(name: str):
+    """A parser of ``A,B`` with A <= B."""
+    pair = floats(2, name)
+
+    def parse(text: str) -> list[float]:
+        a, b = pair(text)
+        if a > b:
+            raise argparse.ArgumentTypeError(f"{name}: range {text!r} has min > max")
+        return [a, b]
+    return parse
+
+
+def non_negative(name: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
+        if not (math.isfinite(v) and v >= 0):
+            raise argparse.ArgumentTypeError(f"{name}: must be a finite number >= 0, got {text}")
+        return v
+    return parse
+
+
+def positive_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not an integer") from None
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"{name}: must be a positive integer, got {text}")
+        return v
+    return parse

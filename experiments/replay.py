@@ -1,0 +1,115 @@
+"""The closed loop in one process: every service's pure core, no Zenoh.
+
+    python -m experiments.replay --model dual --start X,Y,Z [--scene-seed S] [--out run.json]
+
+Runs exactly what the distributed stack runs in lock-step (sim core ->
+expert cores -> fusion core -> controller core -> sim core), frame by frame,
+so a trial can be studied, profiled and regression-tested without
+processes. Both paths use the same cores, so in lock-step they fly the same
+trial; the distributed run is the one the experiments report.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common.messages import ResetRequest
+from experiments.cli import floats, join_negative_values
+from services.controller.core import Controller, ControllerConfig
+from services.expert.node import ExpertCore
+from services.fusion.core import Fusion, FusionConfig
+from services.sim.core import SimConfig, SimCore
+
+log = logging.getLogger("replay")
+
+
+@dataclass
+class Step:
+    seq: int
+    t: float
+    x: float
+    y: float
+    z: float
+    agl: float
+    roll: float
+    pitch: float
+    phase: str
+    expert: str
+    box: list
+    raw_box: list
+    dets: dict = field(default_factory=dict)
+    cmd: list = field(default_factory=list)
+
+
+def load_experts(mode: str, weights: dict[str, str] | None = None) -> dict[str, ExpertCore]:
+    from detector.expert import Expert
+
+    weights = weights or {"far": "weights/far.pt", "near": "weights/near.pt"}
+    names = ("far", "near") if mode == "dual" else (mode,)
+    return {n: ExpertCore(n, Expert(weights[n], input_size=None, threads=1)) for n in names}
+
+
+def fly(req: ResetRequest, experts: dict[str, ExpertCore], fusion_cfg: FusionConfig,
+        controller_cfg: ControllerConfig = ControllerConfig(), sim_cfg: SimConfig = SimConfig()):
+    """Fly one lock-step trial; returns (final Event or None, [Step])."""
+    sim = SimCore(sim_cfg)
+    sim.reset(req)
+    fusion, ctrl = Fusion(fusion_cfg), Controller(controller_cfg)
+    fusion.set_expected(experts)
+    reset = sim.reset_event()
+    fusion.on_event(reset)
+    ctrl.on_event(reset)
+    steps, end = [], None
+    while end is None:
+        state, frame = sim.observe()
+        dets = {n: e.update(frame) for n, e in experts.items()}
+        targets = []
+        for d in dets.values():
+            targets += fusion.on_detections(d, now_s=state.t)
+        target = targets[-1] if targets else None
+        cmd, events = ctrl.update(target, state, state.t)
+        steps.append(Step(frame.seq, state.t, state.x, state.y, state.z, state.agl, state.roll, state.pitch, cmd.phase,
+                          target.expert if target else "none", list(target.box) if target else [],
+                          list(target.raw_box) if target else [], {n: d.boxes[:3] for n, d in dets.items()},
+                          [cmd.vx, cmd.vy, cmd.vz]))
+        for ev in events:
+            if ev.kind == "abort":
+                end = ev
+        cmd.seq, cmd.trial = frame.seq, frame.trial
+        for ev in sim.advance(cmd):
+            end = ev
+    return end, steps
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.replay", description=__doc__.splitlines()[0])
+    p.add_argument("--model", choices=("dual", "near", "far"), default="dual")
+    p.add_argument("--start", type=floats(3, "--start"), required=True, help="X,Y,Z, m")
+    p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0])
+    p.add_argument("--scene-seed", type=int, default=7)
+    p.add_argument("--wind", type=float, default=0.0)
+    p.add_argument("--gate", default="paper", choices=("paper", "confidence", "tracked"))
+    p.add_argument("--smoothing", default="ma5", choices=("ma5", "kalman", "none"))
+    p.add_argument("--out", type=Path, default=None, help="write every step as JSON here")
+    return p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+
+
+def main(a) -> int:
+    req = ResetRequest(trial="replay", x=a.start[0], y=a.start[1], z=a.start[2], scene_seed=a.scene_seed,
+                       helipad_x=a.helipad[0], helipad_y=a.helipad[1], wind_mps=a.wind)
+    end, steps = fly(req, load_experts(a.model), FusionConfig(mode=a.model, gate=a.gate, smoothing=a.smoothing))
+    if a.out:
+        a.out.write_text(json.dumps([s.__dict__ for s in steps]))
+    err = math.hypot(steps[-1].x - a.helipad[0], steps[-1].y - a.helipad[1])
+    print(f"{end.kind if end else 'none'} after {steps[-1].t:.1f} s, {len(steps)} frames, error {err:.3f} m")
+    return 0 if end is not None and end.kind == "touchdown" else 1
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING)
+    sys.exit(main(parse_args()))
