@@ -46,6 +46,30 @@ class Step:
     cmd: list = field(default_factory=list)
 
 
+class OracleDetector:
+    """A perfect detector (the true pad box, plus pixel noise) for testing the
+    loop without trained weights. It reads the sim's pose: never use it to
+    report landing results."""
+
+    input_size = 448
+
+    def __init__(self, sim: SimCore, noise_px: float = 1.0, seed: int = 0):
+        import numpy as np
+
+        self.sim, self.noise, self.rng = sim, noise_px, np.random.default_rng(seed)
+
+    def detect(self, img):
+        import numpy as np
+
+        from services.sim.camera import pad_box
+
+        st = self.sim.state()
+        box = pad_box(self.sim.renderer.scene.pad, (st.x, st.y, st.z, st.roll, st.pitch, st.yaw), self.sim.cam, 0.3)
+        if box is None:
+            return np.zeros((0, 5))
+        return np.array([[*(np.array(box) + self.rng.normal(0, self.noise, 4)), 0.9]])
+
+
 def load_experts(mode: str, weights: dict[str, str] | None = None) -> dict[str, ExpertCore]:
     from detector.expert import Expert
 
@@ -59,6 +83,9 @@ def fly(req: ResetRequest, experts: dict[str, ExpertCore], fusion_cfg: FusionCon
     """Fly one lock-step trial; returns (final Event or None, [Step])."""
     sim = SimCore(sim_cfg)
     sim.reset(req)
+    for e in experts.values():
+        if isinstance(e.detector, OracleDetector):
+            e.detector.sim = sim
     fusion, ctrl = Fusion(fusion_cfg), Controller(controller_cfg)
     fusion.set_expected(experts)
     reset = sim.reset_event()
@@ -96,13 +123,18 @@ def parse_args(argv=None):
     p.add_argument("--gate", default="paper", choices=("paper", "confidence", "tracked"))
     p.add_argument("--smoothing", default="ma5", choices=("ma5", "kalman", "none"))
     p.add_argument("--out", type=Path, default=None, help="write every step as JSON here")
+    p.add_argument("--oracle", action="store_true", help="true pad boxes instead of the detectors (loop testing only)")
     return p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
 
 
 def main(a) -> int:
     req = ResetRequest(trial="replay", x=a.start[0], y=a.start[1], z=a.start[2], scene_seed=a.scene_seed,
                        helipad_x=a.helipad[0], helipad_y=a.helipad[1], wind_mps=a.wind)
-    end, steps = fly(req, load_experts(a.model), FusionConfig(mode=a.model, gate=a.gate, smoothing=a.smoothing))
+    experts = ({n: ExpertCore(n, OracleDetector(None, seed=i)) for i, n in enumerate(("far", "near"))}
+               if a.oracle else load_experts(a.model))
+    if a.oracle and a.model != "dual":
+        experts = {a.model: experts[a.model]}
+    end, steps = fly(req, experts, FusionConfig(mode=a.model, gate=a.gate, smoothing=a.smoothing))
     if a.out:
         a.out.write_text(json.dumps([s.__dict__ for s in steps]))
     err = math.hypot(steps[-1].x - a.helipad[0], steps[-1].y - a.helipad[1])

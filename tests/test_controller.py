@@ -82,9 +82,9 @@ def test_image_axes_map_to_vehicle_axes(box, sign_vx, sign_vy):
 def test_lateral_error_is_normalised_by_the_box_size():
     cfg = ControllerConfig(ki_lat_mps_s=0.0)
     c = Controller(cfg)
-    # The same offset in pad widths at two heights (box 100 px and 200 px) gives the same speed.
-    assert c.lateral_gain(100.0) * 30.0 == pytest.approx(c.lateral_gain(200.0) * 60.0)
-    assert c.lateral_gain(200.0) * 60.0 == pytest.approx(cfg.kp_lat_mps * 0.3)
+    # The same offset in pad widths at two heights (box 200 px and 400 px) gives the same speed.
+    assert c.lateral_gain(200.0) * 60.0 == pytest.approx(c.lateral_gain(400.0) * 120.0)
+    assert c.lateral_gain(400.0) * 120.0 == pytest.approx(cfg.kp_lat_mps * 0.3)
     # High up (small box) the per-pixel gain is capped for the body-fixed camera's tilt loop.
     assert c.lateral_gain(10.0) == cfg.kpx_max_mps_per_px
 
@@ -99,7 +99,7 @@ def test_lateral_velocity_is_clipped():
 
 
 def test_integral_term_removes_a_steady_offset_and_is_bounded():
-    cfg = ControllerConfig()
+    cfg = ControllerConfig(ki_lat_mps_s=0.08)
     r = Run(cfg)
     r.to_align(u=236.0, w=100.0, h=100.0)
     first = r.step(u=236.0, w=100.0, h=100.0).vy
@@ -159,14 +159,26 @@ def test_acquire_align_descend_final():
 def test_descend_only_while_aligned_otherwise_realign():
     cfg = ControllerConfig()
     r = Run(cfg)
-    r.to_descend(w=50.0, h=50.0)
+    r.to_descend(w=150.0, h=150.0)
     # error between align_tol and realign_tol: descent fades but continues
-    mid = 224.0 + 0.45 * 50.0
-    vz_mid = r.step(u=mid, w=50.0, h=50.0).vz
-    assert -r.c.descent_rate(2500.0) < vz_mid < 0.0
+    mid = 224.0 + 0.45 * 150.0
+    vz_mid = r.step(u=mid, w=150.0, h=150.0).vz
+    assert -r.c.descent_rate(150.0 ** 2) < vz_mid < 0.0
     # beyond realign_tol: stop descending, back to ALIGN
-    cmd = r.step(u=224.0 + 0.8 * 50.0, w=50.0, h=50.0)
+    cmd = r.step(u=224.0 + 0.8 * 150.0, w=150.0, h=150.0)
     assert r.c.state == ALIGN and cmd.vz == 0.0 and cmd.vy < 0.0
+
+
+def test_a_small_far_pad_descends_while_a_few_pad_widths_off_but_not_when_far_off_in_the_frame():
+    cfg = ControllerConfig()
+    floor = cfg.align_floor_frac * 448.0
+    r = Run(cfg)
+    r.to_descend(w=20.0, h=20.0)
+    # a whole pad width off, but only 20 px: inside the cone, full descent
+    assert r.step(u=224.0 + 20.0, w=20.0, h=20.0).vz == pytest.approx(-r.c.descent_rate(400.0))
+    # far off in the frame (well beyond realign_tol x the floor): back to ALIGN
+    cmd = r.step(u=224.0 + 0.8 * floor, w=20.0, h=20.0)
+    assert r.c.state == ALIGN and cmd.vz == 0.0
 
 
 def test_final_continues_lateral_correction_and_holds_it_decaying_when_the_pad_overflows():

@@ -95,8 +95,8 @@ class ControllerConfig:
     # reference area: FINAL starts at A >= a_ref_px2
     a_ref_px2: float = 40000.0         # A_ref, px^2: a 200x200 px box, 45 % of the 448 px frame width; 5000..150000
     # lateral PI on the normalised error
-    kp_lat_mps: float = 1.5            # m/s per pad width of error; 0.3..2.5
-    ki_lat_mps_s: float = 0.08         # m/s per pad width per second; 0..0.5
+    kp_lat_mps: float = 2.5            # m/s per pad width of error; 0.3..3 (above ~3 the body-fixed camera's tilt loop rings close in)
+    ki_lat_mps_s: float = 0.0          # m/s per pad width per second; 0..0.5 (0: the autopilot already holds ground velocity in wind)
     int_lat_max_mps: float = 0.8       # clamp on each axis's integral term, m/s; 0..2
     kpx_max_mps_per_px: float = 0.015  # cap on the effective gain, (m/s)/px, keeps the body-fixed camera's tilt loop stable high up; 0.005..0.02
     max_lateral_mps: float = 3.0       # clip on the horizontal speed command (norm), m/s; 0.5..5
@@ -109,6 +109,9 @@ class ControllerConfig:
     align_tol: float = 0.25            # aligned when the normalised error is below this, pad widths; 0.05..1
     align_frames: int = 5              # consecutive aligned frames ALIGN needs before DESCEND, frames; >= 1
     realign_tol: float = 0.6           # DESCEND -> ALIGN above this error (descent fades out before it), pad widths; > align_tol
+    align_floor_frac: float = 0.25     # errors are measured in units of max(box side, this * frame width): a small,
+                                       # far pad may be a few pad widths off and still descend (a cone: the same metres
+                                       # grow in pixels as it sinks, so the descent waits for the lateral loop); 0..1
     final_stop_tol: float = 1.0        # FINAL holds height while the error is above this, pad widths; > 0
     # target loss
     acquire_frames: int = 3            # consecutive valid targets that end ACQUIRE or LOST, frames; >= 1
@@ -158,6 +161,11 @@ class Measurement:
     def norm_err(self) -> float:
         """Lateral error magnitude in pad widths (offset_m / pad side_m)."""
         return math.hypot(self.ex_px, self.ey_px) / self.size_px
+
+    def align_err(self, floor_frac: float) -> float:
+        """Lateral error in units of max(box side, floor_frac * frame width): the
+        descent criterion, pad widths close in, a fraction of the frame far out."""
+        return math.hypot(self.ex_px, self.ey_px) / max(self.size_px, floor_frac * self.width_px)
 
 
 def measure(target: Target | None) -> Measurement | None:
@@ -318,7 +326,7 @@ class Controller:
         if m is None:
             return self._gap()
         vx, vy = self._lateral(m)
-        self._aligned_run = self._aligned_run + 1 if m.norm_err < self.cfg.align_tol else 0
+        self._aligned_run = self._aligned_run + 1 if m.align_err(self.cfg.align_floor_frac) < self.cfg.align_tol else 0
         if self._aligned_run >= self.cfg.align_frames:
             self._switch_to(DESCEND, f"error < {self.cfg.align_tol} pad widths for {self.cfg.align_frames} frames")
         return vx, vy, 0.0
@@ -328,13 +336,14 @@ class Controller:
         if m is None:
             return self._gap()
         vx, vy = self._lateral(m)
-        if m.norm_err > c.realign_tol:
-            self._switch_to(ALIGN, f"error {m.norm_err:.2f} > {c.realign_tol} pad widths")
+        err = m.align_err(c.align_floor_frac)
+        if err > c.realign_tol:
+            self._switch_to(ALIGN, f"error {err:.2f} > {c.realign_tol} pad widths")
             return vx, vy, 0.0
         if m.area_px2 >= c.a_ref_px2:
             self._switch_to(FINAL, f"A = {m.area_px2:.0f} px^2 >= A_ref = {c.a_ref_px2:.0f}")
             return vx, vy, -c.final_descent_mps
-        return vx, vy, -self.descent_rate(m.area_px2) * self._align_factor(m.norm_err)
+        return vx, vy, -self.descent_rate(m.area_px2) * self._align_factor(err)
 
     def _run_final(self, m: Measurement | None) -> tuple[float, float, float]:
         c = self.cfg
@@ -390,8 +399,11 @@ class Controller:
         # The integral acts on the error in pad widths, scaled by the same cap as the P term.
         ki = c.ki_lat_mps_s * (k * m.size_px / c.kp_lat_mps if c.kp_lat_mps > 0 else 1.0)
         nx, ny = m.ex_px / m.size_px, m.ey_px / m.size_px
-        ix = clip(self._ix + ki * nx * self._dt, -c.int_lat_max_mps, c.int_lat_max_mps)
-        iy = clip(self._iy + ki * ny * self._dt, -c.int_lat_max_mps, c.int_lat_max_mps)
+        # Integrate only near the pad: the I term is for wind, and far-out errors
+        # (the approach itself) would wind it up against the final correction.
+        near = m.norm_err < c.realign_tol
+        ix = clip(self._ix + ki * nx * self._dt * near, -c.int_lat_max_mps, c.int_lat_max_mps)
+        iy = clip(self._iy + ki * ny * self._dt * near, -c.int_lat_max_mps, c.int_lat_max_mps)
         vy = k * m.ex_px + ix   # pad left (e_x > 0) -> go left (vy > 0)
         vx = k * m.ey_px + iy   # pad ahead (e_y > 0) -> go forward (vx > 0)
         norm = math.hypot(vx, vy)

@@ -143,11 +143,14 @@ class Renderer:
         self.style_id = np.array([keys.setdefault((self.colors[k], self.layers[k], self.fine[k]), len(keys))
                                   for k in range(n)])
         self.flat_idx = np.arange(scene.n_flat)
+        self._uv = np.zeros((len(self.verts), 2), np.int32)
+        self._views = [self._uv[a:a + c] for a, c in zip(self.starts, self.counts)]
         self.span_idx = [np.arange(a, b) for a, b in scene.spans]
         rng = np.random.default_rng(noise_seed)
         # A bank of noise images, picked at random offsets: fresh-looking noise
         # per frame without drawing 600k normals per frame.
         self.noise_bank = rng.standard_normal((cam.height * 2, cam.width * 2, 3)).astype(np.float32)
+        self._noise_cache: dict = {}
 
     def render(self, pose, weather: Weather = Weather(), rng: np.random.Generator | None = None) -> np.ndarray:
         """Draw the view from ``pose`` (x, y, z, roll, pitch, yaw) as (H, W, 3) uint8 RGB."""
@@ -158,7 +161,7 @@ class Renderer:
         z = pc[:, 2]
         zs = np.maximum(z, _NEAR)
         g = 8.0 * max(cam.width, cam.height)  # guard band: fixed point must not overflow
-        uv = np.empty((len(pc), 2), np.int32)
+        uv = self._uv  # written in place: the per-polygon views in self._views follow it
         uv[:, 0] = (np.clip(cam.fx * pc[:, 0] / zs + cam.cx, -g, g) * _ONE)
         uv[:, 1] = (np.clip(cam.fy * pc[:, 1] / zs + cam.cy, -g, g) * _ONE)
         needs_clip = np.minimum.reduceat(z, self.starts) < _NEAR
@@ -184,17 +187,17 @@ class Renderer:
         idx = idx[vis[idx]]
         if len(idx) == 0:
             return
-        cuts = np.flatnonzero(np.diff(self.style_id[idx])) + 1
-        for group in np.split(idx, cuts):
-            pts = []
-            for k in group:
-                s, c = self.starts[k], self.counts[k]
-                if needs_clip[k]:
-                    p = self._clipped_pixels(pc[s:s + c])
-                    if p is not None:
-                        pts.append(p)
-                else:
-                    pts.append(uv[s:s + c])
+        bounds = [0, *(np.flatnonzero(np.diff(self.style_id[idx])) + 1).tolist(), len(idx)]
+        clip = needs_clip[idx]
+        order, views = idx.tolist(), self._views
+        for a, b in zip(bounds, bounds[1:]):
+            group = order[a:b]
+            if not clip[a:b].any():
+                yield group[0], [views[k] for k in group]
+                continue
+            pts = [views[k] if not needs_clip[k] else self._clipped_pixels(pc[self.starts[k]:self.starts[k] + self.counts[k]])
+                   for k in group]
+            pts = [p for p in pts if p is not None]
             if pts:
                 yield group[0], pts
 
@@ -238,8 +241,9 @@ class Renderer:
 
     @staticmethod
     def _apply_shadows(img, mask, strength):
-        dark = cv2.multiply(img, np.full(3, 1.0 - strength))
-        cv2.copyTo(dark, mask, img)
+        # A lookup table scales uint8 several times faster than a float multiply.
+        lut = np.clip(np.arange(256) * (1.0 - strength), 0, 255).astype(np.uint8)
+        cv2.copyTo(cv2.LUT(img, lut), mask, img)
 
     def _weather(self, img: np.ndarray, w: Weather, height_m: float, rng) -> np.ndarray:
         gain = w.light * w.exposure
@@ -256,10 +260,19 @@ class Renderer:
             img = cv2.filter2D(img, -1, kernel)
         if w.noise > 0:
             rng = rng or np.random.default_rng()
+            up, down = self._noise(w.noise)
             oy, ox = rng.integers(0, self.cam.height), rng.integers(0, self.cam.width)
-            n = self.noise_bank[oy:oy + self.cam.height, ox:ox + self.cam.width]
-            img = cv2.add(img.astype(np.float32), n * w.noise, dtype=cv2.CV_8U)
+            win = (slice(oy, oy + self.cam.height), slice(ox, ox + self.cam.width))
+            img = cv2.subtract(cv2.add(img, up[win]), down[win])  # saturating uint8: no float round trip
         return img
+
+    def _noise(self, std: float):
+        """The noise bank at ``std`` grey levels, split in its positive and negative parts (uint8)."""
+        key = round(float(std), 2)
+        if key not in self._noise_cache:
+            n = np.rint(self.noise_bank * key)
+            self._noise_cache = {key: (np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8))}
+        return self._noise_cache[key]
 
 
 def pad_box(scene_pad, pose, cam: CameraModel, min_visible: float = 0.0):
