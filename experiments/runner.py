@@ -7,6 +7,7 @@ recording what every service said until the trial ends.
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
@@ -14,11 +15,14 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from common.keys import Keys
 from common.launch import Stack, free_port
-from common.messages import Event, MessageError, ResetReply, ResetRequest, Target, VehicleState, VelocityCommand
+from common.keys import EXPERTS
+from common.messages import (Detections, Event, Frame, MessageError, ResetReply, ResetRequest, Target, VehicleState,
+                             VelocityCommand)
 from common.session import make_config, open_session
 
 log = logging.getLogger("runner")
@@ -105,6 +109,55 @@ class _Recorder:
                 self.done.set()
 
 
+class _FrameRecorder:
+    """Writes one trial's frames as JPEGs and, per frame, what each service saw
+    (``frames/<model>/<trial>/000123.jpg`` + ``meta.jsonl``, for the video)."""
+
+    def __init__(self, trial: str, out_dir: Path):
+        self.trial, self.dir = trial, out_dir
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.meta: dict[int, dict] = {}
+        self.lock = threading.Lock()
+
+    def _entry(self, seq: int) -> dict:
+        return self.meta.setdefault(seq, {"seq": seq, "far": [], "near": [], "expert": "none", "raw_box": [], "box": []})
+
+    def on_frame(self, frame: Frame) -> None:
+        if frame.trial == self.trial:
+            import cv2
+
+            cv2.imwrite(str(self.dir / f"{frame.seq:06d}.jpg"), np.ascontiguousarray(frame.image()[..., ::-1]),
+                        [cv2.IMWRITE_JPEG_QUALITY, 85])
+            with self.lock:
+                self._entry(frame.seq)["t"] = frame.t
+
+    def on_detections(self, det: Detections) -> None:
+        if det.trial == self.trial:
+            with self.lock:
+                self._entry(det.seq)[det.expert] = det.boxes[:5]
+
+    def on_target(self, tg: Target) -> None:
+        if tg.trial == self.trial:
+            with self.lock:
+                e = self._entry(tg.seq)
+                e.update(expert=tg.expert, raw_box=tg.raw_box, box=tg.box)
+
+    def on_state(self, st: VehicleState) -> None:
+        if st.trial == self.trial:
+            with self.lock:
+                self._entry(st.seq).update(agl=round(st.agl, 2), z=round(st.z, 2))
+
+    def on_cmd(self, cmd: VelocityCommand) -> None:
+        if cmd.trial == self.trial:
+            with self.lock:
+                self._entry(cmd.seq)["phase"] = cmd.phase
+
+    def close(self) -> None:
+        with open(self.dir / "meta.jsonl", "w") as f:
+            for seq in sorted(self.meta):
+                f.write(json.dumps(self.meta[seq]) + "\n")
+
+
 class LandingRunner:
     """A running stack for one model configuration, flying trials on demand."""
 
@@ -130,11 +183,12 @@ class LandingRunner:
 
     def _subscribe(self) -> None:
         self.rec: _Recorder | None = None
+        self.frames: _FrameRecorder | None = None
         k = self.keys
 
-        def route(cls, method):
+        def route(cls, method, target="rec"):
             def cb(sample):
-                rec = self.rec
+                rec = getattr(self, target)
                 if rec is None:
                     return
                 try:
@@ -149,6 +203,12 @@ class LandingRunner:
                      self.session.declare_subscriber(k.cmd, route(VelocityCommand, "on_cmd")),
                      self.session.declare_subscriber(k.event, route(Event, "on_event")),
                      self.session.declare_subscriber(k.controller_event, route(Event, "on_event"))]
+        # Only a recorded trial pays for frames and detections reaching the harness.
+        self._frame_subs = [(k.frame, route(Frame, "on_frame", "frames")),
+                            *[(k.detections(e), route(Detections, "on_detections", "frames")) for e in EXPERTS],
+                            (k.target, route(Target, "on_target", "frames")),
+                            (k.state, route(VehicleState, "on_state", "frames")),
+                            (k.cmd, route(VelocityCommand, "on_cmd", "frames"))]
 
     def _wait_ready(self, services: list[str], timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -172,16 +232,26 @@ class LandingRunner:
             raise RuntimeError(f"reset failed: {reply.err.payload.to_string()}")
         raise RuntimeError(f"no answer from the sim on {self.keys.reset} within {timeout_s} s")
 
-    def fly(self, req: ResetRequest, wall_timeout_s: float = 900.0) -> TrialResult:
-        """Fly one trial to its end (or ``wall_timeout_s``) and return what happened."""
+    def fly(self, req: ResetRequest, wall_timeout_s: float = 900.0, record_frames: Path | None = None) -> TrialResult:
+        """Fly one trial to its end (or ``wall_timeout_s``) and return what happened.
+        With ``record_frames`` (a directory), its frames are kept for a video."""
         rec = _Recorder(req.trial)
         self.rec = rec
+        subs = []
+        if record_frames is not None:
+            self.frames = _FrameRecorder(req.trial, Path(record_frames))
+            subs = [self.session.declare_subscriber(key, cb) for key, cb in self._frame_subs]
         t0 = time.monotonic()
         reply = self.reset(req)
         if not reply.ok:
             raise ValueError(reply.error)
         finished = rec.done.wait(wall_timeout_s)
         self.rec = None
+        if self.frames is not None:
+            for sub in subs:
+                sub.undeclare()
+            self.frames.close()
+            self.frames = None
         res = TrialResult(trial=req.trial, model=self.model.name, start=[req.x, req.y, req.z, req.yaw],
                           wall_time_s=round(time.monotonic() - t0, 2), track=rec.r_track, phases=rec.r_phases,
                           events=rec.r_events, selections=rec.selections, frames=len(rec.r_track))

@@ -101,10 +101,10 @@ class ControllerConfig:
     kpx_max_mps_per_px: float = 0.015  # cap on the effective gain, (m/s)/px, keeps the body-fixed camera's tilt loop stable high up; 0.005..0.02
     max_lateral_mps: float = 3.0       # clip on the horizontal speed command (norm), m/s; 0.5..5
     # vertical
-    descent_min_mps: float = 0.5       # descent rate at A = A_ref while aligned, m/s; 0.2..1.5
+    descent_min_mps: float = 0.8       # descent rate at A = A_ref while aligned, m/s; 0.2..1.5
     descent_gain_mps: float = 0.7      # extra descent per unit of sqrt(A_ref/A) - 1 (= height/height_ref - 1), m/s; 0.1..2
     max_descent_mps: float = 4.0       # clip on the descent rate, m/s; 1..6
-    final_descent_mps: float = 0.6     # constant descent in FINAL, m/s; 0.3..1.0 (touchdown above 3 m/s is a crash)
+    final_descent_mps: float = 0.9     # constant descent in FINAL, m/s; 0.3..1.5 (touchdown above 3 m/s is a crash)
     # alignment
     align_tol: float = 0.25            # aligned when the normalised error is below this, pad widths; 0.05..1
     align_frames: int = 5              # consecutive aligned frames ALIGN needs before DESCEND, frames; >= 1

@@ -1,0 +1,201 @@
+"""The paper's experiment: randomised landings, every model from the same starts.
+
+    python -m experiments.trials --models dual,near,far --trials 10 --seed 0 --out runs/paper
+
+Each trial's start is drawn once from ``--seed`` (x0 ~ U(--x0), y0 ~ U(--y0),
+z0 from --z0 with every altitude present when there are enough trials, a
+random heading) and flown by every model through the real stack (router and
+service processes from compose.yaml, lock-step), so errors are paired.
+
+Models are a comma-separated list of ``dual``, ``near``, ``far`` or named
+configurations ``NAME=MODE[:GATE[:SMOOTHING]]`` (e.g.
+``dual-tracked=dual:tracked:kalman``); ``--gate``/``--smoothing`` are the
+defaults of models that do not name theirs.
+
+Output under ``--out``: ``trials.jsonl`` (one line per finished trial and
+model, appended and flushed at once: a crash loses at most the trial in
+flight; ``--resume`` skips what is there), ``tracks/``, ``results.json``,
+``report.md`` and ``figures/``. Failures enter the statistics as large
+errors (see :mod:`experiments.stats`).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from common.messages import WEATHERS, ResetRequest
+from experiments import stats
+from experiments.cli import floats, interval, join_negative_values, non_negative, positive_int
+from experiments.make_dataset import TRIAL_SEEDS_END
+from experiments.runner import MODELS, LandingRunner, ModelConfig, result_dict
+
+log = logging.getLogger("trials")
+
+GATES = ("paper", "confidence", "tracked")
+SMOOTHINGS = ("ma5", "kalman", "none")
+
+
+def parse_models(text: str, gate: str, smoothing: str) -> list[ModelConfig]:
+    """``dual,near,far`` or ``NAME=MODE[:GATE[:SMOOTHING]]`` items -> configs."""
+    out = []
+    for item in [s.strip() for s in text.split(",") if s.strip()]:
+        name, _, spec = item.partition("=")
+        parts = (spec or name).split(":")
+        mode = parts[0]
+        g = parts[1] if len(parts) > 1 else gate
+        sm = parts[2] if len(parts) > 2 else smoothing
+        if mode not in MODELS:
+            raise argparse.ArgumentTypeError(f"--models: unknown model {mode!r} in {item!r}; expected one of {MODELS}")
+        if g not in GATES or sm not in SMOOTHINGS or len(parts) > 3:
+            raise argparse.ArgumentTypeError(f"--models: bad configuration {item!r} (gates {GATES}, smoothings {SMOOTHINGS})")
+        out.append(ModelConfig(name, mode, g, sm))
+    names = [m.name for m in out]
+    if not out or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"--models: need one or more distinct names, got {text!r}")
+    return out
+
+
+def draw_starts(n: int, seed: int, x0, y0, z0s) -> list[dict]:
+    """The trials' starts: drawn once, shared by every model."""
+    rng = np.random.default_rng(seed)
+    zs = list(z0s) * (n // len(z0s)) + list(rng.choice(z0s, n % len(z0s), replace=False))
+    rng.shuffle(zs)
+    return [{"trial": f"t{i:03d}", "index": i, "x": float(rng.uniform(*x0)), "y": float(rng.uniform(*y0)),
+             "z": float(zs[i]), "yaw": float(rng.uniform(-math.pi, math.pi)),
+             "wind_dir_deg": float(rng.uniform(0, 360))} for i in range(n)]
+
+
+def request(a, start: dict) -> ResetRequest:
+    return ResetRequest(trial=start["trial"], x=start["x"], y=start["y"], z=start["z"], yaw=start["yaw"],
+                        scene_seed=a.scene_seed, helipad_x=a.helipad[0], helipad_y=a.helipad[1], wind_mps=a.wind,
+                        wind_dir_deg=start["wind_dir_deg"], gust_mps=a.gust, weather=a.weather,
+                        time_limit_s=a.time_limit_s)
+
+
+def done_keys(path: Path) -> set[tuple[str, str]]:
+    return {(r["trial"], r["model"]) for r in stats.load_rows(path)} if path.exists() else set()
+
+
+def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm) -> None:
+    """Fly every start not yet in trials.jsonl with one stack for ``model``."""
+    done = done_keys(out / "trials.jsonl")
+    todo = [s for s in starts if (s["trial"], model.name) not in done]
+    if not todo:
+        return
+    video = {f"t{a.video:03d}"} if a.video is not None else set()
+    with LandingRunner(model, namespace=f"{a.namespace}/{model.name}", log_path=out / "services.log") as runner:
+        for s in todo:
+            frames_dir = out / "frames" / model.name / s["trial"] if s["trial"] in video else None
+            r = runner.fly(request(a, s), record_frames=frames_dir)
+            row = result_dict(r, with_track=False)
+            track_file = Path("tracks") / f"{model.name}_{s['trial']}.json"
+            (out / track_file).write_text(json.dumps(r.track))
+            row.update(index=s["index"], z0=s["z"], helipad=list(a.helipad), track_file=str(track_file),
+                       stat_error_m=stats.stat_error({**row, "error_m": r.error_m}))
+            with open(out / "trials.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
+                f.flush()
+            bar.update(1)
+            tqdm.write(f"{model.name:>8} {s['trial']} z0={s['z']:.0f}: {r.outcome:9s} error {r.error_m:6.2f} m "
+                       f"in {r.sim_time_s:5.1f} s sim / {r.wall_time_s:5.1f} s wall; chosen {r.selections}")
+
+
+def config_of(a, models) -> dict:
+    return {"models": {m.name: {"mode": m.mode, "gate": m.gate, "smoothing": m.smoothing} for m in models},
+            "trials": a.trials, "seed": a.seed, "helipad": a.helipad, "scene_seed": a.scene_seed, "x0": a.x0,
+            "y0": a.y0, "z0": a.z0, "wind_mps": a.wind, "gust_mps": a.gust, "weather": a.weather,
+            "gate": a.gate, "smoothing": a.smoothing, "time_limit_s": a.time_limit_s,
+            "failure_penalty_m": stats.FAILURE_PENALTY_M, "camera_hz": 10.0, "mode": "lockstep"}
+
+
+def finish(a, models, out: Path, wall_s: float) -> dict:
+    """results.json, figures and report.md from what trials.jsonl holds."""
+    from experiments.report import build
+
+    rows = stats.load_rows(out / "trials.jsonl")
+    names = [m.name for m in models]
+    results = stats.summarize(rows, names, seed=a.seed)
+    prev = json.loads((out / "results.json").read_text()) if (a.resume and (out / "results.json").exists()) else {}
+    results["wall_time_s"] = round(wall_s + prev.get("wall_time_s", 0.0), 1)
+    results["config"] = config_of(a, models)
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    build(out, rows, names, config=results["config"], wall_time_s=results["wall_time_s"], seed=a.seed)
+    return results
+
+
+def print_table(results: dict) -> None:
+    print(f"{'model':>12} {'mean':>7} {'std':>7} {'median':>7} {'max':>7} {'success':>8}")
+    for name, m in results["models"].items():
+        print(f"{name:>12} {m['mean_error_m']:7.2f} {m['std_error_m']:7.2f} {m['median_error_m']:7.2f} "
+              f"{m['max_error_m']:7.2f} {m['success_rate']:8.0%}")
+    for pair, p in results["wilcoxon"].items():
+        print(f"  wilcoxon {pair}: p = {p if p is None else round(p, 4)}")
+    print(f"  wall time {results['wall_time_s']:.0f} s")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.trials", description=__doc__.splitlines()[0])
+    p.add_argument("--models", default="dual,near,far", help="comma-separated models or NAME=MODE[:GATE[:SMOOTHING]]")
+    p.add_argument("--trials", type=positive_int("--trials"), default=10)
+    p.add_argument("--seed", type=int, default=0, help="draws the starts (and the bootstrap)")
+    p.add_argument("--out", type=Path, default=Path("runs/paper"))
+    p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
+    p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0], help="pad centre X,Y, m")
+    p.add_argument("--scene-seed", type=int, default=7, help="city seed (0..9999: never seen in training)")
+    p.add_argument("--x0", type=interval("--x0"), default=[-95.0, -65.0], help="start x range A,B, m")
+    p.add_argument("--y0", type=interval("--y0"), default=[60.0, 90.0], help="start y range A,B, m")
+    p.add_argument("--z0", default="70,80,90,110", help="start altitudes, comma-separated, m")
+    p.add_argument("--wind", type=non_negative("--wind"), default=0.0, help="steady wind, m/s (random direction)")
+    p.add_argument("--gust", type=non_negative("--gust"), default=0.0, help="turbulence intensity, m/s")
+    p.add_argument("--weather", choices=WEATHERS, default="clear")
+    p.add_argument("--gate", choices=GATES, default="paper", help="default gate of the models")
+    p.add_argument("--smoothing", choices=SMOOTHINGS, default="ma5", help="default smoothing of the models")
+    p.add_argument("--time-limit-s", type=non_negative("--time-limit-s"), default=300.0)
+    p.add_argument("--video", type=int, default=None, metavar="TRIAL", help="record trial number TRIAL and write an MP4")
+    p.add_argument("--namespace", default="trials", help="namespace prefix of the stacks")
+    a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    try:
+        a.models_cfg = parse_models(a.models, a.gate, a.smoothing)
+        a.z0 = floats(len(a.z0.split(",")), "--z0")(a.z0)
+    except argparse.ArgumentTypeError as e:
+        p.error(str(e))
+    if any(z <= 0 for z in a.z0):
+        p.error(f"--z0: altitudes must be above ground, got {a.z0}")
+    if not 0 <= a.scene_seed < TRIAL_SEEDS_END:
+        p.error(f"--scene-seed: {a.scene_seed} outside 0..{TRIAL_SEEDS_END - 1} (higher seeds are training scenes)")
+    if a.video is not None and not 0 <= a.video < a.trials:
+        p.error(f"--video: trial {a.video} outside 0..{a.trials - 1}")
+    if a.time_limit_s <= 0:
+        p.error("--time-limit-s: must be positive")
+    return a
+
+
+def main(a) -> dict:
+    out = a.out
+    if (out / "trials.jsonl").exists() and not a.resume:
+        raise SystemExit(f"--out: {out / 'trials.jsonl'} exists; pass --resume to continue it or choose another --out")
+    (out / "tracks").mkdir(parents=True, exist_ok=True)
+    starts = draw_starts(a.trials, a.seed, a.x0, a.y0, a.z0)
+    (out / "starts.json").write_text(json.dumps(starts, indent=1))
+    t0 = time.monotonic()
+    total = len(starts) * len(a.models_cfg)
+    with tqdm(total=total, initial=len(done_keys(out / "trials.jsonl")), desc="trials", unit="trial") as bar:
+        for model in a.models_cfg:
+            run_model(a, model, starts, out, bar)
+    results = finish(a, a.models_cfg, out, time.monotonic() - t0)
+    print_table(results)
+    print(f"report: {out / 'report.md'}")
+    return results
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    main(parse_args())
