@@ -97,15 +97,9 @@ services:
     command: ["python", "-m", "services.controller"]
     environment:
       <<: *session-env
-      CONTROLLER_A_REF_PX2: "40000.0"        # A_ref at which FINAL starts, px^2
-      CONTROLLER_KP_LAT_MPS: "1.5"           # lateral P gain, m/s per pad width of error
-      CONTROLLER_KI_LAT_MPS_S: "0.08"        # lateral I gain, m/s per pad width per s
-      CONTROLLER_KPX_MAX_MPS_PER_PX: "0.015" # cap on the effective lateral gain, (m/s)/px
-      CONTROLLER_MAX_LATERAL_MPS: "3.0"      # horizontal speed clip, m/s
-      CONTROLLER_MAX_DESCENT_MPS: "4.0"      # descent rate clip, m/s
-      CONTROLLER_FINAL_DESCENT_MPS: "0.6"    # descent rate in FINAL, m/s
-      CONTROLLER_T_LOST_S: "3.0"             # no valid target this long -> LOST, s
-      CONTROLLER_MAX_RETRIES: "3"            # LOST entries allowed before ABORT
+      # Gains and limits keep the defaults documented in services/controller/core.py
+      # (ControllerConfig); override any with CONTROLLER_<FIELD>, e.g.
+      # CONTROLLER_FINAL_DESCENT_MPS: "0.9"  (see python -m services.controller --help)
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "common.health", "controller", "--timeout", "5"]
