@@ -65,10 +65,12 @@ def random_weather(rng: np.random.Generator) -> tuple[str, Weather]:
 class SampleSource:
     """Draws frames of one regime from a stream of scene seeds."""
 
-    def __init__(self, regime: str, first_seed: int, rng: np.random.Generator, cam: CameraModel = CameraModel()):
-        if regime not in REGIMES:
+    def __init__(self, regime: str, first_seed: int, rng: np.random.Generator, cam: CameraModel = CameraModel(),
+                 altitude_m: tuple[float, float] | None = None):
+        if regime not in REGIMES and altitude_m is None:
             raise ValueError(f"unknown regime {regime!r}; expected one of {tuple(REGIMES)}")
         self.regime, self.rng, self.cam = regime, rng, cam
+        self.altitude_m = altitude_m or REGIMES[regime]
         self.seed, self.used = first_seed - 1, IMAGES_PER_SCENE
         self.renderer = None
 
@@ -85,7 +87,7 @@ class SampleSource:
         r = self._scene()
         rng = self.rng
         negative = rng.random() < NEGATIVE_FRACTION if negative is None else negative
-        lo, hi = REGIMES[self.regime]
+        lo, hi = self.altitude_m
         for _ in range(50):
             pose, h = self._pose(r.scene, lo, hi, negative)
             box = pad_box(r.scene.pad, pose, self.cam, MIN_VISIBLE)

@@ -20,6 +20,7 @@ import argparse
 import copy
 import logging
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -244,8 +245,7 @@ def _save(args, model, cfg, size, crop, history, t_spent, n_train):
     meta = {"expert": args.expert, "epochs": len(history), "batch": args.batch, "crop": crop, "lr": args.lr,
             "optimizer": "SGD nesterov", "seed": args.seed, "train_images": n_train, "data": str(args.data),
             "val": str(args.val), "train_time_s": round(t_spent, 1), "history": history,
-            "command": f"python -m experiments.train_expert --expert {args.expert} --data {args.data} --val {args.val} "
-                       f"--epochs {args.epochs} --out {args.out}"}
+            "command": "python -m experiments.train_expert " + " ".join(sys.argv[1:])}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_weights(args.out, model, cfg, size, meta)
 

@@ -135,6 +135,9 @@ class Renderer:
             self.wall_n[k] = nrm
             self.wall_p[k] = polys[k][0][0]
         self.fine = self.counts >= 12  # curved pad markings and letters: anti-alias them
+        # Plain lists: indexing numpy arrays per polygon costs more than the fill.
+        self._layer_list = self.layers.tolist()
+        self._line_list = [cv2.LINE_AA if f else cv2.LINE_8 for f in self.fine]
         # Radius of each polygon (m), for level of detail.
         # Half the middle extent: a thin road dash or a low wall counts as small.
         self.radius = np.array([np.sort(np.ptp(p[0], axis=0))[1] / 2 for p in polys])
@@ -166,15 +169,17 @@ class Renderer:
         uv[:, 1] = (np.clip(cam.fy * pc[:, 1] / zs + cam.cy, -g, g) * _ONE)
         needs_clip = np.minimum.reduceat(z, self.starts) < _NEAR
         shadow_mask = None
+        layers, colors, lines = self._layer_list, self.colors, self._line_list
         for k, pts in self._visible_runs(pc, uv, needs_clip, np.asarray(pose[:3], float)):
-            if self.layers[k] == 1:
+            layer = layers[k]
+            if layer == 1:
                 shadow_mask = np.zeros(img.shape[:2], np.uint8)
                 cv2.fillPoly(shadow_mask, pts, 255, cv2.LINE_8, SHIFT)
                 continue
-            if shadow_mask is not None and self.layers[k] == 2:
+            if shadow_mask is not None and layer == 2:
                 self._apply_shadows(img, shadow_mask, weather.shadow)  # before anything raised
                 shadow_mask = None
-            cv2.fillPoly(img, pts, self.colors[k], cv2.LINE_AA if self.fine[k] else cv2.LINE_8, SHIFT)
+            cv2.fillPoly(img, pts, colors[k], lines[k], SHIFT)
         if shadow_mask is not None:
             self._apply_shadows(img, shadow_mask, weather.shadow)
         return self._weather(img, weather, float(pose[2]), rng)

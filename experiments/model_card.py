@@ -1,0 +1,99 @@
+"""Write ``weights/MODEL_CARD.md`` from the shipped weights and their evaluations.
+
+    python -m experiments.model_card [--weights-dir weights] [--metrics-dir docs/results/detectors]
+
+Reads each expert's weights file (architecture, training history kept in its
+``meta``) and the ``metrics.json`` files written by
+``experiments.eval_detector`` (``<metrics-dir>/<expert>/metrics.json``), counts
+parameters and FLOPs at the expert's input size, and writes the card.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from detector.expert import load_weights
+
+BANDS = ("0-10", "10-30", "30-60", "60-90", "90-130")
+
+
+def conv_flops(model, size: int) -> int:
+    """Multiply-accumulates x 2 of every convolution for one size x size input."""
+    total = 0
+
+    def hook(mod, inp, out):
+        nonlocal total
+        k = mod.kernel_size[0] * mod.kernel_size[1]
+        total += 2 * out.numel() * (mod.in_channels // mod.groups) * k
+
+    hooks = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+    with torch.inference_mode():
+        model(torch.zeros(1, 3, size, size))
+    for h in hooks:
+        h.remove()
+    return total
+
+
+def metrics_table(metrics: dict[str, dict]) -> list[str]:
+    lines = ["| expert | overall mAP50 | mAP50-95 | " + " | ".join(f"{b} m" for b in BANDS) +
+             " | P | R | decoy FP/100 |", "|---" * (6 + len(BANDS)) + "|"]
+    for name, m in metrics.items():
+        bands = " | ".join(f"{m['bands'][b]['map50']:.3f}" for b in BANDS)
+        lines.append(f"| {name} | {m['overall']['map50']:.3f} | {m['overall']['map50_95']:.3f} | {bands} | "
+                     f"{m['precision']:.3f} | {m['recall']:.3f} | {m['decoy_fp_per_100']:.1f} |")
+    return lines
+
+
+def expert_section(name: str, path: Path) -> list[str]:
+    model, cfg, size, meta = load_weights(path)
+    params = sum(p.numel() for p in model.parameters())
+    flops = conv_flops(model, size)
+    hist = meta.get("history", [])
+    last_val = next((h["val"] for h in reversed(hist) if "val" in h), None)
+    lines = [f"## {name} expert (`{path.name}`, {path.stat().st_size / 1e6:.1f} MB)", "",
+             f"- input {size}x{size}; YOLOv8 layout, width {cfg.width_multiple}, depth {cfg.depth_multiple}, "
+             f"head box/cls channels {cfg.box_channels}/{cfg.cls_channels}, reg_max {cfg.reg_max}, 1 class",
+             f"- {params:,} parameters (batch-norm folded), {flops / 1e9:.2f} GFLOPs per frame at {size}x{size}",
+             f"- trained {meta.get('epochs')} epochs, batch {meta.get('batch')}, {meta.get('optimizer')}, lr "
+             f"{meta.get('lr')}, crops {meta.get('crop')} px, seed {meta.get('seed')}, on {meta.get('train_images')} "
+             f"frames (`{meta.get('data')}`) in {meta.get('train_time_s', 0) / 60:.0f} min",
+             f"- command: `{meta.get('command')}`"]
+    if last_val:
+        lines.append(f"- last validation (`{meta.get('val')}`): mAP50 {last_val['map50']:.3f}, "
+                     f"mAP50-95 {last_val['map50_95']:.3f}")
+    return lines + [""]
+
+
+def main(a) -> Path:
+    metrics = {}
+    for p in sorted(a.metrics_dir.glob("*/metrics.json")):
+        metrics[p.parent.name] = json.loads(p.read_text())
+    out = [*a.preamble.read_text().splitlines(), ""] if a.preamble and a.preamble.exists() else ["# Model card", ""]
+    for name in ("far", "near"):
+        path = a.weights_dir / f"{name}.pt"
+        if path.exists():
+            out += expert_section(name, path)
+    if metrics:
+        out += ["## Held-out test set (rendered from unseen scene seeds; both experts on the same frames)", "",
+                *metrics_table(metrics), "",
+                "Bands are the camera's height above the pad. Pad-free frames (decoy roofs and clutter) count "
+                "against every band, so a false positive on a decoy lowers every band's mAP. P and R at the "
+                "services' operating threshold (0.25), IoU 0.5.", ""]
+    path = a.weights_dir / "MODEL_CARD.md"
+    path.write_text("\n".join(out))
+    return path
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.model_card", description=__doc__.splitlines()[0])
+    p.add_argument("--weights-dir", type=Path, default=Path("weights"))
+    p.add_argument("--metrics-dir", type=Path, default=Path("docs/results/detectors"))
+    p.add_argument("--preamble", type=Path, default=Path("docs/model_card_preamble.md"))
+    return p.parse_args(argv)
+
+
+if __name__ == "__main__":
+    print(main(parse_args()))
