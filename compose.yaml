@@ -87,7 +87,7 @@ services:
       FUSION_GATE: paper        # paper (argmin D_k, L1 to the image centre) | confidence | tracked
       FUSION_SMOOTHING: ma5     # ma5 (moving average over FUSION_WINDOW) | kalman | none
       FUSION_WINDOW: "5"        # N frames of smoothing (paper: 5)
-      FUSION_DEADLINE_S: "0.25" # wall time a frame waits for the slower expert, s
+      FUSION_DEADLINE_S: "1.0"  # wall time a frame waits for the slower expert, s (lock-step; ~0.08 in real time)
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "common.health", "fusion", "--timeout", "5"]

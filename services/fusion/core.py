@@ -60,7 +60,10 @@ class FusionConfig:
     gate: str = "paper"
     smoothing: str = "ma5"
     window: int = 5                   # moving-average length N, frames; >= 1 (paper: 5)
-    deadline_s: float = 0.25          # wall time to wait for the slower expert after the first detections of a frame, s; > 0
+    deadline_s: float = 1.0           # wall time to wait for the slower expert after the first detections of a frame, s; > 0.
+                                      # Lock-step wants patience (a loaded far expert may take 250 ms, and deciding
+                                      # without it would make runs depend on machine speed); in real time use about
+                                      # one frame period (0.08 s at 10 Hz). A dead expert (no liveliness) is never waited for.
     width: int = 448                  # camera frame width, px (image centre c_x = width / 2)
     height: int = 448                 # camera frame height, px (c_y = height / 2)
     reset_after_misses: int = 10      # consecutive frames without a box that clear the smoother, frames; >= 1
