@@ -95,7 +95,7 @@ class ControllerConfig:
     # reference area: FINAL starts at A >= a_ref_px2
     a_ref_px2: float = 40000.0         # A_ref, px^2: a 200x200 px box, 45 % of the 448 px frame width; 5000..150000
     # lateral PI on the normalised error
-    kp_lat_mps: float = 2.5            # m/s per pad width of error; 0.3..3 (above ~3 the body-fixed camera's tilt loop rings close in)
+    kp_lat_mps: float = 2.0            # m/s per pad width of error; 0.3..3 (at 2.5 the Kalman smoother's lag already rings the body-fixed camera's tilt loop)
     ki_lat_mps_s: float = 0.0          # m/s per pad width per second; 0..0.5 (0: the autopilot already holds ground velocity in wind)
     int_lat_max_mps: float = 0.8       # clamp on each axis's integral term, m/s; 0..2
     kpx_max_mps_per_px: float = 0.015  # cap on the effective gain, (m/s)/px, keeps the body-fixed camera's tilt loop stable high up; 0.005..0.02
