@@ -331,6 +331,18 @@ def describe_exit(returncode: int) -> str:
     return f"exited with code {returncode}"
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux for SIGTERM when the launcher dies,
+    so even a ``kill -9`` of the launcher (or of a harness using it) leaves no
+    orphaned services behind. Elsewhere this is a no-op."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _pump(stream, name: str, sink: Sink) -> None:
     """Copy a child's output to the sink line by line until EOF.
 
@@ -373,7 +385,8 @@ class _Process:
         self.popen = subprocess.Popen(
             self.spec.argv, cwd=self.cwd, env=self.environment(),
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            start_new_session=True)  # own process group: signals reach its children too
+            start_new_session=True,  # own process group: signals reach its children too
+            preexec_fn=_die_with_parent)
         self.reader = threading.Thread(target=_pump, args=(self.popen.stdout, self.spec.name, self.sink),
                                        name=f"launch-{self.spec.name}", daemon=True)
         self.reader.start()

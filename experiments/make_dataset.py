@@ -92,6 +92,7 @@ class SampleSource:
             pose, h = self._pose(r.scene, lo, hi, negative)
             box = pad_box(r.scene.pad, pose, self.cam, MIN_VISIBLE)
             partial = box is None and pad_box(r.scene.pad, pose, self.cam, 0.0) is not None
+            partial |= box is not None and pad_hidden(r.scene, pose[:3])
             if (box is None) == negative and not partial:
                 break
         kind, weather = random_weather(rng)
@@ -120,6 +121,29 @@ class SampleSource:
         ground = pad.z if not negative else max(scene.surface_height(cx, cy), pad.z)
         tilt = np.clip(rng.normal(0, np.radians(5), 2), -np.radians(15), np.radians(15))
         return (cx, cy, ground + h, tilt[0], tilt[1], rng.uniform(-np.pi, np.pi)), h
+
+
+def pad_hidden(scene, cam_xyz, samples: int = 9) -> bool:
+    """True when a taller building stands between the camera and part of the pad
+    (the centre or any of a few outline points): such a frame is neither a
+    clean positive nor a negative, so it is drawn again."""
+    pad = scene.pad
+    pts = np.vstack([[pad.x, pad.y, pad.z], pad.outline[:: max(1, len(pad.outline) // (samples - 1))]])
+    b = scene.buildings[scene.buildings[:, 4] > pad.z + 0.05]
+    if not len(b):
+        return False
+    c = np.asarray(cam_xyz, float)
+    for p in pts:
+        d = p - c
+        # Slab test of the segment c + s d (0 < s < 1) against every box [x0,x1]x[y0,y1]x[0,h].
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo = np.stack([(b[:, 0] - c[0]) / d[0], (b[:, 1] - c[1]) / d[1], np.full(len(b), -c[2] / d[2])], 1)
+            hi = np.stack([(b[:, 2] - c[0]) / d[0], (b[:, 3] - c[1]) / d[1], (b[:, 4] - c[2]) / d[2]], 1)
+        t0 = np.nanmax(np.minimum(lo, hi), axis=1)
+        t1 = np.nanmin(np.maximum(lo, hi), axis=1)
+        if ((t0 < t1) & (t1 > 0) & (t0 < 0.999)).any():
+            return True
+    return False
 
 
 def label_line(box, cam: CameraModel) -> str:

@@ -86,10 +86,11 @@ class PadView:
         return np.abs(a - b).sum(-1) > 0.5 * self.contrast
 
     def extent(self, pose) -> tuple[float, float, float, float]:
-        """Measured (u0, u1, v0, v1) edges of the pad in pixels (pixel i spans i-0.5..i+0.5)."""
+        """Measured (u0, u1, v0, v1) edges of the pad in pixels (pixel i spans i..i+1)."""
         v, u = np.nonzero(self.mask(pose))
         assert len(u), f"pad not visible from {pose}"
-        return u.min() - 0.5, u.max() + 0.5, v.min() - 0.5, v.max() + 0.5
+        # Pixel i covers [i, i+1): the pinhole model's and the labels' convention.
+        return u.min(), u.max() + 1.0, v.min(), v.max() + 1.0
 
 
 @functools.lru_cache(maxsize=None)
@@ -256,7 +257,8 @@ def test_edges_stay_sharp_a_metre_above_the_pad(circle, h):
         assert np.abs(np.diff(window)).max() >= 0.5 * abs(step)
         # The 50 % crossing is where the model says.
         frac = (window - outside) / step
-        crossing = e - 8 + np.flatnonzero(np.diff(np.sign(frac - 0.5)))[0] + 0.5
+        # between the centres (i + 0.5 and i + 1.5) of the two pixels it falls between
+        crossing = e - 8 + np.flatnonzero(np.diff(np.sign(frac - 0.5)))[0] + 1.0
         assert crossing == pytest.approx(edge, abs=1.0)
 
 

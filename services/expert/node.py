@@ -70,7 +70,7 @@ class ExpertNode:
             try:
                 det = self.core.update(frame, self.keys.frame)
             except (MessageError, ValueError) as e:  # undecodable JPEG, impossible image
-                self.inbox.drop(self.keys.frame, str(e))
+                self.inbox.drop(self.keys.frame, e.reason if isinstance(e, MessageError) else str(e))
                 continue
             self.pub.put(det.encode())
             self.processed += 1

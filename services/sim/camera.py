@@ -165,8 +165,10 @@ class Renderer:
         zs = np.maximum(z, _NEAR)
         g = 8.0 * max(cam.width, cam.height)  # guard band: fixed point must not overflow
         uv = self._uv  # written in place: the per-polygon views in self._views follow it
-        uv[:, 0] = (np.clip(cam.fx * pc[:, 0] / zs + cam.cx, -g, g) * _ONE)
-        uv[:, 1] = (np.clip(cam.fy * pc[:, 1] / zs + cam.cy, -g, g) * _ONE)
+        # OpenCV puts pixel centres on integers; the pinhole model (and the
+        # labels) put them at +0.5: shift by half a pixel.
+        uv[:, 0] = (np.clip(cam.fx * pc[:, 0] / zs + (cam.cx - 0.5), -g, g) * _ONE)
+        uv[:, 1] = (np.clip(cam.fy * pc[:, 1] / zs + (cam.cy - 0.5), -g, g) * _ONE)
         needs_clip = np.minimum.reduceat(z, self.starts) < _NEAR
         shadow_mask = None
         layers, colors, lines = self._layer_list, self.colors, self._line_list
@@ -240,8 +242,8 @@ class Renderer:
             return None
         cam = self.cam
         g = 8.0 * max(cam.width, cam.height)
-        u = cam.fx * pc[:, 0] / pc[:, 2] + cam.cx
-        v = cam.fy * pc[:, 1] / pc[:, 2] + cam.cy
+        u = cam.fx * pc[:, 0] / pc[:, 2] + (cam.cx - 0.5)
+        v = cam.fy * pc[:, 1] / pc[:, 2] + (cam.cy - 0.5)
         return (np.clip(np.stack([u, v], 1), -g, g) * _ONE).astype(np.int32)
 
     @staticmethod

@@ -1,0 +1,210 @@
+"""An expert service as a real process on a real router.
+
+    python -m services.near_expert --connect <router> --namespace test/exp
+
+The test publishes camera frames on ``test/exp/sim/frame`` the way the sim
+does and reads ``test/exp/expert/near/detections``: a good frame is
+answered with Detections of its seq, in frame pixels; malformed frames
+(wrong size, not msgpack, a JPEG that does not decode) are dropped with a
+log line naming the key and the reason, and the service goes on answering;
+a burst of frames is answered only in part, ending with the newest (the
+subscriber keeps one frame). A missing weights file stops the service at
+start-up with one line naming ``--weights``.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from common.keys import Keys
+from common.messages import Detections, Frame
+from services.sim.camera import CameraModel, Renderer, Weather, pad_box
+from services.sim.scene import make_scene
+from tests.conftest import ROOT, spawn, stop_process
+
+NAMESPACE = "test/exp"
+KEYS = Keys(NAMESPACE)
+READY_S = 60.0  # start-up: torch, the weights, a Zenoh session, on two busy cores
+ANSWER_S = 20.0  # one frame through the detector and back, with margin for load
+LOG_S = 10.0  # a dropped frame's log line reaches the file
+QUIET_S = 2.0  # how long "no answer" is watched for after a bad frame
+SEED = 3  # a trial-range city (never in training); circle_h pad
+CAM = CameraModel()
+
+
+def _pose():
+    """Camera level 15 m above the pad, offset so the pad sits off-centre (frame px != input px)."""
+    pad = make_scene(SEED).pad
+    return pad, (pad.x + 6.0, pad.y - 4.0, pad.z + 15.0, 0.0, 0.0, 0.0)
+
+
+@pytest.fixture(scope="module")
+def scene_frame():
+    """(448x448 RGB image with the pad, the pad's true box in frame px)."""
+    pad, pose = _pose()
+    r = Renderer(make_scene(SEED), CAM, noise_seed=SEED)
+    img = r.render(pose, Weather(), np.random.default_rng(0))
+    truth = pad_box(r.scene.pad, pose, CAM)
+    assert truth is not None
+    return img, truth
+
+
+def frame(img: np.ndarray, seq: int, trial: str = "x") -> bytes:
+    return Frame.from_image(img, seq=seq, t=seq * 0.1, trial=trial, fx=CAM.fx, fy=CAM.fy, cx=CAM.cx,
+                            cy=CAM.cy).encode()
+
+
+def raw_frame(seq: int, width: int, height: int, data: bytes, encoding: str = "rgb8") -> bytes:
+    """A Frame map packed by hand, so it can say anything (Frame.encode would, too; decode checks)."""
+    return msgpack.packb({"v": 1, "seq": seq, "t": seq * 0.1, "trial": "x", "stamp_ns": time.time_ns(),
+                          "width": width, "height": height, "encoding": encoding, "data": data,
+                          "fx": CAM.fx, "fy": CAM.fy, "cx": CAM.cx, "cy": CAM.cy}, use_bin_type=True)
+
+
+def iou(a, b) -> float:
+    ax0, ay0, ax1, ay1 = a[0] - a[2] / 2, a[1] - a[3] / 2, a[0] + a[2] / 2, a[1] + a[3] / 2
+    bx0, by0, bx1, by1 = b[0] - b[2] / 2, b[1] - b[3] / 2, b[0] + b[2] / 2, b[1] + b[3] / 2
+    inter = max(0.0, min(ax1, bx1) - max(ax0, bx0)) * max(0.0, min(ay1, by1) - max(ay0, by0))
+    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
+
+
+class Link:
+    """The sim's side of the expert: a frame publisher and a detections subscriber."""
+
+    def __init__(self, session, proc, log_path):
+        self.proc, self.log_path = proc, log_path
+        self.pub = session.declare_publisher(KEYS.frame, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.sub = session.declare_subscriber(KEYS.detections("near"))
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def drain(self) -> list[Detections]:
+        out = []
+        while (s := self.sub.try_recv()) is not None:
+            out.append(Detections.decode(s.payload.to_bytes(), KEYS.detections("near")))
+        return out
+
+    def collect(self, timeout_s: float, until=None) -> list[Detections]:
+        """Detections arriving within ``timeout_s`` (stops early once ``until(all so far)`` holds)."""
+        got, deadline = [], time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            assert self.proc.poll() is None, f"expert exited with {self.proc.returncode}:\n{self.log()[-3000:]}"
+            got += self.drain()
+            if until is not None and until(got):
+                break
+            time.sleep(0.02)
+        return got
+
+    def answer(self, payload: bytes, seq: int) -> Detections:
+        self.drain()
+        self.pub.put(payload)
+        got = self.collect(ANSWER_S, until=lambda g: any(d.seq == seq for d in g))
+        match = [d for d in got if d.seq == seq]
+        assert match, f"no Detections for seq {seq} within {ANSWER_S} s (got seqs {[d.seq for d in got]}):\n" \
+                      f"{self.log()[-2000:]}"
+        return match[0]
+
+    def wait_log(self, *phrases: str) -> str:
+        """The first log line holding every phrase, waiting up to LOG_S for it."""
+        deadline = time.monotonic() + LOG_S
+        while True:
+            for line in self.log().splitlines():
+                if all(p in line for p in phrases):
+                    return line
+            assert time.monotonic() < deadline, f"no log line with {phrases}:\n{self.log()[-3000:]}"
+            time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def link(router, client, tmp_path_factory):
+    log_path = tmp_path_factory.mktemp("near_expert") / "near_expert.log"
+    proc = spawn(["-m", "services.near_expert", "--connect", router, "--namespace", NAMESPACE], log_path)
+    try:
+        deadline = time.monotonic() + READY_S
+        key = KEYS.alive("near_expert")
+        assert key == "test/exp/alive/near_expert"
+        while not any(r.ok is not None for r in client.liveliness().get(key, timeout=1.0)):
+            assert proc.poll() is None, f"near_expert exited with {proc.returncode}:\n{log_path.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, f"near_expert not alive after {READY_S} s:\n{log_path.read_text()[-3000:]}"
+            time.sleep(0.2)
+        yield Link(client, proc, log_path)
+    finally:
+        stop_process(proc)
+
+
+def test_a_frame_is_answered_with_detections_in_frame_pixels(link, scene_frame):
+    img, truth = scene_frame
+    det = link.answer(frame(img, seq=5), seq=5)
+    assert det.expert == "near" and det.trial == "x" and det.seq == 5 and det.t == pytest.approx(0.5)
+    assert det.input_size == 512 and det.inference_ms > 0
+    assert det.boxes, "no box on a frame that shows the pad 15 m below"
+    best = max(det.boxes, key=lambda b: b[4])
+    # Frame px, not the 512 px network input: a box left in input px would sit ~14 % off
+    # (the pad is off-centre) and be 14 % too large.
+    assert iou(best[:4], truth) >= 0.6, f"best box {np.round(best, 1)} vs pad {np.round(truth, 1)}"
+    assert abs(best[0] - truth[0]) < 0.1 * truth[2] and abs(best[1] - truth[1]) < 0.1 * truth[3]
+    for u, v, w, h, conf in det.boxes:
+        assert 0 <= u <= CAM.width and 0 <= v <= CAM.height and 0 < w <= 1.2 * CAM.width and 0 < h <= 1.2 * CAM.height
+        assert 0.0 <= conf <= 1.0
+
+
+def _bad_inputs(img):
+    jpeg = Frame.from_image(img, encoding="jpeg").data
+    rng = np.random.default_rng(1)
+    return [
+        # (name, payload, seq it claims, phrases of its log line besides the key)
+        ("wrong size", raw_frame(6, 448, 448, img[:100].tobytes()), 6, ("Frame.data", "expected 448x448x3")),
+        ("not msgpack", rng.integers(0, 256, 5000, dtype=np.uint8).tobytes(), None, ("not a msgpack Frame",)),
+        ("corrupt JPEG", raw_frame(8, 448, 448, jpeg[:200] + bytes(rng.integers(0, 256, 3000, dtype=np.uint8)),
+                                   encoding="jpeg"), 8, ("JPEG does not decode",)),
+    ]
+
+
+@pytest.mark.parametrize("which", [0, 1, 2], ids=["wrong-size", "not-msgpack", "corrupt-jpeg"])
+def test_bad_frames_are_dropped_logged_and_the_next_is_answered(link, scene_frame, which):
+    img, _ = scene_frame
+    name, payload, seq, phrases = _bad_inputs(img)[which]
+    link.drain()
+    link.pub.put(payload)
+    line = link.wait_log("dropped", KEYS.frame, *phrases)
+    assert line.count("\n") == 0 and "Traceback" not in link.log()
+    quiet = link.collect(QUIET_S)
+    assert not quiet, f"{name}: got Detections {[d.seq for d in quiet]} for a dropped frame"
+    det = link.answer(frame(img, seq=9), seq=9)  # the service still serves
+    assert det.expert == "near" and det.boxes
+    assert link.proc.poll() is None
+
+
+def test_only_the_newest_frame_is_kept(link, scene_frame):
+    img, _ = scene_frame
+    link.drain()
+    seqs = list(range(20, 25))
+    payloads = [frame(img, seq=s, trial="burst") for s in seqs]
+    for p in payloads:  # back to back, faster than one inference
+        link.pub.put(p)
+    got = link.collect(ANSWER_S, until=lambda g: any(d.seq == seqs[-1] for d in g))
+    got += link.collect(1.0)  # anything still in flight
+    answered = [d.seq for d in got if d.trial == "burst"]
+    assert answered, "no answer to a burst of frames"
+    assert answered[-1] == seqs[-1], f"last answer is seq {answered[-1]}, not the newest frame {seqs[-1]}"
+    assert len(answered) <= 3, f"{len(answered)} of {len(seqs)} frames answered: stale frames were queued ({answered})"
+    assert answered == sorted(set(answered)), f"answers out of order or repeated: {answered}"
+
+
+def test_missing_weights_exit_with_one_line_naming_the_option(router):
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "services.near_expert", "--weights", "/nonexistent.pt",
+                        "--connect", router, "--namespace", NAMESPACE],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, f"expected one line on stderr, got:\n{r.stderr}"
+    assert "--weights" in lines[0] and "/nonexistent.pt" in lines[0], lines[0]
+    assert time.monotonic() - t0 < 120

@@ -1,0 +1,146 @@
+"""The shipped weights (weights/far.pt, weights/near.pt) on frames rendered live.
+
+The frames come from scene seeds below TRIAL_SEEDS_END, the landing trials'
+range, which no dataset split ever renders: the experts have never seen
+these cities. The camera is level over the pad (straight above it or a few
+metres off), in clear weather, at the heights each expert is made for: far
+at 80 and 110 m above the pad, near at 10 and 25 m. The top-confidence box
+must overlap the true pad box with IoU >= 0.7 in every one of these frames.
+
+The files themselves: each loads with its expert's input size (far 832,
+near 512), is under 10 MB, and a missing, corrupt or mismatched file is a
+one-line WeightsError.
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from detector.expert import EXPERT_INPUT_SIZE, Expert, WeightsError, load_weights
+from experiments.make_dataset import TRIAL_SEEDS_END
+from services.sim.camera import CameraModel, Renderer, Weather, pad_box
+from services.sim.scene import make_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+WEIGHTS = {"far": ROOT / "weights" / "far.pt", "near": ROOT / "weights" / "near.pt"}
+MAX_FILE_BYTES = 10 * 1024 * 1024
+MIN_IOU = 0.7
+SEEDS = (3, 11, 42)  # trial-range cities, never rendered for training
+HEIGHTS_M = {"far": (80.0, 110.0), "near": (10.0, 25.0)}  # camera height above the pad's roof
+OFFSETS_M = ((0.0, 0.0), (3.0, -2.0))  # camera straight above the pad, and a few metres off
+PAD_XY = (-80.0, 75.0)
+CAM = CameraModel()
+
+torch.set_num_threads(1)
+
+
+def iou(a, b) -> float:
+    """IoU of two (u, v, w, h) boxes."""
+    ax0, ay0, ax1, ay1 = a[0] - a[2] / 2, a[1] - a[3] / 2, a[0] + a[2] / 2, a[1] + a[3] / 2
+    bx0, by0, bx1, by1 = b[0] - b[2] / 2, b[1] - b[3] / 2, b[0] + b[2] / 2, b[1] + b[3] / 2
+    iw, ih = max(0.0, min(ax1, bx1) - max(ax0, bx0)), max(0.0, min(ay1, by1) - max(ay0, by0))
+    inter = iw * ih
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return inter / union if union > 0 else 0.0
+
+
+@pytest.fixture(scope="module")
+def experts():
+    return {name: Expert(str(path), input_size=None, threads=1) for name, path in WEIGHTS.items()}
+
+
+@pytest.fixture(scope="module")
+def renderers():
+    out = {}
+    for seed in SEEDS:
+        assert seed < TRIAL_SEEDS_END
+        out[seed] = Renderer(make_scene(seed, PAD_XY), CAM, noise_seed=seed)
+    return out
+
+
+@pytest.mark.parametrize("expert", ["far", "near"])
+def test_weights_find_the_pad_in_unseen_cities(expert, experts, renderers):
+    det = experts[expert]
+    misses, results = [], []
+    for seed in SEEDS:
+        r = renderers[seed]
+        pad = r.scene.pad
+        for height in HEIGHTS_M[expert]:
+            for dx, dy in OFFSETS_M:
+                pose = (pad.x + dx, pad.y + dy, pad.z + height, 0.0, 0.0, 0.0)
+                img = r.render(pose, Weather(), np.random.default_rng(seed))
+                truth = pad_box(pad, pose, CAM)
+                assert truth is not None
+                boxes = det.detect(img)
+                where = f"seed {seed} ({pad.style}) {height:.0f} m off ({dx:+.0f}, {dy:+.0f}) m"
+                if len(boxes) == 0:
+                    misses.append(f"{where}: no box (pad at {np.round(truth, 1)})")
+                    continue
+                best = boxes[int(np.argmax(boxes[:, 4]))]
+                score = iou(best[:4], truth)
+                results.append(f"{where}: IoU {score:.2f} conf {best[4]:.2f}")
+                if score < MIN_IOU:
+                    misses.append(f"{where}: top box {np.round(best, 2)} vs pad {np.round(truth, 1)}, IoU {score:.2f}")
+    print(f"\n{expert} ({WEIGHTS[expert].name}, meta {det.meta.get('epochs')} epochs):\n  " + "\n  ".join(results))
+    assert not misses, f"{expert} expert misses the pad (IoU < {MIN_IOU}) in:\n  " + "\n  ".join(misses)
+
+
+@pytest.mark.parametrize("expert", ["far", "near"])
+def test_shipped_files_input_size_and_size(expert):
+    path = WEIGHTS[expert]
+    assert path.is_file(), f"{path} is missing"
+    assert path.stat().st_size < MAX_FILE_BYTES, f"{path}: {path.stat().st_size} bytes, want < 10 MB"
+    _, _, input_size, _ = load_weights(path)
+    assert input_size == EXPERT_INPUT_SIZE[expert] == {"far": 832, "near": 512}[expert]
+    assert Expert(str(path), input_size=None, threads=1).input_size == input_size
+
+
+def _payload(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _save(payload: dict, path: Path) -> Path:
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+def bad_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    """kind -> (file, a phrase its WeightsError must contain)."""
+    rng = np.random.default_rng(0)
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(rng.integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(WEIGHTS["near"].read_bytes()[:20000])
+    reshaped = _payload(WEIGHTS["near"])
+    name = next(k for k, v in reshaped["state_dict"].items() if v.ndim == 4)
+    v = reshaped["state_dict"][name]
+    reshaped["state_dict"][name] = torch.zeros((v.shape[0] + 3, *v.shape[1:]), dtype=v.dtype)
+    swapped = _payload(WEIGHTS["far"])  # far's architecture, near's tensors: another model's file
+    swapped["state_dict"] = _payload(WEIGHTS["near"])["state_dict"]
+    return {
+        "missing": (tmp_path / "nope.pt", "not found"),
+        "corrupt": (corrupt, "not a readable torch weights file"),
+        "truncated": (truncated, "not a readable torch weights file"),
+        "wrong shape": (_save(reshaped, tmp_path / "reshaped.pt"), "does not match the architecture"),
+        "other architecture": (_save(swapped, tmp_path / "swapped.pt"), "does not match the architecture"),
+        "not a weights dict": (_save({"format": "yolo", "version": 1}, tmp_path / "other.pt"), "wrong format"),
+    }
+
+
+@pytest.mark.parametrize("kind", ["missing", "corrupt", "truncated", "wrong shape", "other architecture",
+                                  "not a weights dict"])
+def test_bad_weight_files_raise_one_line_weights_error(kind, tmp_path):
+    path, phrase = bad_files(tmp_path)[kind]
+    for load in (lambda: load_weights(path), lambda: Expert(str(path), input_size=None, threads=1)):
+        with pytest.raises(WeightsError) as err:
+            load()
+        text = str(err.value)
+        assert "\n" not in text.strip(), f"{kind}: message spans lines: {text!r}"
+        assert phrase in text and str(path) in text, f"{kind}: {text!r}"
+        assert len(text) < 400, f"{kind}: message too long ({len(text)} chars): {text!r}"
