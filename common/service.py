@@ -7,6 +7,7 @@ wrapped by a thin shell; these are the shell's helpers.
 from __future__ import annotations
 
 import logging
+import re
 import signal
 import threading
 from collections import Counter
@@ -15,14 +16,16 @@ from typing import Generic, TypeVar
 from common.messages import Message, MessageError
 
 T = TypeVar("T")
+_DIGITS = re.compile(r"[-+]?\d[\d.e+-]*")
 M = TypeVar("M", bound=Message)
 
 
 class Inbox:
     """Decodes payloads, drops bad ones with a log line, and counts them.
 
-    The first drop for each (key, reason kind) is logged at WARNING, later
-    ones at DEBUG, so a flood of garbage cannot flood the log.
+    The first drop for each (key, kind of reason: the reason with its numbers
+    masked) is logged at WARNING, later ones at DEBUG, so a flood of garbage
+    cannot flood the log.
     """
 
     def __init__(self, log: logging.Logger):
@@ -43,7 +46,7 @@ class Inbox:
         with self._lock:
             self.dropped += 1
             self.by_key[key] += 1
-            kind = reason.split(":")[0]
+            kind = _DIGITS.sub("N", reason)  # one warning per kind of fault, whatever its numbers
             first = (key, kind) not in self._seen
             self._seen.add((key, kind))
         level = logging.WARNING if first else logging.DEBUG
