@@ -136,7 +136,7 @@ def main(a) -> int:
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.latency", description=__doc__.splitlines()[0])
     p.add_argument("--start", type=floats(3, "--start"), default=[-72.0, 68.0, 80.0], help="start X,Y,Z, m")
-    p.add_argument("--scene-seed", type=int, default=7)
+    p.add_argument("--scene-seed", type=int, default=0)
     p.add_argument("--time-limit-s", type=float, default=150.0)
     return p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
 

@@ -28,7 +28,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--start", type=floats(3, "--start"), required=True, help="start X,Y,Z in the world frame, m")
     p.add_argument("--yaw-deg", type=float, default=0.0, help="start heading, deg from +x (east), CCW")
     p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0], help="pad centre X,Y, m")
-    p.add_argument("--scene-seed", type=int, default=7, help="city seed (default 7)")
+    p.add_argument("--scene-seed", type=int, default=0, help="city seed (default 0; 0..9999 are never used for training)")
     p.add_argument("--wind", type=non_negative("--wind"), default=0.0, help="steady wind, m/s")
     p.add_argument("--gust", type=non_negative("--gust"), default=0.0, help="turbulence intensity, m/s")
     p.add_argument("--weather", choices=WEATHERS, default="clear")

@@ -118,7 +118,7 @@ def parse_args(argv=None):
     p.add_argument("--model", choices=("dual", "near", "far"), default="dual")
     p.add_argument("--start", type=floats(3, "--start"), required=True, help="X,Y,Z, m")
     p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0])
-    p.add_argument("--scene-seed", type=int, default=7)
+    p.add_argument("--scene-seed", type=int, default=0)
     p.add_argument("--wind", type=float, default=0.0)
     p.add_argument("--gate", default="paper", choices=("paper", "confidence", "tracked"))
     p.add_argument("--smoothing", default="ma5", choices=("ma5", "kalman", "none"))

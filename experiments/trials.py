@@ -149,7 +149,7 @@ def parse_args(argv=None):
     p.add_argument("--out", type=Path, default=Path("runs/paper"))
     p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
     p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0], help="pad centre X,Y, m")
-    p.add_argument("--scene-seed", type=int, default=7, help="city seed (0..9999: never seen in training)")
+    p.add_argument("--scene-seed", type=int, default=0, help="city seed (0..9999: never seen in training)")
     p.add_argument("--x0", type=interval("--x0"), default=[-95.0, -65.0], help="start x range A,B, m")
     p.add_argument("--y0", type=interval("--y0"), default=[60.0, 90.0], help="start y range A,B, m")
     p.add_argument("--z0", default="70,80,90,110", help="start altitudes, comma-separated, m")

@@ -2,7 +2,7 @@
 
 - dual, through a router and every service as its own process
   (:class:`experiments.runner.LandingRunner`, wired by compose.yaml), from
-  (-70, 65, 40) over scene 7: touches down within 1.5 m of the pad at (-80, 75);
+  (-70, 65, 40) over scene 3: touches down within 1.5 m of the pad at (-80, 75);
 - near only from 110 m above the pad: whatever it does, the trial ends with a
   clear outcome (a touchdown or a failure Event) within a wall-time bound; the
   outcome is printed and recorded, not judged (the paper's near expert lost
@@ -12,8 +12,12 @@
   oracle) flown from the same start relative to the pad with the pad at
   (-80, 75) and at (-60, 95) lands next to each pad.
 
-Starts are low (40-42 m, 15-17 m above the pad's 25.5 m roof) to bound the
-run time, except the near-only 110 m start, whose sim time limit bounds it.
+Starts are low (40-42 m, about 23 m above the pad's 16.7 m roof in scene 3)
+to bound the run time, except the near-only 110 m start, whose sim time limit
+bounds it. Scene 3 (a trial seed, never seen in training) because the issue's
+start (-70, 65, 40) must see the pad: in a city whose pad roof is 25-28 m
+high (seeds 0, 7, 11) it is 12-14 m above the roof and 14 m to the side, with
+the pad at or beyond the edge of the 90 deg view.
 """
 from __future__ import annotations
 
@@ -30,7 +34,7 @@ from experiments.runner import TERMINAL, LandingRunner, ModelConfig, result_dict
 from services.fusion.core import FusionConfig
 from tests.conftest import ROOT
 
-SCENE_SEED = 7
+SCENE_SEED = 3
 PAD = (-80.0, 75.0)
 MAX_ERROR_M = 1.5
 DUAL_START = (-70.0, 65.0, 40.0)
