@@ -188,9 +188,12 @@ def test_final_continues_lateral_correction_and_holds_it_decaying_when_the_pad_o
     r.to_descend(w=big, h=big)
     r.step(w=big, h=big)
     assert r.c.state == FINAL
-    cmd = r.step(u=260.0, w=400.0, h=400.0)  # pad right, nearly filling the frame
+    cmd = r.step(u=250.0, w=230.0, h=230.0)  # pad right, half the frame: still trusted
     assert cmd.vy < 0 and cmd.vz == -cfg.final_descent_mps
     held = cmd.vy
+    # A box past final_trust_frac of the frame is a clipped close-up: ignored, descend blind.
+    blind = r.step(u=400.0, w=400.0, h=400.0)
+    assert r.c.state == FINAL and held < blind.vy < 0 and blind.vz == -cfg.final_descent_mps
     lost = r.steps(100, valid=False)        # 10 s: the pad overflows the frame
     assert r.c.state == FINAL and all(c.vz == -cfg.final_descent_mps for c in lost)
     assert held < lost[0].vy < 0 and abs(lost[-1].vy) < 0.01 * abs(held)

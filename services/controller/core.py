@@ -120,6 +120,7 @@ class ControllerConfig:
     gap_hold_tau_s: float = 0.5        # during a short gap the last lateral command decays with this time constant, s
     final_hold_tau_s: float = 1.5      # in FINAL without target the last lateral command decays with this, s
     final_blind_frac: float = 0.7      # FINAL keeps descending blind if the last box side was >= this fraction of the frame width; 0..1
+    final_trust_frac: float = 0.55     # in FINAL, boxes this large (side / frame width) are no longer trusted: descend blind, 0..1
     lost_hover_s: float = 2.0          # LOST hovers this long before climbing, s; >= 0
     lost_climb_mps: float = 0.5        # LOST climb rate, m/s; 0..2
     lost_timeout_s: float = 20.0       # a LOST episode longer than this -> ABORT, s; > lost_hover_s
@@ -240,6 +241,7 @@ class Controller:
         self._last_size_frac = 0.0    # last box side / frame width
         self._valid_run = 0           # consecutive valid targets
         self._aligned_run = 0         # consecutive aligned targets
+        self._blind = False           # FINAL: the pad filled the frame, lateral boxes ignored
 
     # -- the step -----------------------------------------------------------
 
@@ -350,9 +352,21 @@ class Controller:
         s = self._state_now
         if s is not None and s.on_ground:
             return 0.0, 0.0, -c.final_descent_mps
+        if m is not None and (self._blind or m.size_px >= c.final_trust_frac * m.width_px):
+            # The pad is about to overflow the frame: its box no longer says where
+            # the pad's centre is (clipped, or a close-up the detector guesses at).
+            # From here on descend blind, holding the last good correction.
+            if not self._blind:
+                log.info("final: box %.0f px >= %.0f%% of the frame; descending blind", m.size_px,
+                         100 * c.final_trust_frac)
+            self._blind = True
+            m = None
         if m is not None:
             vx, vy = self._lateral(m)
             return vx, vy, (0.0 if m.norm_err > c.final_stop_tol else -c.final_descent_mps)
+        if self._blind:
+            vx, vy = self._decay_held(c.final_hold_tau_s)
+            return vx, vy, -c.final_descent_mps
         if self._last_size_frac < c.final_blind_frac and self._lost_for() > c.t_lost_s:
             self._switch_to(LOST, f"no target for {self._lost_for():.1f} s in final while the pad was small")
             return 0.0, 0.0, 0.0
