@@ -60,7 +60,7 @@ def expert_section(name: str, path: Path) -> list[str]:
              f"- trained {meta.get('epochs')} epochs, batch {meta.get('batch')}, {meta.get('optimizer')}, lr "
              f"{meta.get('lr')}, crops {meta.get('crop')} px, seed {meta.get('seed')}, on {meta.get('train_images')} "
              f"frames (`{meta.get('data')}`) in {meta.get('train_time_s', 0) / 60:.0f} min",
-             f"- command: `{meta.get('command')}`"]
+             f"- command recorded in the file: `{meta.get('command')}` (the exact commands are listed above)"]
     if last_val:
         lines.append(f"- last validation (`{meta.get('val')}`): mAP50 {last_val['map50']:.3f}, "
                      f"mAP50-95 {last_val['map50_95']:.3f}")
