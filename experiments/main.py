@@ -2,10 +2,16 @@
 
 Equivalent to::
 
-    python -m experiments.trials --models dual,near,far --trials 10 --seed 0 --out runs/paper --resume --video 0
+    python -m experiments.trials --models dual,near,far --trials 10 --seed 0 --out runs/paper --resume --video 0 \
+        --time-limit-s 90
 
 ``--resume`` makes a second ``make run`` continue (or just re-report) the
-same run instead of starting over. Extra arguments are passed on, e.g.
+same run instead of starting over. The time limit is 90 s of flight instead
+of the protocol's 300 s so that the run fits in about 20 minutes on two
+cores: every landing that succeeds here takes under 60 s, and a far-only
+flight that hunts up and down over the pad would otherwise cost 3.5 minutes
+of wall time for each 300 s of failure. Pass ``--time-limit-s 300`` for the
+full protocol. Extra arguments are passed on, e.g.
 ``python -m experiments.main --trials 100 --out runs/paper100``.
 """
 from __future__ import annotations
@@ -16,7 +22,7 @@ import sys
 from experiments import trials
 
 DEFAULTS = ["--models", "dual,near,far", "--trials", "10", "--seed", "0", "--out", "runs/paper", "--resume",
-            "--video", "0"]
+            "--video", "0", "--time-limit-s", "90"]
 
 
 def main(argv: list[str]) -> None:
