@@ -21,6 +21,7 @@ import pytest
 import torch
 
 from detector.expert import EXPERT_INPUT_SIZE, Expert, WeightsError, load_weights
+from experiments.coco import iou
 from experiments.make_dataset import TRIAL_SEEDS_END
 from services.sim.camera import CameraModel, Renderer, Weather, pad_box
 from services.sim.scene import make_scene
@@ -38,14 +39,6 @@ CAM = CameraModel()
 torch.set_num_threads(1)
 
 
-def iou(a, b) -> float:
-    """IoU of two (u, v, w, h) boxes."""
-    ax0, ay0, ax1, ay1 = a[0] - a[2] / 2, a[1] - a[3] / 2, a[0] + a[2] / 2, a[1] + a[3] / 2
-    bx0, by0, bx1, by1 = b[0] - b[2] / 2, b[1] - b[3] / 2, b[0] + b[2] / 2, b[1] + b[3] / 2
-    iw, ih = max(0.0, min(ax1, bx1) - max(ax0, bx0)), max(0.0, min(ay1, by1) - max(ay0, by0))
-    inter = iw * ih
-    union = a[2] * a[3] + b[2] * b[3] - inter
-    return inter / union if union > 0 else 0.0
 
 
 @pytest.fixture(scope="module")
