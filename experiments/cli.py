@@ -74,3 +74,15 @@ def positive_int(name: str):
             raise argparse.ArgumentTypeError(f"{name}: must be a positive integer, got {text}")
         return v
     return parse
+
+
+def positive_float(name: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{name}: must be a finite number > 0, got {text}")
+        return v
+    return parse

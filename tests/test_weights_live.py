@@ -70,22 +70,21 @@ def test_weights_find_the_pad_in_unseen_cities(expert, height, experts, renderer
     for seed in SEEDS:
         r = renderers[seed]
         pad = r.scene.pad
-        for height in (height,):
-            for dx, dy in OFFSETS_M:
-                pose = (pad.x + dx, pad.y + dy, pad.z + height, 0.0, 0.0, 0.0)
-                img = r.render(pose, Weather(), np.random.default_rng(seed))
-                truth = pad_box(pad, pose, CAM)
-                assert truth is not None
-                boxes = det.detect(img)
-                where = f"seed {seed} ({pad.style}) {height:.0f} m off ({dx:+.0f}, {dy:+.0f}) m"
-                if len(boxes) == 0:
-                    misses.append(f"{where}: no box (pad at {np.round(truth, 1)})")
-                    continue
-                best = boxes[int(np.argmax(boxes[:, 4]))]
-                score = iou(best[:4], truth)
-                results.append(f"{where}: IoU {score:.2f} conf {best[4]:.2f}")
-                if score < MIN_IOU:
-                    misses.append(f"{where}: top box {np.round(best, 2)} vs pad {np.round(truth, 1)}, IoU {score:.2f}")
+        for dx, dy in OFFSETS_M:
+            pose = (pad.x + dx, pad.y + dy, pad.z + height, 0.0, 0.0, 0.0)
+            img = r.render(pose, Weather(), np.random.default_rng(seed))
+            truth = pad_box(pad, pose, CAM)
+            assert truth is not None
+            boxes = det.detect(img)
+            where = f"seed {seed} ({pad.style}) {height:.0f} m off ({dx:+.0f}, {dy:+.0f}) m"
+            if len(boxes) == 0:
+                misses.append(f"{where}: no box (pad at {np.round(truth, 1)})")
+                continue
+            best = boxes[int(np.argmax(boxes[:, 4]))]
+            score = iou(best[:4], truth)
+            results.append(f"{where}: IoU {score:.2f} conf {best[4]:.2f}")
+            if score < MIN_IOU:
+                misses.append(f"{where}: top box {np.round(best, 2)} vs pad {np.round(truth, 1)}, IoU {score:.2f}")
     print(f"\n{expert} ({WEIGHTS[expert].name}, meta {det.meta.get('epochs')} epochs):\n  " + "\n  ".join(results))
     assert not misses, f"{expert} expert misses the pad (IoU < {MIN_IOU}) in:\n  " + "\n  ".join(misses)
 
