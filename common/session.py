@@ -68,6 +68,17 @@ def add_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return parser
 
 
+def parse_checked(parser: argparse.ArgumentParser, build_config, argv=None) -> argparse.Namespace:
+    """Parse ``argv`` and build the service's config from it once, so a
+    cross-field error (a ``ValueError`` of the config) exits like argparse's."""
+    args = parser.parse_args(argv)
+    try:
+        build_config(args)
+    except ValueError as e:
+        parser.error(str(e))
+    return args
+
+
 def setup_logging(level: str, name: str) -> None:
     logging.basicConfig(level=level, format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s")
 

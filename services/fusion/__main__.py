@@ -23,7 +23,7 @@ import zenoh
 from common.keys import EXPERTS, Keys
 from common.messages import Detections, Event, Target
 from common.service import Inbox, payload_bytes, stop_on_signals
-from common.session import add_args, config_from_args, keys_from_args, open_session, setup_logging
+from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
 from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
 from services.fusion.gates import GATES
 
@@ -100,13 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Parse and check the options as one FusionConfig (its errors exit like argparse's)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        config_from(args)
-    except ValueError as e:
-        parser.error(str(e))
-    return args
+    return parse_checked(build_parser(), config_from, argv)
 
 
 def config_from(args: argparse.Namespace) -> FusionConfig:
