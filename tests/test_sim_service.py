@@ -47,6 +47,7 @@ class Link:
         self.session = session
         self.subs = {name: session.declare_subscriber(getattr(KEYS, name)) for name in ("state", "frame", "event")}
         self.cmd = session.declare_publisher(KEYS.cmd)
+        self.pending: list[Frame] = []  # frames polled while waiting for an event
         self.states: dict[tuple[str, int], VehicleState] = {}
         self.events: list[Event] = []
 
@@ -55,6 +56,7 @@ class Link:
             _samples(sub)
         self.states.clear()
         self.events.clear()
+        self.pending = []
 
     def poll(self) -> list[Frame]:
         """Collect states and events; return the frames that arrived."""
@@ -63,7 +65,8 @@ class Link:
             self.states[(st.trial, st.seq)] = st
         for s in _samples(self.subs["event"]):
             self.events.append(Event.decode(s.payload.to_bytes(), KEYS.event))
-        return [Frame.decode(s.payload.to_bytes(), KEYS.frame) for s in _samples(self.subs["frame"])]
+        kept, self.pending = self.pending, []
+        return kept + [Frame.decode(s.payload.to_bytes(), KEYS.frame) for s in _samples(self.subs["frame"])]
 
     def reset(self, payload: bytes) -> ResetReply:
         replies = [r for r in self.session.get(KEYS.reset, payload=payload, timeout=REPLY_S)]
@@ -82,7 +85,9 @@ class Link:
         raise AssertionError(f"timed out after {timeout_s} s; events so far: {[e.kind for e in self.events]}")
 
     def event(self, kind: str, trial: str, timeout_s: float) -> Event:
-        def found(_frames):
+        """Wait for an event; frames that arrive meanwhile are kept for the next ``wait``."""
+        def found(frames):
+            self.pending += frames
             return next((e for e in self.events if e.kind == kind and e.trial == trial), None)
         return self.wait(found, timeout_s)
 
