@@ -461,15 +461,23 @@ class Stack:
         namespace: AAV_NAMESPACE for every service.
         log_sink: callable(name, line), or a text stream or a file path that
             gets ``[name] line`` lines; default sys.stdout.
+        router: True runs compose's router; False joins one that already
+            listens on 127.0.0.1:``port`` (several vehicles, one router).
     """
 
     def __init__(self, compose_path: str | os.PathLike = "compose.yaml", *, port: int | None = None,
                  env: Mapping[str, str] | None = None, only: Iterable[str] | None = None,
-                 namespace: str | None = None, log_sink: Sink | TextIO | str | os.PathLike | None = None):
+                 namespace: str | None = None, log_sink: Sink | TextIO | str | os.PathLike | None = None,
+                 router: bool = True):
         self.compose_path = Path(compose_path).resolve()
         compose = load_compose(self.compose_path)
+        if not router and port is None:
+            raise ValueError("Stack(router=False) needs the port of the running router")
         self.specs, self.port = build_specs(compose, self.compose_path.parent, port=port, env=env,
                                             only=only, namespace=namespace)
+        self.owns_router = router
+        if not router:
+            self.specs = [s for s in self.specs if not s.router]
         # A path is opened here and closed by stop(); streams and callables are the caller's.
         self._log_file = open(log_sink, "a", encoding="utf-8") if isinstance(log_sink, (str, os.PathLike)) else None
         sink = make_sink(self._log_file or log_sink)
@@ -487,19 +495,25 @@ class Stack:
         return f"tcp/{LOCALHOST}:{self.port}"
 
     @property
-    def router(self) -> str:
-        return self.specs[0].name
+    def router(self) -> str | None:
+        """The router's service name; None when the stack joins a router it does not run."""
+        return self.specs[0].name if self.owns_router else None
 
     @property
     def names(self) -> list[str]:
-        """Every process of the stack, the router first."""
+        """Every process of the stack, the router first (when it runs one)."""
         return [s.name for s in self.specs]
+
+    @property
+    def services(self) -> list[str]:
+        """The processes other than the router."""
+        return [s.name for s in self.specs if not s.router]
 
     @property
     def namespace(self) -> str:
         """The AAV_NAMESPACE the services run under."""
-        for spec in self.specs[1:]:
-            if "AAV_NAMESPACE" in spec.env:
+        for spec in self.specs:
+            if not spec.router and "AAV_NAMESPACE" in spec.env:
                 return spec.env["AAV_NAMESPACE"]
         return os.environ.get("AAV_NAMESPACE", DEFAULT_NAMESPACE)
 
@@ -509,23 +523,40 @@ class Stack:
         """Start the router, wait until it accepts TCP, then start the rest."""
         if self._started:
             raise RuntimeError("stack already started")
-        if port_in_use(self.port):
+        if self.owns_router and port_in_use(self.port):
             raise RuntimeError(f"port {self.port} is already in use; pass another port (--port)")
+        if not self.owns_router and not port_in_use(self.port):
+            raise RuntimeError(f"no router listens on port {self.port} (Stack(router=False) joins a running one)")
         self._started = True
         atexit.register(self.stop)  # no orphans even if the caller forgets stop()
+        # Every child is spawned by the monitor thread, which lives as long as the
+        # stack: Linux's parent-death signal fires when the *thread* that forked a
+        # child ends, so children forked by a short-lived caller thread would die with it.
+        ready = threading.Event()
+        failure: list[BaseException] = []
+        self._monitor = threading.Thread(target=self._run, args=(ready, failure), name="launch-monitor", daemon=True)
+        self._monitor.start()
+        ready.wait()
+        if failure:
+            self.stop()
+            raise failure[0]
+        return self
+
+    def _run(self, ready: threading.Event, failure: list) -> None:
         try:
             with self._lock:
-                router = self._procs[self.router]
-                router.spawn()
-                wait_for_tcp(self.port, router, ROUTER_READY_S)
-                for name in self.names[1:]:
+                if self.owns_router:
+                    router = self._procs[self.router]
+                    router.spawn()
+                    wait_for_tcp(self.port, router, ROUTER_READY_S)
+                for name in self.services:
                     self._procs[name].spawn()
-        except BaseException:
-            self.stop()
-            raise
-        self._monitor = threading.Thread(target=self._supervise, name="launch-monitor", daemon=True)
-        self._monitor.start()
-        return self
+        except BaseException as e:  # noqa: BLE001 - handed to start(), which raises it
+            failure.append(e)
+            return
+        finally:
+            ready.set()
+        self._supervise()
 
     def stop(self) -> None:
         """Stop every process: services first, then the router. Idempotent."""
@@ -536,9 +567,9 @@ class Stack:
         if self._monitor is not None:
             self._monitor.join()
         with self._lock:
-            services = [self._procs[n] for n in self.names[1:]]
-            _terminate_all(services)
-            _terminate_all([self._procs[self.router]])
+            _terminate_all([self._procs[n] for n in self.services])
+            if self.owns_router:
+                _terminate_all([self._procs[self.router]])
             for p in self._procs.values():
                 p.state = "stopped"
         if self._log_file is not None:
@@ -574,11 +605,11 @@ class Stack:
             self._process(name).kill()
 
     def restart(self, name: str) -> None:
-        """Stop a process gracefully and start it again now (not a crash)."""
+        """Stop a process gracefully and have it started again at once (not a crash)."""
         with self._lock:
             p = self._process(name)
             p.terminate()
-            p.spawn()
+            p.state, p.next_start = "waiting", 0.0  # the monitor thread spawns it (see start())
 
     def _process(self, name: str) -> _Process:
         if not self._started or self._stopping.is_set():
@@ -704,7 +735,7 @@ def main(argv=None) -> int:
     try:
         stack.start()
         log.info("stack up: router at %s, namespace %s, services %s",
-                 stack.endpoint, stack.namespace, ", ".join(stack.names[1:]) or "none")
+                 stack.endpoint, stack.namespace, ", ".join(stack.services) or "none")
         while not stop.wait(0.5):
             if stack.finished():
                 log.error("every process has exited and none will restart")

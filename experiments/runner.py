@@ -23,7 +23,7 @@ from common.launch import Stack, free_port
 from common.keys import EXPERTS
 from common.messages import (Detections, Event, Frame, MessageError, ResetReply, ResetRequest, Target, VehicleState,
                              VelocityCommand)
-from common.session import make_config, open_session
+from common.session import harness_login, make_config, open_session
 
 log = logging.getLogger("runner")
 
@@ -162,24 +162,35 @@ class LandingRunner:
     """A running stack for one model configuration, flying trials on demand."""
 
     def __init__(self, model: ModelConfig, *, compose: str | Path = "compose.yaml", namespace: str | None = None,
-                 log_path: Path | None = None, extra_env: dict | None = None, ready_timeout_s: float = 120.0):
+                 log_path: Path | None = None, extra_env: dict | None = None, ready_timeout_s: float = 120.0,
+                 router_port: int | None = None):
+        """``router_port``: join the router already listening on that local
+        port (several vehicles, one router); None starts the stack's own."""
         self.model = model
         self.namespace = namespace or f"trials/{model.name}"
         self.keys = Keys(self.namespace)
         env = {**model.env(), **(extra_env or {})}
         self._log_file = open(log_path, "a") if log_path else None
-        sink = (lambda name, line: (self._log_file.write(f"[{name}] {line}\n"), self._log_file.flush())) \
-            if self._log_file else (lambda name, line: None)
-        self.stack = Stack(compose, port=free_port(), env=env, only=SERVICES[model.mode], namespace=self.namespace,
-                           log_sink=sink)
+        self._log_lock = threading.Lock()  # one reader thread per child writes here
+        # Runners sharing a router (and a log file, appended line by line) name their namespace.
+        self._prefix = f"{self.namespace} " if router_port is not None else ""
+        sink = self._write_log if self._log_file else (lambda name, line: None)
+        self.stack = Stack(compose, port=free_port() if router_port is None else router_port, env=env,
+                           only=SERVICES[model.mode], namespace=self.namespace, log_sink=sink,
+                           router=router_port is None)
         self.stack.start()
         try:
-            self.session = open_session(make_config("client", [self.stack.endpoint]), max_wait_s=30)
+            self.session = open_session(make_config("client", [self.stack.endpoint], **harness_login()), max_wait_s=30)
             self._subscribe()
             self._wait_ready(SERVICES[model.mode], ready_timeout_s)
         except BaseException:
             self.stack.stop()
             raise
+
+    def _write_log(self, name: str, line: str) -> None:
+        with self._log_lock:
+            self._log_file.write(f"[{self._prefix}{name}] {line}\n")
+            self._log_file.flush()
 
     def _subscribe(self) -> None:
         self.rec: _Recorder | None = None

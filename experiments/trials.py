@@ -7,6 +7,11 @@ z0 from --z0 with every altitude present when there are enough trials, a
 random heading) and flown by every model through the real stack (router and
 service processes from compose.yaml, lock-step), so errors are paired.
 
+``--parallel N`` flies N trials at once: N vehicles, each its own stack of
+services in its own namespace (``{--namespace}/{model}/w{i}``), all on one
+router. In lock-step a trial's result does not depend on N (the seed fixes
+everything; wall time does not enter the loop).
+
 Models are a comma-separated list of ``dual``, ``near``, ``far`` or named
 configurations ``NAME=MODE[:GATE[:SMOOTHING]]`` (e.g.
 ``dual-tracked=dual:tracked:kalman``); ``--gate``/``--smoothing`` are the
@@ -24,13 +29,16 @@ import argparse
 import json
 import logging
 import math
+import queue
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from common.launch import Stack, free_port
 from common.messages import WEATHERS, ResetRequest
 from experiments import stats
 from experiments.cli import floats, interval, join_negative_values, non_negative, positive_int
@@ -39,6 +47,7 @@ from experiments.runner import MODELS, LandingRunner, ModelConfig, result_dict
 
 log = logging.getLogger("trials")
 
+COMPOSE = Path(__file__).resolve().parents[1] / "compose.yaml"
 GATES = ("paper", "confidence", "tracked")
 SMOOTHINGS = ("ma5", "kalman", "none")
 
@@ -84,28 +93,64 @@ def done_keys(path: Path) -> set[tuple[str, str]]:
     return {(r["trial"], r["model"]) for r in stats.load_rows(path)} if path.exists() else set()
 
 
-def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm) -> None:
-    """Fly every start not yet in trials.jsonl with one stack for ``model``."""
+def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, router_port: int) -> None:
+    """Fly every start not yet in trials.jsonl for ``model``: ``a.parallel``
+    vehicles (one stack each, namespace ``{ns}/{model}/w{i}``) on one router
+    take the starts in turn."""
     done = done_keys(out / "trials.jsonl")
-    todo = [s for s in starts if (s["trial"], model.name) not in done]
-    if not todo:
+    todo = queue.Queue()
+    for s in starts:
+        if (s["trial"], model.name) not in done:
+            todo.put(s)
+    n = min(a.parallel, todo.qsize())
+    if n == 0:
         return
-    video = {f"t{a.video:03d}"} if a.video is not None else set()
-    with LandingRunner(model, namespace=f"{a.namespace}/{model.name}", log_path=out / "services.log") as runner:
-        for s in todo:
-            frames_dir = out / "frames" / model.name / s["trial"] if s["trial"] in video else None
-            r = runner.fly(request(a, s), record_frames=frames_dir)
-            row = result_dict(r, with_track=False)
-            track_file = Path("tracks") / f"{model.name}_{s['trial']}.json"
-            (out / track_file).write_text(json.dumps(r.track))
-            row.update(index=s["index"], z0=s["z"], helipad=list(a.helipad), track_file=str(track_file),
-                       stat_error_m=stats.stat_error({**row, "error_m": r.error_m}))
-            with open(out / "trials.jsonl", "a") as f:
-                f.write(json.dumps(row) + "\n")
-                f.flush()
-            bar.update(1)
-            tqdm.write(f"{model.name:>8} {s['trial']} z0={s['z']:.0f}: {r.outcome:9s} error {r.error_m:6.2f} m "
-                       f"in {r.sim_time_s:5.1f} s sim / {r.wall_time_s:5.1f} s wall; chosen {r.selections}")
+    write_lock = threading.Lock()
+    failed = threading.Event()  # one worker's error stops the others after their trial in flight
+    errors: list[BaseException] = []
+
+    def worker(w: int) -> None:
+        try:
+            with LandingRunner(model, namespace=f"{a.namespace}/{model.name}/w{w}", log_path=out / "services.log",
+                               router_port=router_port) as runner:
+                while not failed.is_set():
+                    try:
+                        s = todo.get_nowait()
+                    except queue.Empty:
+                        return
+                    row = fly_one(a, runner, model, s, out)
+                    with write_lock:
+                        with open(out / "trials.jsonl", "a") as f:
+                            f.write(json.dumps(row) + "\n")
+                            f.flush()
+                        bar.update(1)
+                        tqdm.write(f"{model.name:>8} {s['trial']} z0={s['z']:.0f} (w{w}): {row['outcome']:9s} "
+                                   f"error {row['error_m']:6.2f} m in {row['sim_time_s']:5.1f} s sim / "
+                                   f"{row['wall_time_s']:5.1f} s wall; chosen {row['selections']}")
+        except BaseException as e:  # noqa: BLE001 - re-raised in the main thread
+            errors.append(e)
+            failed.set()
+
+    threads = [threading.Thread(target=worker, args=(w,), name=f"trials-w{w}", daemon=True) for w in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+
+
+def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) -> dict:
+    """One trial flown by ``runner``: its trials.jsonl row (its track written beside)."""
+    video = a.video is not None and s["index"] == a.video
+    frames_dir = out / "frames" / model.name / s["trial"] if video else None
+    r = runner.fly(request(a, s), record_frames=frames_dir)
+    row = result_dict(r, with_track=False)
+    track_file = Path("tracks") / f"{model.name}_{s['trial']}.json"
+    (out / track_file).write_text(json.dumps(r.track))
+    row.update(index=s["index"], z0=s["z"], helipad=list(a.helipad), track_file=str(track_file),
+               stat_error_m=stats.stat_error({**row, "error_m": r.error_m}))
+    return row
 
 
 def config_of(a, models) -> dict:
@@ -113,7 +158,8 @@ def config_of(a, models) -> dict:
             "trials": a.trials, "seed": a.seed, "helipad": a.helipad, "scene_seed": a.scene_seed, "x0": a.x0,
             "y0": a.y0, "z0": a.z0, "wind_mps": a.wind, "gust_mps": a.gust, "weather": a.weather,
             "gate": a.gate, "smoothing": a.smoothing, "time_limit_s": a.time_limit_s,
-            "failure_penalty_m": stats.FAILURE_PENALTY_M, "camera_hz": 10.0, "mode": "lockstep"}
+            "failure_penalty_m": stats.FAILURE_PENALTY_M, "camera_hz": 10.0, "mode": "lockstep",
+            "parallel": a.parallel}
 
 
 def finish(a, models, out: Path, wall_s: float) -> dict:
@@ -161,6 +207,9 @@ def parse_args(argv=None):
     p.add_argument("--time-limit-s", type=non_negative("--time-limit-s"), default=300.0)
     p.add_argument("--video", type=int, default=None, metavar="TRIAL", help="record trial number TRIAL and write an MP4")
     p.add_argument("--namespace", default="trials", help="namespace prefix of the stacks")
+    p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
+                   help="vehicles flying at once on one router, each its own namespace and stack "
+                        "(lock-step: results do not depend on N)")
     a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     try:
         a.models_cfg = parse_models(a.models, a.gate, a.smoothing)
@@ -187,9 +236,10 @@ def main(a) -> dict:
     (out / "starts.json").write_text(json.dumps(starts, indent=1))
     t0 = time.monotonic()
     total = len(starts) * len(a.models_cfg)
-    with tqdm(total=total, initial=len(done_keys(out / "trials.jsonl")), desc="trials", unit="trial") as bar:
+    with tqdm(total=total, initial=len(done_keys(out / "trials.jsonl")), desc="trials", unit="trial") as bar, \
+            Stack(COMPOSE, port=free_port(), only=[], log_sink=out / "router.log") as router:
         for model in a.models_cfg:
-            run_model(a, model, starts, out, bar)
+            run_model(a, model, starts, out, bar, router.port)
     results = finish(a, a.models_cfg, out, time.monotonic() - t0)
     print_table(results)
     print(f"report: {out / 'report.md'}")
