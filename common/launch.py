@@ -376,6 +376,7 @@ class _Process:
         self.next_start = 0.0
         self.failures = 0
         self.restarts: deque[float] = deque()  # start times of recent automatic restarts
+        self.hold_until = 0.0  # monotonic time before which it is not restarted (Stack.kill's hold_s)
 
     def environment(self) -> dict[str, str]:
         # Output reaches the sink line by line, as in the image (ENV PYTHONUNBUFFERED=1).
@@ -599,10 +600,13 @@ class Stack:
         with self._lock:
             return all(p.state in ("exited", "stopped") for p in self._procs.values())
 
-    def kill(self, name: str) -> None:
-        """SIGKILL a process, as a crash would; its restart policy then applies."""
+    def kill(self, name: str, hold_s: float = 0.0) -> None:
+        """SIGKILL a process, as a crash would; its restart policy then applies,
+        no sooner than ``hold_s`` from now (a longer outage, for fault tests)."""
         with self._lock:
-            self._process(name).kill()
+            p = self._process(name)
+            p.kill()
+            p.hold_until = time.monotonic() + hold_s
 
     def restart(self, name: str) -> None:
         """Stop a process gracefully and have it started again at once (not a crash)."""
@@ -655,7 +659,7 @@ class Stack:
                       name, describe_exit(rc), len(p.restarts), RESTART_WINDOW_S)
             p.state = "exited"
             return
-        delay = min(BACKOFF_MAX_S, BACKOFF_S * 2 ** len(p.restarts))
+        delay = max(min(BACKOFF_MAX_S, BACKOFF_S * 2 ** len(p.restarts)), p.hold_until - now)
         p.restarts.append(now)
         p.failures += rc != 0
         p.next_start = now + delay
