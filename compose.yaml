@@ -7,6 +7,12 @@
 # through `environment:` (the same variables its --help lists). Services reach
 # the router at tcp/router:7447; common.launch rewrites that endpoint to
 # 127.0.0.1 (and its --port) when it runs the stack without Docker.
+#
+# Each service logs in to the router as itself (ZENOH_USER/ZENOH_PASSWORD);
+# the router's access control (zenoh/router.json5) lets it put only on its own
+# keys. The passwords are DEMO credentials, the same as zenoh/users.txt: a
+# deployment replaces both (e.g. with an env_file kept out of the repository),
+# see docs/security.md.
 
 x-service: &service
   build: .
@@ -35,6 +41,7 @@ services:
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
       - ./zenoh/router.json5:/etc/zenoh/router.json5:ro
+      - ./zenoh/users.txt:/etc/zenoh/users.txt:ro   # the login dictionary router.json5 names
     ports:
       - "7447:7447"
     restart: unless-stopped
@@ -45,6 +52,8 @@ services:
     command: ["python", "-m", "services.sim"]
     environment:
       <<: *session-env
+      ZENOH_USER: sim
+      ZENOH_PASSWORD: demo-sim-change-me
       SIM_PHYSICS_HZ: "300"     # JSBSim + rate-loop rate, Hz (>= 250)
       SIM_CMD_TIMEOUT_S: "5"    # lock-step: wait this long for command k, s
       SIM_ENCODING: rgb8        # rgb8 (raw) | jpeg (for links between machines)
@@ -57,6 +66,8 @@ services:
     command: ["python", "-m", "services.far_expert"]
     environment:
       <<: *session-env
+      ZENOH_USER: far_expert
+      ZENOH_PASSWORD: demo-far_expert-change-me
       EXPERT_WEIGHTS: weights/far.pt   # baked into the image
       EXPERT_CONF: "0.25"              # confidence threshold, 0..1
       EXPERT_NMS_IOU: "0.5"            # NMS IoU threshold, 0..1
@@ -70,6 +81,8 @@ services:
     command: ["python", "-m", "services.near_expert"]
     environment:
       <<: *session-env
+      ZENOH_USER: near_expert
+      ZENOH_PASSWORD: demo-near_expert-change-me
       EXPERT_WEIGHTS: weights/near.pt
       EXPERT_CONF: "0.25"
       EXPERT_NMS_IOU: "0.5"
@@ -83,6 +96,8 @@ services:
     command: ["python", "-m", "services.fusion"]
     environment:
       <<: *session-env
+      ZENOH_USER: fusion
+      ZENOH_PASSWORD: demo-fusion-change-me
       FUSION_MODE: dual         # dual | near | far (the paper's baselines)
       FUSION_GATE: paper        # paper (argmin D_k, L1 to the image centre) | confidence | tracked
       FUSION_SMOOTHING: ma5     # ma5 (moving average over FUSION_WINDOW) | kalman | none
@@ -97,6 +112,8 @@ services:
     command: ["python", "-m", "services.controller"]
     environment:
       <<: *session-env
+      ZENOH_USER: controller
+      ZENOH_PASSWORD: demo-controller-change-me
       # Gains and limits keep the defaults documented in services/controller/core.py
       # (ControllerConfig); override any with CONTROLLER_<FIELD>, e.g.
       # CONTROLLER_FINAL_DESCENT_MPS: "0.9"  (see python -m services.controller --help)

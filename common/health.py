@@ -8,7 +8,10 @@ and the container's namespace by itself), asks for the liveliness token
 ``{ns}/alive/SERVICE`` and exits 0 if it is there, 1 if it is not or the
 router cannot be reached. It logs exactly one line saying which.
 
-This is the ``healthcheck`` of every service in ``compose.yaml``.
+This is the ``healthcheck`` of every service in ``compose.yaml``; it runs in
+the service's container, so it logs in with the service's own ZENOH_USER /
+ZENOH_PASSWORD, and the router's access control lets every user query
+liveliness.
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ import time
 import zenoh
 
 from common.keys import Keys, validate_namespace
-from common.session import add_args, config_from_args, open_session
+from common.session import add_args, config_from_args, open_failure, open_session
 
 log = logging.getLogger("health")
 
@@ -43,7 +46,7 @@ def check(conf: zenoh.Config, key: str, timeout_s: float = DEFAULT_TIMEOUT_S) ->
     try:
         session = open_session(conf, retry_s=0.2, max_wait_s=timeout_s)
     except zenoh.ZError as e:
-        return False, f"{key}: router not reachable ({str(e).splitlines()[0]})"
+        return False, f"{key}: {open_failure(conf, e)}"
     with session:
         left = max(0.5, timeout_s - (time.monotonic() - t0))
         if token_alive(session, key, left):

@@ -4,6 +4,12 @@
 
 Runs a Zenoh session in router mode until Ctrl-C or SIGTERM. Multicast
 scouting is off; services connect to the listen endpoint explicitly.
+
+The files a config names (the login dictionary, TLS certificates and keys)
+are found the same way with Docker and without: compose mounts them under
+``/etc/zenoh/`` in the router container, and here such a path, or a relative
+one, means the file of that name next to the config file. A missing file
+stops the router with one line naming the config entry.
 """
 from __future__ import annotations
 
@@ -12,6 +18,7 @@ import json
 import logging
 import signal
 import threading
+from pathlib import Path, PurePosixPath
 
 import zenoh
 
@@ -19,9 +26,47 @@ from common.session import endpoints, open_session, setup_logging
 
 log = logging.getLogger("router")
 
+# Where compose mounts the files of zenoh/ inside the router container.
+CONTAINER_CONFIG_DIR = PurePosixPath("/etc/zenoh")
+# Config entries that name a file, resolved by local_path().
+FILE_KEYS = (
+    "transport/auth/usrpwd/dictionary_file",
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/listen_private_key",
+)
+
+
+def local_path(value: str, config_dir: Path) -> Path:
+    """Where a file named in a config lies on this machine.
+
+    ``/etc/zenoh/a/b`` (its place in the container) and a relative ``a/b``
+    both mean ``config_dir/a/b``; any other absolute path is kept.
+    """
+    path = PurePosixPath(value)
+    if path.is_relative_to(CONTAINER_CONFIG_DIR):
+        return config_dir / path.relative_to(CONTAINER_CONFIG_DIR)
+    return Path(value) if path.is_absolute() else config_dir / value
+
+
+def _resolve_files(conf: zenoh.Config, config_file: str) -> None:
+    """Point every file entry of ``conf`` at its local path; raise FileNotFoundError naming a missing one."""
+    config_dir = Path(config_file).resolve().parent
+    for key in FILE_KEYS:
+        value = json.loads(conf.get_json(key))
+        if not value:
+            continue
+        path = local_path(value, config_dir)
+        if not path.is_file():
+            raise FileNotFoundError(f"{config_file}: {key} {value!r}: no such file {str(path)!r}")
+        conf.insert_json5(key, json.dumps(str(path)))
+
 
 def router_config(listen: list[str], config_file: str | None = None) -> zenoh.Config:
+    """Router mode on ``listen``, multicast off, on top of ``config_file`` (its file paths made local)."""
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if config_file:
+        _resolve_files(conf, config_file)
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -52,5 +97,7 @@ if __name__ == "__main__":
     setup_logging(a.log_level, "router")
     try:
         main(a.listen, a.config)
+    except FileNotFoundError as e:
+        raise SystemExit(f"router: {e}")
     except zenoh.ZError as e:
         raise SystemExit(f"router: cannot listen on {', '.join(a.listen)}: {str(e).splitlines()[0]}")

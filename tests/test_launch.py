@@ -31,7 +31,7 @@ import zenoh
 from common.keys import SERVICES, Keys
 from common.launch import (ComposeError, RestartPolicy, Stack, build_specs, free_port, load_compose,
                            make_sink, rewrite_router_endpoint, router_ports)
-from common.session import make_config, open_session
+from common.session import DEMO_HARNESS_PASSWORD, HARNESS_USER, harness_login, make_config, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "compose.yaml"
@@ -306,11 +306,12 @@ def test_stack_runs_a_real_service_restarts_it_and_leaves_nothing_behind():
     assert stack.names == ["router", name] and stack.namespace == ns
     with stack:
         assert stack.alive() == {"router": True, name: True}
-        with open_session(make_config("client", [stack.endpoint]), max_wait_s=10) as client:
+        with open_session(make_config("client", [stack.endpoint], **harness_login()), max_wait_s=10) as client:
             assert wait_token(client, key, present=True), f"{key} never appeared; {name} said: {lines.of(name)[-5:]}"
 
             health = subprocess.run([sys.executable, "-m", "common.health", name, "--connect", stack.endpoint,
-                                     "--namespace", ns], cwd=ROOT, capture_output=True, text=True, timeout=30)
+                                     "--namespace", ns, "--user", HARNESS_USER, "--password", DEMO_HARNESS_PASSWORD],
+                                    cwd=ROOT, capture_output=True, text=True, timeout=30)
             assert health.returncode == 0, health.stdout + health.stderr
             assert "alive" in health.stdout
 

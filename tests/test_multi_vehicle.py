@@ -20,7 +20,7 @@ import msgpack
 
 from common.launch import Stack, free_port
 from common.messages import ResetRequest
-from common.session import make_config, open_session
+from common.session import harness_login, make_config, open_session
 from experiments.runner import LandingRunner, ModelConfig
 from services.sim.scene import make_scene
 from tests.conftest import ROOT
@@ -80,7 +80,7 @@ def test_four_vehicles_on_one_router_land_as_each_alone(tmp_path):
         with LandingRunner(ModelConfig("dual"), namespace="mv/alone", router_port=router.port,
                            log_path=tmp_path / "services.log") as runner:
             alone = [runner.fly(request(i), wall_timeout_s=600) for i in range(4)]
-        spy_session = open_session(make_config("client", [router.endpoint]), max_wait_s=10)
+        spy_session = open_session(make_config("client", [router.endpoint], **harness_login()), max_wait_s=10)
         try:
             spy = Spy(spy_session)
             together = fly_together(router.port, tmp_path)
