@@ -5,7 +5,8 @@
   per-model statistics equal :func:`experiments.stats.summarize` of the rows,
   and report.md shows the numbers);
 - ``--resume`` after a ``kill -9`` mid-run finishes the run without flying a
-  finished trial again;
+  finished trial again, with the same results as the run flown uninterrupted
+  (two vehicles at once, ``--parallel 2``);
 - bad option values exit with status 2 and a message naming the option,
   within seconds and before any process is started.
 
@@ -35,6 +36,8 @@ TAG = "AAV_TEST_TRIALS_TAG"  # environment marker inherited by the harness's who
 RUN_S = 420.0  # wall bound on the three-model run (three stacks, three landings) on two busy cores
 KILL_WAIT_S = 300.0  # wall bound until the first of two trials is written
 BAD_OPTION_S = 10.0  # a rejected option returns within this
+SAME = ("start", "outcome", "success", "touchdown", "error_m", "touchdown_vz", "sim_time_s", "frames", "selections",
+        "phases", "events", "stat_error_m")  # what a trial's result is; wall times are not
 COMMON = ["--trials", "1", "--z0", "40", "--x0", "-82,-78", "--y0", "73,77", "--time-limit-s", "60"]
 
 
@@ -183,6 +186,19 @@ def test_resume_after_kill_finishes_without_repeating_trials(tmp_path, tag):
     assert [json.loads(x)["trial"] for x in after] == ["t000", "t001"]
     results = json.loads((out / "results.json").read_text())
     assert results["models"]["dual"]["n"] == 2
+
+    # The same run uninterrupted, two vehicles at once: every number of every trial is the same.
+    whole = tmp_path / "whole"
+    r = run_trials([*args[:-4], "--out", str(whole), "--namespace", f"test/whole-{tag[:8]}", "--parallel", "2"],
+                   tag, RUN_S, log)
+    assert r.returncode == 0, f"uninterrupted run exited {r.returncode}:\n{_tail(log)}"
+    by_trial = {row["trial"]: row for row in stats.load_rows(whole / "trials.jsonl")}
+    for row in map(json.loads, after):
+        other = by_trial[row["trial"]]
+        for key in SAME:
+            assert row[key] == other[key], f"{row['trial']}: {key} differs between resumed and uninterrupted runs"
+    whole_results = json.loads((whole / "results.json").read_text())
+    assert whole_results["models"] == results["models"] and whole_results["wilcoxon"] == results["wilcoxon"]
 
 
 @pytest.mark.parametrize("args, option", [
