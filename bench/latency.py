@@ -1,10 +1,12 @@
 """Latency of the loop in real time, from one landing.
 
-    python -m bench.latency [--start X,Y,Z] [--scene-seed S]
+    python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K]
 
 Runs the dual stack (router and service processes from compose.yaml) with
-the sim in real-time mode (wall-clock pacing, 10 Hz camera) and one landing,
-and reports p50/p95/p99 of:
+the sim in real-time mode (wall-clock pacing, 10 Hz camera) and one landing
+(or, with ``--paper-starts K``, the first K starts of the paper's protocol as
+``make run`` draws them, one after another), and reports, pooled over the
+landings, p50/p95/p99 of:
 
 - frame transport: publish (Frame.stamp_ns) to receipt here, through the router;
 - each expert's inference (Detections.inference_ms, resize + network + NMS);
@@ -28,10 +30,13 @@ import numpy as np
 
 from common.keys import EXPERTS
 from common.messages import Detections, Frame, MessageError, ResetRequest, Target, VelocityCommand
-from experiments.cli import floats, join_negative_values
+from experiments.cli import floats, join_negative_values, positive_float, positive_int
 from experiments.runner import LandingRunner, ModelConfig
 
 log = logging.getLogger("bench.latency")
+
+# The paper's protocol, as experiments.trials draws it by default (pad, start box, altitudes; m).
+PAPER = {"helipad": (-80.0, 75.0), "x0": (-95.0, -65.0), "y0": (60.0, 90.0), "z0": (70.0, 80.0, 90.0, 110.0)}
 
 
 class Probe:
@@ -93,8 +98,11 @@ class Probe:
             rows.update({f"{e} inference": self.infer_ms[e] for e in EXPERTS})
             dropped = {e: len(self.frame_pub) - len(self.det_pub[e]) for e in EXPERTS}
             gaps = {e: _max_gap(sorted(self.det_pub[e])) for e in EXPERTS}
-        return {"rows": {k: _pcts(v) for k, v in rows.items()}, "frames": len(self.frame_pub), "dropped": dropped,
-                "max_gap": gaps}
+        return {"samples": rows, "frames": len(self.frame_pub), "dropped": dropped, "max_gap": gaps}
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
 
 
 def _pcts(v) -> dict:
@@ -110,34 +118,71 @@ def _max_gap(seqs: list[int]) -> int:
     return max((b - a - 1 for a, b in zip(seqs, seqs[1:])), default=0)
 
 
+def requests(a) -> list[ResetRequest]:
+    """The landings to fly: ``--start``, or the paper's first K starts (seed 0)."""
+    if not a.paper_starts:
+        return [ResetRequest(trial="latency", x=a.start[0], y=a.start[1], z=a.start[2], scene_seed=a.scene_seed,
+                             mode="realtime", camera_hz=10.0, time_limit_s=a.time_limit_s)]
+    from experiments.trials import draw_starts
+
+    starts = draw_starts(max(10, a.paper_starts), 0, PAPER["x0"], PAPER["y0"], PAPER["z0"])[:a.paper_starts]
+    return [ResetRequest(trial=f"latency-{s['trial']}", x=s["x"], y=s["y"], z=s["z"], yaw=s["yaw"],
+                         scene_seed=a.scene_seed, helipad_x=PAPER["helipad"][0], helipad_y=PAPER["helipad"][1],
+                         mode="realtime", camera_hz=10.0, time_limit_s=a.time_limit_s) for s in starts]
+
+
+def merge(reports: list[dict]) -> dict:
+    """Pool the per-landing samples: percentiles of all hops of all landings."""
+    out = {"rows": defaultdict(list), "frames": 0, "dropped": defaultdict(int), "max_gap": defaultdict(int)}
+    for rep in reports:
+        for k, v in rep["samples"].items():
+            out["rows"][k] += v
+        out["frames"] += rep["frames"]
+        for e in EXPERTS:
+            out["dropped"][e] += rep["dropped"][e]
+            out["max_gap"][e] = max(out["max_gap"][e], rep["max_gap"][e])
+    out["rows"] = {k: _pcts(v) for k, v in out["rows"].items()}
+    return out
+
+
 def main(a) -> int:
     model = ModelConfig("dual")
-    req = ResetRequest(trial="latency", x=a.start[0], y=a.start[1], z=a.start[2], scene_seed=a.scene_seed,
-                       mode="realtime", camera_hz=10.0, time_limit_s=a.time_limit_s)
+    reports, results = [], []
     # In real time a frame an expert skipped never comes: decide after ~one frame period.
     with LandingRunner(model, namespace="bench/latency", extra_env={"FUSION_DEADLINE_S": "0.08"}) as runner:
-        probe = Probe(runner, req.trial)
-        res = runner.fly(req)
-        time.sleep(0.3)
-        rep = probe.report()
-    print(f"landing in real time: {res.outcome} ({res.reason}), error {res.error_m:.2f} m, {rep['frames']} frames")
+        for req in requests(a):
+            probe = Probe(runner, req.trial)
+            res = runner.fly(req)
+            time.sleep(0.3)
+            probe.close()
+            reports.append(probe.report())
+            results.append(res)
+            print(f"landing in real time from ({req.x:.1f}, {req.y:.1f}, {req.z:.0f}): {res.outcome} ({res.reason}), "
+                  f"error {res.error_m:.2f} m, {reports[-1]['frames']} frames", flush=True)
+    rep = merge(reports)
+    landed = sum(r.success for r in results)
+    print(f"landed {landed} of {len(results)}; mean error of the landings "
+          f"{np.mean([r.error_m for r in results if r.success] or [float('nan')]):.2f} m")
     print(f"{'hop':>18} {'n':>6} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8}")
     for name, r in rep["rows"].items():
         if r["n"]:
             print(f"{name:>18} {r['n']:6d} {r['p50']:8.2f} {r['p95']:8.2f} {r['p99']:8.2f}")
     for e in EXPERTS:
-        print(f"{e} expert: {rep['dropped'][e]} frames not processed, at most {rep['max_gap'][e]} in a row")
+        print(f"{e} expert: {rep['dropped'][e]} of {rep['frames']} frames not processed, "
+              f"at most {rep['max_gap'][e]} in a row")
     t99 = rep["rows"]["frame transport"].get("p99", float("nan"))
     e95 = rep["rows"]["end to end"].get("p95", float("nan"))
     print(f"transport_p99_ms={t99:.2f} e2e_p95_ms={e95:.2f}")
-    return 0 if res.success else 1
+    return 0 if landed == len(results) else 1
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m bench.latency", description=__doc__.splitlines()[0])
     p.add_argument("--start", type=floats(3, "--start"), default=[-72.0, 68.0, 80.0], help="start X,Y,Z, m")
     p.add_argument("--scene-seed", type=int, default=0)
-    p.add_argument("--time-limit-s", type=float, default=150.0)
+    p.add_argument("--time-limit-s", type=positive_float("--time-limit-s"), default=150.0, help="per landing, s")
+    p.add_argument("--paper-starts", type=positive_int("--paper-starts"), default=None, metavar="K",
+                   help="fly the first K starts of the paper's protocol (seed 0) instead of --start")
     return p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
 
 
