@@ -1,4 +1,4 @@
-"""Latency of the loop in real time, from one landing.
+"""Latency of the loop in real time, from real-time landings.
 
     python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K]
 
