@@ -104,7 +104,7 @@ def load_rows(path: str | Path) -> list[dict]:
 
 
 def rows_by_model(rows: Iterable[dict], models: Sequence[str]) -> dict[str, dict[str, dict]]:
-    """``{model: {trial: row}}`` for the given models; a repeated (trial, model) keeps the last row."""
+    """``{model: {trial: row}}`` for the given models, in trial order; a repeated (trial, model) keeps the last row."""
     out: dict[str, dict[str, dict]] = {m: {} for m in models}
     for row in rows:
         m, trial = row.get("model"), str(row.get("trial"))
@@ -113,7 +113,9 @@ def rows_by_model(rows: Iterable[dict], models: Sequence[str]) -> dict[str, dict
         if trial in out[m]:
             log.warning("trial %s model %s appears twice, keeping the last row", trial, m)
         out[m][trial] = row
-    return out
+    # Trial order, not file order: --parallel appends rows as trials end, and
+    # the bootstrap must see the same sequence whatever the order of arrival.
+    return {m: dict(sorted(d.items(), key=lambda kv: (kv[1].get("index", 0), kv[0]))) for m, d in out.items()}
 
 
 def bootstrap_ci_mean(values: Sequence[float], *, n_boot: int = 10000, seed: int = 0,

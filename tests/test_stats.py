@@ -61,6 +61,13 @@ def test_summary_numbers_agree_with_numpy():
     assert s["mean_error_success_only_m"] == pytest.approx(x.mean())
 
 
+def test_summary_does_not_depend_on_the_order_rows_arrive_in():
+    # --parallel appends rows as trials end; the bootstrap must not see that order.
+    rows = rows_of("dual", DUAL) + rows_of("far", FAR)
+    shuffled = [rows[i] for i in np.random.default_rng(3).permutation(len(rows))]
+    assert summarize(shuffled, ["dual", "far"], n_boot=500) == summarize(rows, ["dual", "far"], n_boot=500)
+
+
 def test_failures_counted_and_penalised_in_summary():
     outcomes = ["touchdown"] * 6 + ["timeout", "crash", "timeout", "touchdown"]
     errors = [1.0, 2.0, 1.5, 0.5, 2.5, 1.0, None, 30.0, 4.0, 2.0]
