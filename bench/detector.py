@@ -22,6 +22,7 @@ import torch
 
 from detector.expert import EXPERT_INPUT_SIZE, FRAME_SIZE, Expert, default_config
 from detector.model import count_parameters
+from experiments.cli import positive_int
 
 log = logging.getLogger("bench.detector")
 
@@ -96,10 +97,15 @@ def _print_table(rows) -> None:
         print(f"{name:<6} {size:>5} {params:>9,} {cells} {BUDGET_MS[name]:>5.0f}{ok:>3}  {source}")
 
 
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m bench.detector", description=__doc__.split("\n\n")[0])
+    p.add_argument("--weights-dir", default="weights", help="folder holding near.pt and far.pt (default: weights)")
+    p.add_argument("--frames", type=positive_int("--frames"), default=50,
+                   help="timed frames per expert and thread count (default: 50)")
+    return p.parse_args(argv)
+
+
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--weights-dir", default="weights", help="folder holding near.pt and far.pt (default: weights)")
-    parser.add_argument("--frames", type=int, default=50, help="timed frames per expert and thread count (default: 50)")
-    args = parser.parse_args()
+    args = parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    main(args.weights_dir, max(1, args.frames))
+    main(args.weights_dir, args.frames)

@@ -37,7 +37,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common.messages import WEATHERS  # noqa: E402
-from experiments.cli import positive_float, positive_int  # noqa: E402
+from experiments.cli import non_negative_int, positive_float, positive_int  # noqa: E402
 from services.sim.camera import WEATHER_PRESETS, CameraModel, Renderer  # noqa: E402
 from services.sim.dynamics import bench_physics  # noqa: E402
 from services.sim.scene import make_scene  # noqa: E402
@@ -135,7 +135,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m bench.sim", description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=positive_int("--frames"), default=300, help="frames per descent run (default %(default)s)")
     p.add_argument("--repeats", type=positive_int("--repeats"), default=5, help="descent runs; the median counts (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="scene seed (default %(default)s)")
+    p.add_argument("--seed", type=non_negative_int("--seed"), default=0, help="scene seed (default %(default)s)")
     p.add_argument("--weather", choices=WEATHERS, default="clear", help="weather preset (default %(default)s)")
     p.add_argument("--physics-s", type=positive_float("--physics-s"), default=60.0,
                    help="sim seconds per physics run (default %(default)s)")

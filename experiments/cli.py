@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from common.keys import validate_namespace
+
 # Options whose values are comma-separated numbers that may start with '-'.
 VECTOR_OPTIONS = ("--start", "--helipad", "--x0", "--y0")
 
@@ -85,4 +87,52 @@ def positive_float(name: str):
         if not (math.isfinite(v) and v > 0):
             raise argparse.ArgumentTypeError(f"{name}: must be a finite number > 0, got {text}")
         return v
+    return parse
+
+
+def finite(name: str):
+    """A parser of any finite number."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{name}: must be a finite number, got {text}")
+        return v
+    return parse
+
+
+def non_negative_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not an integer") from None
+        if v < 0:
+            raise argparse.ArgumentTypeError(f"{name}: must be an integer >= 0, got {text}")
+        return v
+    return parse
+
+
+def unit_interval(name: str, closed_high: bool = True):
+    """A parser of a number in [0, 1] (or [0, 1) with ``closed_high=False``)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
+        if not (0.0 <= v <= 1.0 and (closed_high or v < 1.0)):
+            raise argparse.ArgumentTypeError(f"{name}: must be in [0, 1{']' if closed_high else ')'}, got {text}")
+        return v
+    return parse
+
+
+def namespace(name: str):
+    """A parser of a key namespace (chunks of letters, digits, '_', '-', '.' separated by '/')."""
+    def parse(text: str) -> str:
+        try:
+            return validate_namespace(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"{name}: {e}") from None
     return parse

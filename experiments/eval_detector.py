@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from experiments.cli import positive_int
+from experiments.cli import non_negative_int, positive_int
 from experiments.coco import coco_map, iou
 from experiments.make_dataset import SPLIT_SEEDS, SampleSource
 
@@ -115,7 +115,7 @@ def parse_args(argv=None):
     p.add_argument("--expert", required=True, choices=("far", "near"))
     p.add_argument("--weights", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--test-seed", type=int, default=SPLIT_SEEDS["test"], help="first scene seed of the test set")
+    p.add_argument("--test-seed", type=non_negative_int("--test-seed"), default=SPLIT_SEEDS["test"], help="first scene seed of the test set")
     p.add_argument("--n-per-band", type=positive_int("--n-per-band"), default=60, help="frames with the pad per band")
     p.add_argument("--n-negative", type=positive_int("--n-negative"), default=100, help="pad-free frames")
     p.add_argument("--conf", type=float, default=0.25, help="operating confidence threshold (the services' default)")

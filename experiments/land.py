@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from common.messages import WEATHERS, ResetRequest
-from experiments.cli import floats, join_negative_values, non_negative
+from experiments.cli import finite, floats, join_negative_values, non_negative, positive_float
 from experiments.runner import MODELS, LandingRunner, ModelConfig
 
 log = logging.getLogger("land")
@@ -26,7 +26,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m experiments.land", description=__doc__.splitlines()[0])
     p.add_argument("--model", choices=MODELS, default="dual", help="fusion mode (default dual)")
     p.add_argument("--start", type=floats(3, "--start"), required=True, help="start X,Y,Z in the world frame, m")
-    p.add_argument("--yaw-deg", type=float, default=0.0, help="start heading, deg from +x (east), CCW")
+    p.add_argument("--yaw-deg", type=finite("--yaw-deg"), default=0.0, help="start heading, deg from +x (east), CCW")
     p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0], help="pad centre X,Y, m")
     p.add_argument("--scene-seed", type=int, default=0, help="city seed (default 0; 0..9999 are never used for training)")
     p.add_argument("--wind", type=non_negative("--wind"), default=0.0, help="steady wind, m/s")
@@ -34,7 +34,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--weather", choices=WEATHERS, default="clear")
     p.add_argument("--gate", choices=("paper", "confidence", "tracked"), default="paper")
     p.add_argument("--smoothing", choices=("ma5", "kalman", "none"), default="ma5")
-    p.add_argument("--time-limit-s", type=non_negative("--time-limit-s"), default=300.0)
+    p.add_argument("--time-limit-s", type=positive_float("--time-limit-s"), default=300.0)
     p.add_argument("--log", type=Path, default=Path("runs/land.log"), help="service logs go here")
     a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     if a.start[2] <= 0:

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from experiments.cli import non_negative_int, positive_int
 from services.sim.camera import CameraModel, Renderer, Weather, pad_box
 from services.sim.scene import make_scene
 
@@ -173,20 +174,13 @@ def write_dataset(regime: str, n: int, out: Path, split: str = "train", seed: in
     return out
 
 
-def positive_int(text: str) -> int:
-    v = int(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return v
-
-
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.make_dataset", description=__doc__.splitlines()[0])
     p.add_argument("--regime", required=True, choices=tuple(REGIMES), help="far (40-130 m) or near (3-50 m)")
-    p.add_argument("--n", required=True, type=positive_int, help="number of images")
+    p.add_argument("--n", required=True, type=positive_int("--n"), help="number of images")
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--split", default="train", choices=tuple(SPLIT_SEEDS), help="which disjoint scene-seed range")
-    p.add_argument("--seed", type=int, default=0, help="random seed of poses and weather")
+    p.add_argument("--seed", type=non_negative_int("--seed"), default=0, help="random seed of poses and weather")
     return p.parse_args(argv)
 
 

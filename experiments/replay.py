@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.messages import ResetRequest
-from experiments.cli import floats, join_negative_values
+from experiments.cli import floats, join_negative_values, non_negative
 from services.controller.core import Controller, ControllerConfig
 from services.expert.node import ExpertCore
 from services.fusion.core import Fusion, FusionConfig
@@ -119,12 +119,17 @@ def parse_args(argv=None):
     p.add_argument("--start", type=floats(3, "--start"), required=True, help="X,Y,Z, m")
     p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0])
     p.add_argument("--scene-seed", type=int, default=0)
-    p.add_argument("--wind", type=float, default=0.0)
+    p.add_argument("--wind", type=non_negative("--wind"), default=0.0, help="steady wind, m/s")
     p.add_argument("--gate", default="paper", choices=("paper", "confidence", "tracked"))
     p.add_argument("--smoothing", default="ma5", choices=("ma5", "kalman", "none"))
     p.add_argument("--out", type=Path, default=None, help="write every step as JSON here")
     p.add_argument("--oracle", action="store_true", help="true pad boxes instead of the detectors (loop testing only)")
-    return p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    if a.start[2] <= 0:
+        p.error(f"--start: Z must be above ground, got {a.start[2]}")
+    if not 0 <= a.scene_seed < 2**32:
+        p.error(f"--scene-seed: {a.scene_seed} outside 0..2^32-1")
+    return a
 
 
 def main(a) -> int:

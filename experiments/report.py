@@ -30,6 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from experiments import stats
+from experiments.cli import non_negative_int, positive_int
 from experiments.stats import PAPER, altitude_key, is_success, paper_wilcoxon, stat_error
 
 log = logging.getLogger("report")
@@ -320,8 +321,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path, help="a trials run's --out directory (holds trials.jsonl)")
     p.add_argument("--models", nargs="+", help="models to compare, in order (default: as they appear)")
-    p.add_argument("--n-boot", type=int, default=10000, help="bootstrap resamples (default 10000)")
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    p.add_argument("--n-boot", type=positive_int("--n-boot"), default=10000, help="bootstrap resamples (default 10000)")
+    p.add_argument("--seed", type=non_negative_int("--seed"), default=0, help="bootstrap seed (default 0)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     rows = stats.load_rows(args.run_dir / "trials.jsonl")

@@ -32,6 +32,7 @@ from tqdm import tqdm
 from detector.expert import EXPERT_INPUT_SIZE, Expert, default_config, save_weights
 from detector.loss import DetectionLoss
 from detector.model import build_model, count_parameters
+from experiments.cli import non_negative, non_negative_int, positive_float, positive_int, unit_interval
 from experiments.coco import coco_map
 
 log = logging.getLogger("train_expert")
@@ -250,33 +251,26 @@ def _save(args, model, cfg, size, crop, history, t_spent, n_train):
     save_weights(args.out, model, cfg, size, meta)
 
 
-def _positive(kind):
-    def parse(text):
-        v = kind(text)
-        if v <= 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-        return v
-    return parse
-
-
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.train_expert", description=__doc__.splitlines()[0])
     p.add_argument("--expert", required=True, choices=tuple(EXPERT_INPUT_SIZE))
     p.add_argument("--data", required=True, type=Path, help="training dataset directory (make_dataset output)")
     p.add_argument("--val", type=Path, default=None, help="validation dataset directory")
-    p.add_argument("--val-n", type=int, default=0, help="use only the first N validation images (0 = all)")
-    p.add_argument("--val-every", type=_positive(int), default=1, help="validate every N epochs")
-    p.add_argument("--epochs", type=_positive(int), default=10)
+    p.add_argument("--val-n", type=non_negative_int("--val-n"), default=0,
+                   help="use only the first N validation images (0 = all)")
+    p.add_argument("--val-every", type=positive_int("--val-every"), default=1, help="validate every N epochs")
+    p.add_argument("--epochs", type=positive_int("--epochs"), default=10)
     p.add_argument("--out", type=Path, required=True, help="weights file to write (EMA weights, after every epoch)")
-    p.add_argument("--batch", type=_positive(int), default=16, help="images per step (paper: 16)")
-    p.add_argument("--crop", type=int, default=0, help="training crop side in input px (0 = expert default)")
-    p.add_argument("--lr", type=_positive(float), default=0.01, help="peak SGD learning rate")
-    p.add_argument("--lrf", type=float, default=0.02, help="final learning rate as a fraction of --lr")
-    p.add_argument("--momentum", type=float, default=0.937)
-    p.add_argument("--weight-decay", type=float, default=5e-4)
-    p.add_argument("--warmup-iters", type=int, default=200)
-    p.add_argument("--threads", type=_positive(int), default=2, help="torch threads")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=positive_int("--batch"), default=16, help="images per step (paper: 16)")
+    p.add_argument("--crop", type=non_negative_int("--crop"), default=0,
+                   help="training crop side in input px (0 = expert default)")
+    p.add_argument("--lr", type=positive_float("--lr"), default=0.01, help="peak SGD learning rate")
+    p.add_argument("--lrf", type=unit_interval("--lrf"), default=0.02, help="final learning rate as a fraction of --lr, 0..1")
+    p.add_argument("--momentum", type=unit_interval("--momentum", closed_high=False), default=0.937, help="0..1 (not 1)")
+    p.add_argument("--weight-decay", type=non_negative("--weight-decay"), default=5e-4)
+    p.add_argument("--warmup-iters", type=non_negative_int("--warmup-iters"), default=200)
+    p.add_argument("--threads", type=positive_int("--threads"), default=2, help="torch threads")
+    p.add_argument("--seed", type=non_negative_int("--seed"), default=0)
     p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
     a = p.parse_args(argv)
     if a.crop and (a.crop % 32 or a.crop < 64):

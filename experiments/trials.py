@@ -41,7 +41,8 @@ from tqdm import tqdm
 from common.launch import Stack, free_port
 from common.messages import WEATHERS, ResetRequest
 from experiments import stats
-from experiments.cli import floats, interval, join_negative_values, non_negative, positive_int
+from experiments.cli import (floats, interval, join_negative_values, namespace, non_negative, non_negative_int,
+                             positive_int)
 from experiments.make_dataset import TRIAL_SEEDS_END
 from experiments.runner import MODELS, LandingRunner, ModelConfig, result_dict
 
@@ -191,7 +192,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.trials", description=__doc__.splitlines()[0])
     p.add_argument("--models", default="dual,near,far", help="comma-separated models or NAME=MODE[:GATE[:SMOOTHING]]")
     p.add_argument("--trials", type=positive_int("--trials"), default=10)
-    p.add_argument("--seed", type=int, default=0, help="draws the starts (and the bootstrap)")
+    p.add_argument("--seed", type=non_negative_int("--seed"), default=0, help="draws the starts (and the bootstrap)")
     p.add_argument("--out", type=Path, default=Path("runs/paper"))
     p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
     p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0], help="pad centre X,Y, m")
@@ -206,7 +207,7 @@ def parse_args(argv=None):
     p.add_argument("--smoothing", choices=SMOOTHINGS, default="ma5", help="default smoothing of the models")
     p.add_argument("--time-limit-s", type=non_negative("--time-limit-s"), default=300.0)
     p.add_argument("--video", type=int, default=None, metavar="TRIAL", help="record trial number TRIAL and write an MP4")
-    p.add_argument("--namespace", default="trials", help="namespace prefix of the stacks")
+    p.add_argument("--namespace", type=namespace("--namespace"), default="trials", help="namespace prefix of the stacks")
     p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
                    help="vehicles flying at once on one router, each its own namespace and stack "
                         "(lock-step: results do not depend on N)")

@@ -177,7 +177,7 @@ def test_bad_frames_are_dropped_logged_and_the_next_is_answered(link, scene_fram
     assert line.count("\n") == 0 and "Traceback" not in link.log()
     quiet = link.collect(QUIET_S)
     assert not quiet, f"{name}: got Detections {[d.seq for d in quiet]} for a dropped frame"
-    det = link.answer(frame(img, seq=9), seq=9)  # the service still serves
+    det = link.answer(frame(img, seq=9, trial=f"next-{name}"), seq=9)  # the service still serves (a new trial: seq 9 is not a duplicate)
     assert det.expert == "near" and det.boxes
     assert link.proc.poll() is None
 

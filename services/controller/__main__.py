@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import logging
 import os
+import re
 import threading
 from collections import Counter
 
@@ -48,15 +49,16 @@ def env_name(field_name: str) -> str:
     return f"CONTROLLER_{field_name.upper()}"
 
 
-def _number(typ: type, low: float):
-    """An argparse type: a finite number of ``typ`` that is >= ``low``."""
+def _number(typ: type, low: float, env: str):
+    """An argparse type: a finite number of ``typ`` that is >= ``low`` (``env``: where its default comes from)."""
     def parse(text: str):
         try:
             value = typ(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a{'n integer' if typ is int else ' number'}") from None
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not a{'n integer' if typ is int else ' number'} (option or env {env})") from None
         if not (value >= low and value != float("inf")):
-            raise argparse.ArgumentTypeError(f"must be a finite number >= {low}, got {text}")
+            raise argparse.ArgumentTypeError(f"must be a finite number >= {low}, got {text} (option or env {env})")
         return value
     return parse
 
@@ -69,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     for option, (name, typ, text) in OPTIONS.items():
         env = env_name(name)
         default = os.environ.get(env, str(getattr(d, name)))
-        g.add_argument(option, dest=name, type=_number(typ, 0), default=default, metavar="N" if typ is int else "X",
+        g.add_argument(option, dest=name, type=_number(typ, 0, env), default=default, metavar="N" if typ is int else "X",
                        help=f"{text} (env {env}; default %(default)s)")
     add_args(p)
     return p
@@ -81,7 +83,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def config_from(args: argparse.Namespace) -> ControllerConfig:
-    return dataclasses.replace(ControllerConfig(), **{name: getattr(args, name) for name, _, _ in OPTIONS.values()})
+    """The config of the options; a cross-field error names the options (not the fields) it is about."""
+    try:
+        return dataclasses.replace(ControllerConfig(), **{name: getattr(args, name) for name, _, _ in OPTIONS.values()})
+    except ValueError as e:
+        text = str(e)
+        for option, (name, _, _) in OPTIONS.items():
+            text = re.sub(rf"\b{name}\b", f"{option} (env {env_name(name)})", text)
+        raise ValueError(text) from None
 
 
 class ControllerService:
@@ -120,9 +129,9 @@ class ControllerService:
         if target is None:
             return
         with self._lock:
-            if self.core.is_ended_trial(target.trial):
-                # A late Target of a trial already over: its command would answer a frame of the new one.
-                self.inbox.drop(str(sample.key_expr), f"Target: trial {target.trial!r} has ended")
+            if not self.core.admit(target):
+                # Of an ended trial (its command would answer a frame of the new one), a duplicate
+                # or out of order (a second command for an old frame): counted by the core.
                 return
             state = self._state
             if state is not None and state.trial and target.trial and state.trial != target.trial:
@@ -138,8 +147,10 @@ class ControllerService:
     def summary(self) -> str:
         phases = " ".join(f"{k}={v}" for k, v in sorted(self.phases.items()))
         events = " ".join(f"{k}={v}" for k, v in sorted(self.events.items())) or "none"
+        ignored = " ".join(f"{k}={v}" for k, v in sorted(self.core.counts.items())) or "none"
         return (f"commands={sum(self.phases.values())} ({phases or 'none'}) events: {events} "
-                f"state={self.core.state} dropped_bad={self.inbox.dropped}")
+                f"state={self.core.state} targets ignored: {ignored} dropped_bad={self.inbox.dropped} "
+                f"({_by_key(self.inbox)})")
 
     def close(self) -> None:
         for s in self._subs:
@@ -147,6 +158,10 @@ class ControllerService:
         self._token.undeclare()
         self._cmd_pub.undeclare()
         self._event_pub.undeclare()
+
+
+def _by_key(inbox: Inbox) -> str:
+    return " ".join(f"{k}={n}" for k, n in sorted(inbox.by_key.items())) or "none"
 
 
 def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:

@@ -72,7 +72,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 
 from common.messages import Event, Target, VehicleState, VelocityCommand
@@ -82,6 +82,7 @@ log = logging.getLogger("controller")
 ACQUIRE, ALIGN, DESCEND, FINAL, LOST, ABORT = "acquire", "align", "descend", "final", "lost", "abort"
 STATES = (ACQUIRE, ALIGN, DESCEND, FINAL, LOST, ABORT)
 ENDED_TRIALS = 32  # trial ids remembered as ended
+MAX_BOX_FRAMES = 10.0  # a box side, or its centre's offset, beyond this many frame sizes is impossible, frames
 
 
 @dataclass(frozen=True)
@@ -133,13 +134,13 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         checks = [
             (self.a_ref_px2 > 0, "a_ref_px2 must be > 0"),
-            (self.kp_lat_mps >= 0 and self.ki_lat_mps_s >= 0, "lateral gains must be >= 0"),
+            (self.kp_lat_mps >= 0 and self.ki_lat_mps_s >= 0, "kp_lat_mps and ki_lat_mps_s must be >= 0"),
             (self.kpx_max_mps_per_px > 0, "kpx_max_mps_per_px must be > 0"),
-            (self.max_lateral_mps > 0 and self.max_descent_mps > 0, "speed limits must be > 0"),
+            (self.max_lateral_mps > 0 and self.max_descent_mps > 0, "max_lateral_mps and max_descent_mps must be > 0"),
             (0 < self.final_descent_mps <= self.max_descent_mps, "final_descent_mps must be in (0, max_descent_mps]"),
             (0 < self.align_tol < self.realign_tol, "need 0 < align_tol < realign_tol"),
             (self.align_frames >= 1 and self.acquire_frames >= 1, "frame counts must be >= 1"),
-            (self.t_lost_s > 0 and self.acquire_timeout_s > 0, "timeouts must be > 0"),
+            (self.t_lost_s > 0 and self.acquire_timeout_s > 0, "t_lost_s and acquire_timeout_s must be > 0"),
             (self.lost_timeout_s > self.lost_hover_s >= 0, "need lost_timeout_s > lost_hover_s >= 0"),
             (self.max_retries >= 0, "max_retries must be >= 0"),
         ]
@@ -170,14 +171,24 @@ class Measurement:
 
 
 def measure(target: Target | None) -> Measurement | None:
-    """The errors of a valid target with a usable box, else None."""
+    """The errors of a valid target with a usable box, else None.
+
+    A geometrically impossible box is not usable: a frame or box of no size,
+    or a side or centre offset beyond ``MAX_BOX_FRAMES`` frame sizes (finite
+    but huge numbers would overflow the loop into NaN commands).
+    """
     if target is None or not target.valid or len(target.box) != 4:
         return None
-    u, v, w, h = target.box
-    if not (w > 0 and h > 0):
+    fw, fh = target.width, target.height
+    if not (fw > 0 and fh > 0):
         return None
-    cx, cy = target.width / 2.0, target.height / 2.0
-    return Measurement(cx - u, cy - v, math.sqrt(w * h), w * h, target.width)
+    u, v, w, h = target.box
+    cx, cy = fw / 2.0, fh / 2.0
+    lim = MAX_BOX_FRAMES
+    if not (0 < w <= lim * fw and 0 < h <= lim * fh and abs(cx - u) <= lim * fw and abs(cy - v) <= lim * fh):
+        return None
+    m = Measurement(cx - u, cy - v, math.sqrt(w * h), w * h, fw)
+    return m if m.area_px2 > 0 and math.isfinite(m.norm_err) else None
 
 
 def clip(x: float, lo: float, hi: float) -> float:
@@ -196,12 +207,20 @@ class Controller:
     ``t`` is the simulation time of the target (s); ``state`` is the latest
     VehicleState or None (then no safety limits apply). ``phase`` of every
     command is the state name. ``reset()`` starts a new trial in ACQUIRE.
+
+    ``admit(target)`` says whether a Target is to be answered at all: one of
+    an ended trial, a duplicate or an out-of-order one (seq not newer than the
+    last answered in its trial) is not, and ``counts`` counts it by kind
+    (``ended_trial``, ``duplicate``, ``out_of_order``); the first of each kind
+    is logged at WARNING, later ones at DEBUG.
     """
 
     def __init__(self, cfg: ControllerConfig = ControllerConfig()):
         self.cfg = cfg
         self.trial = ""
         self._ended: deque[str] = deque(maxlen=ENDED_TRIALS)  # trials left behind, newest last
+        self.counts: Counter[str] = Counter()  # Targets not answered, by kind (whole run, not per trial)
+        self._warned: set[str] = set()
         self.reset()
 
     def reset(self, trial: str = "") -> None:
@@ -217,12 +236,36 @@ class Controller:
         self.retries = 0
         self.transitions: list[tuple[float, str, str]] = []  # (t, from, to)
         self._t_prev: float | None = None
+        self._last_seq: int | None = None  # seq of the last Target answered in this trial
         self._events: list[Event] = []
         self._clear_loop()
 
     def is_ended_trial(self, trial: str) -> bool:
         """True for a trial this controller has left behind (its late Targets must not restart it)."""
         return trial != self.trial and trial in self._ended
+
+    def admit(self, target: Target) -> bool:
+        """Whether to answer ``target``: not if its trial has ended, nor if its seq
+        is not newer than the last answered in its trial (a duplicate or
+        out-of-order Target would command an old frame a second time; in lock-step
+        the sim would see a duplicate command). A Target of a new trial is admitted:
+        its trial starts with no seq answered."""
+        if self.is_ended_trial(target.trial):
+            self._ignore("ended_trial", f"Target seq {target.seq} of the ended trial {target.trial!r} ignored")
+            return False
+        if target.trial == self.trial and self._last_seq is not None and target.seq <= self._last_seq:
+            kind = "duplicate" if target.seq == self._last_seq else "out_of_order"
+            self._ignore(kind, f"Target seq {target.seq} of trial {target.trial!r} ignored: not newer than the "
+                               f"last answered seq {self._last_seq}")
+            return False
+        return True
+
+    def _ignore(self, kind: str, msg: str) -> None:
+        """Count a Target not answered; log the first of each kind at WARNING, later ones at DEBUG."""
+        self.counts[kind] += 1
+        level = logging.DEBUG if kind in self._warned else logging.WARNING
+        self._warned.add(kind)
+        log.log(level, "%s (%s so far: %d)", msg, kind, self.counts[kind])
 
     def on_event(self, ev: Event) -> None:
         """A sim Event: ``reset`` starts its trial (once: not again if its Targets came first)."""
@@ -249,11 +292,14 @@ class Controller:
         """One control step for one Target; returns the command and the events it raised.
 
         A Target of another trial than the current one first resets the controller.
+        ``update`` answers whatever it is given: ask :meth:`admit` first.
         """
         if target is not None and target.trial != self.trial:
             log.info("target of a new trial %r: reset", target.trial)
             self.reset(target.trial)
             self._reset_by = "target"
+        if target is not None:
+            self._last_seq = target.seq
         if self.state_entry_t is None:
             self.state_entry_t = t
             self._last_valid_t = t

@@ -8,7 +8,9 @@ for every frame it processes (boxes in frame pixels, after NMS, with the
 frame's seq and the inference time); holds ``{ns}/alive/<far|near>_expert``.
 
 A slow detector must never work on stale images: the subscriber keeps only
-the newest frame (a ring of one), and frames it overwrote are counted.
+the newest frame (a ring of one), and frames it overwrote are counted; a
+frame not newer than the last one processed (same trial, seq not higher) is
+skipped, counted and logged once. At exit one line of counts is logged.
 """
 from __future__ import annotations
 
@@ -17,13 +19,21 @@ import logging
 import os
 import threading
 import time
+from collections import Counter
 
-import numpy as np
-
-from common import session as zs
-from common.keys import Keys
 from common.messages import Detections, Frame, MessageError
-from common.service import Inbox, Latest, payload_bytes, stop_on_signals
+
+# A JPEG of a few kB may claim up to 65535x65535 px, and OpenCV decodes all of
+# it before Frame.image can compare the size (30000x30000: 5 GB and 30 s).
+# Cap what it decodes at the largest Frame. OpenCV reads this when it loads,
+# so it must be set before anything imports cv2 (nothing above does).
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(Frame.MAX_SIDE ** 2))
+
+import numpy as np  # noqa: E402
+
+from common import session as zs  # noqa: E402
+from common.keys import Keys  # noqa: E402
+from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
 
 log = logging.getLogger("expert")
 
@@ -31,18 +41,41 @@ DEFAULT_WEIGHTS = {"far": "weights/far.pt", "near": "weights/near.pt"}
 
 
 class ExpertCore:
-    """Pure core: Frame -> Detections (no Zenoh)."""
+    """Pure core: Frame -> Detections (no Zenoh).
+
+    ``admit(frame)`` says whether a frame is new: one whose (trial, seq) is not
+    newer than the last frame processed (a duplicate, or out of order) is
+    skipped and counted in ``counts`` by kind (``duplicate``, ``out_of_order``),
+    the first of each kind logged at WARNING, later ones at DEBUG. A frame of
+    another trial is new: each trial's seqs start again.
+    """
 
     def __init__(self, name: str, detector):
         self.name, self.detector = name, detector
+        self.counts: Counter[str] = Counter()
+        self._warned: set[str] = set()
+        self._last: tuple[str, int] | None = None  # (trial, seq) of the last frame processed
+
+    def admit(self, frame: Frame) -> bool:
+        if self._last is None or frame.trial != self._last[0] or frame.seq > self._last[1]:
+            return True
+        kind = "duplicate" if frame.seq == self._last[1] else "out_of_order"
+        self.counts[kind] += 1
+        level = logging.DEBUG if kind in self._warned else logging.WARNING
+        self._warned.add(kind)
+        log.log(level, "frame seq %d of trial %r skipped: not newer than the last processed, seq %d (%s so far: %d)",
+                frame.seq, frame.trial, self._last[1], kind, self.counts[kind])
+        return False
 
     def update(self, frame: Frame, key: str = "frame") -> Detections:
+        """Detect on ``frame`` (raises MessageError for a JPEG that does not decode)."""
         img = frame.image(key)
         t0 = time.perf_counter()
         boxes = self.detector.detect(img)
         ms = (time.perf_counter() - t0) * 1000.0
         rows = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
         rows[:, 4] = np.clip(rows[:, 4], 0.0, 1.0)
+        self._last = (frame.trial, frame.seq)
         return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows.tolist(),
                           inference_ms=ms, input_size=int(self.detector.input_size))
 
@@ -65,7 +98,7 @@ class ExpertNode:
             if payload is None:
                 continue
             frame = self.inbox.decode(Frame, payload, self.keys.frame)
-            if frame is None:
+            if frame is None or not self.core.admit(frame):
                 continue
             try:
                 det = self.core.update(frame, self.keys.frame)
@@ -88,29 +121,30 @@ def load_detector(expert: str, args):
 
 def main(expert: str, args: argparse.Namespace) -> None:
     keys = zs.keys_from_args(args)
+    conf = zs.config_from_args(args)  # a bad login/TLS combination exits here, before torch loads
     detector = load_detector(expert, args)
     stop = stop_on_signals()
-    with zs.open_session(zs.config_from_args(args), stop) as session:
+    with zs.open_session(conf, stop) as session:
         node = ExpertNode(session, keys, ExpertCore(expert, detector))
         log.info("%s expert ready on %s (input %d, conf %.2f, %d threads, weights %s)", expert, keys.ns,
                  detector.input_size, args.conf, args.threads, args.weights)
         node.run(stop)
-        log.info("%s expert stopped: %d frames processed, %d overwritten unseen, %d bad dropped", expert,
-                 node.processed, node.slot.overwritten, node.inbox.dropped)
+        skipped = " ".join(f"{k}={n}" for k, n in sorted(node.core.counts.items())) or "none"
+        log.info("%s expert stopped: %d frames processed, %d overwritten unseen, %d bad dropped, skipped: %s", expert,
+                 node.processed, node.slot.overwritten, node.inbox.dropped, skipped)
 
 
-def _unit(text: str) -> float:
-    v = float(text)
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"{text} outside 0..1")
-    return v
-
-
-def _threads(text: str) -> int:
-    v = int(text)
-    if not 1 <= v <= 64:
-        raise argparse.ArgumentTypeError(f"{text} outside 1..64")
-    return v
+def _ranged(kind, lo, hi, name: str):
+    """An argparse type: a ``kind`` in lo..hi (NaN is outside). ``name`` says where the value came from."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{name}: {text} outside {lo}..{hi}")
+        return v
+    return parse
 
 
 def parse_args(expert: str, argv=None) -> argparse.Namespace:
@@ -119,11 +153,12 @@ def parse_args(expert: str, argv=None) -> argparse.Namespace:
     env = os.environ.get
     p.add_argument("--weights", default=env("EXPERT_WEIGHTS", DEFAULT_WEIGHTS[expert]),
                    help="weights file (env EXPERT_WEIGHTS; default %(default)s); its input size is the expert's")
-    p.add_argument("--conf", type=_unit, default=env("EXPERT_CONF", "0.25"),
-                   help="confidence threshold 0..1 (env EXPERT_CONF)")
-    p.add_argument("--nms-iou", type=_unit, default=env("EXPERT_NMS_IOU", "0.5"), help="NMS IoU 0..1 (env EXPERT_NMS_IOU)")
-    p.add_argument("--threads", type=_threads, default=env("EXPERT_THREADS", "1"),
-                   help="torch threads (env EXPERT_THREADS)")
+    p.add_argument("--conf", type=_ranged(float, 0.0, 1.0, "--conf (or env EXPERT_CONF)"),
+                   default=env("EXPERT_CONF", "0.25"), help="confidence threshold 0..1 (env EXPERT_CONF)")
+    p.add_argument("--nms-iou", type=_ranged(float, 0.0, 1.0, "--nms-iou (or env EXPERT_NMS_IOU)"),
+                   default=env("EXPERT_NMS_IOU", "0.5"), help="NMS IoU 0..1 (env EXPERT_NMS_IOU)")
+    p.add_argument("--threads", type=_ranged(int, 1, 64, "--threads (or env EXPERT_THREADS)"),
+                   default=env("EXPERT_THREADS", "1"), help="torch threads 1..64 (env EXPERT_THREADS)")
     zs.add_args(p)
     return p.parse_args(argv)
 

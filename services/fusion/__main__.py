@@ -31,40 +31,55 @@ log = logging.getLogger("fusion")
 
 POLL_S = 0.01          # deadline poll period, s
 LIVELINESS_GET_S = 1.0  # how long the start-up liveliness query may take, s
+MAX_BOX_FRAMES = 10.0  # a box side, or its centre's offset from the frame centre, beyond this many frame sizes
+                       # is impossible: the Detections are dropped (huge finite boxes overflowed into inf/NaN Targets)
+
+
+def impossible_box(det: Detections, width: int, height: int) -> str | None:
+    """Why a box of ``det`` cannot be in a ``width`` x ``height`` frame (None if every box can)."""
+    lim_w, lim_h = MAX_BOX_FRAMES * width, MAX_BOX_FRAMES * height
+    for i, (u, v, w, h, _) in enumerate(det.boxes):
+        if not (abs(u - width / 2) <= lim_w and abs(v - height / 2) <= lim_h and w <= lim_w and h <= lim_h):
+            return (f"Detections.boxes[{i}]: ({u:g}, {v:g}, {w:g}, {h:g}) px is more than {MAX_BOX_FRAMES:g} "
+                    f"frames out or across a {width}x{height} frame")
+    return None
 
 
 # -- command line -----------------------------------------------------------------
 
 
-def _choice(choices: tuple[str, ...]):
+# Each type names the environment variable its default comes from: argparse names the option.
+
+
+def _choice(choices: tuple[str, ...], env: str):
     """An argparse type that checks membership (argparse skips ``choices`` for env defaults)."""
     def parse(text: str) -> str:
         if text not in choices:
-            raise argparse.ArgumentTypeError(f"{text!r} is not one of {', '.join(choices)}")
+            raise argparse.ArgumentTypeError(f"{text!r} is not one of {', '.join(choices)} (option or env {env})")
         return text
     return parse
 
 
-def _int_at_least(low: int):
+def _int_at_least(low: int, env: str):
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer (option or env {env})") from None
         if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value} (option or env {env})")
         return value
     return parse
 
 
-def _positive_float():
+def _positive_float(env: str):
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number (option or env {env})") from None
         if not value > 0 or value == float("inf"):
-            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text} (option or env {env})")
         return value
     return parse
 
@@ -75,24 +90,24 @@ def build_parser() -> argparse.ArgumentParser:
     d = FusionConfig()
     p = argparse.ArgumentParser(prog="python -m services.fusion", description=__doc__.splitlines()[0])
     g = p.add_argument_group("fusion")
-    g.add_argument("--fusion-mode", "--expert-mode", dest="fusion_mode", type=_choice(MODES),
+    g.add_argument("--fusion-mode", "--expert-mode", dest="fusion_mode", type=_choice(MODES, "FUSION_MODE"),
                    metavar="{" + ",".join(MODES) + "}",
                    default=env("FUSION_MODE", d.mode),
                    help="dual: gate between both experts; near/far: that expert alone (env FUSION_MODE; default %(default)s)")
-    g.add_argument("--gate", type=_choice(GATES), metavar="{" + ",".join(GATES) + "}",
+    g.add_argument("--gate", type=_choice(GATES, "FUSION_GATE"), metavar="{" + ",".join(GATES) + "}",
                    default=env("FUSION_GATE", d.gate),
                    help="paper: argmin L1 distance to the centre; confidence; tracked: Kalman track with "
                         "chi-square gate (env FUSION_GATE; default %(default)s)")
-    g.add_argument("--smoothing", type=_choice(SMOOTHINGS), metavar="{" + ",".join(SMOOTHINGS) + "}",
+    g.add_argument("--smoothing", type=_choice(SMOOTHINGS, "FUSION_SMOOTHING"), metavar="{" + ",".join(SMOOTHINGS) + "}",
                    default=env("FUSION_SMOOTHING", d.smoothing),
                    help="ma5: moving average over --window frames; kalman; none (env FUSION_SMOOTHING; default %(default)s)")
-    g.add_argument("--window", type=_int_at_least(1), default=env("FUSION_WINDOW", str(d.window)),
+    g.add_argument("--window", type=_int_at_least(1, "FUSION_WINDOW"), default=env("FUSION_WINDOW", str(d.window)),
                    help="moving-average length N, frames, >= 1 (env FUSION_WINDOW; default %(default)s)")
-    g.add_argument("--deadline-s", type=_positive_float(), default=env("FUSION_DEADLINE_S", str(d.deadline_s)),
+    g.add_argument("--deadline-s", type=_positive_float("FUSION_DEADLINE_S"), default=env("FUSION_DEADLINE_S", str(d.deadline_s)),
                    help="wall time a frame waits for the slower expert, s, > 0 (env FUSION_DEADLINE_S; default %(default)s)")
-    g.add_argument("--frame-width", type=_int_at_least(1), default=env("FUSION_FRAME_WIDTH", str(d.width)),
+    g.add_argument("--frame-width", type=_int_at_least(1, "FUSION_FRAME_WIDTH"), default=env("FUSION_FRAME_WIDTH", str(d.width)),
                    help="camera frame width, px; c_x = width/2 (env FUSION_FRAME_WIDTH; default %(default)s)")
-    g.add_argument("--frame-height", type=_int_at_least(1), default=env("FUSION_FRAME_HEIGHT", str(d.height)),
+    g.add_argument("--frame-height", type=_int_at_least(1, "FUSION_FRAME_HEIGHT"), default=env("FUSION_FRAME_HEIGHT", str(d.height)),
                    help="camera frame height, px; c_y = height/2 (env FUSION_FRAME_HEIGHT; default %(default)s)")
     add_args(p)
     return p
@@ -162,6 +177,10 @@ class FusionService:
         if det.expert != key.split("/")[-2]:
             self.inbox.drop(key, f"Detections.expert: {det.expert!r} does not match the key")
             return
+        why = impossible_box(det, self.core.cfg.width, self.core.cfg.height)
+        if why is not None:
+            self.inbox.drop(key, why)
+            return
         with self._lock:
             self._publish(self.core.on_detections(det, time.monotonic()))
 
@@ -182,7 +201,8 @@ class FusionService:
             self.published += 1
 
     def summary(self) -> str:
-        return f"published={self.published} {self.core.summary()} dropped_bad={self.inbox.dropped}"
+        by_key = " ".join(f"{k}={n}" for k, n in sorted(self.inbox.by_key.items())) or "none"
+        return f"published={self.published} {self.core.summary()} dropped_bad={self.inbox.dropped} ({by_key})"
 
     def close(self) -> None:
         for s in self._subs:

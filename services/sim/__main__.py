@@ -24,13 +24,32 @@ import zenoh
 
 from common import session as zs
 from common.keys import Keys
-from common.messages import Event, MessageError, ResetReply, ResetRequest, VelocityCommand
+from common.messages import Event, Frame, MessageError, ResetReply, ResetRequest, VelocityCommand
 from common.service import Inbox, payload_bytes, stop_on_signals
 from services.sim.core import SimConfig, SimCore
 
 log = logging.getLogger("sim")
 
 HOVER_AFTER_S = 0.5  # real time: hover when the newest command is older than this, s
+MAX_COMMAND = 100.0  # |vx|, |vy|, |vz| (m/s) or |yaw_rate| (rad/s) beyond this is impossible: dropped
+                     # (the autopilot clips to 12 m/s anyway; ~1e308 overflowed its clip into NaN states)
+MAX_WIND_MPS = 50.0  # a reset's wind_mps or gust_mps beyond this is refused, m/s (1e308 gave NaN states)
+
+
+def impossible_command(cmd: VelocityCommand) -> str | None:
+    """Why ``cmd`` cannot be flown (None if it can)."""
+    for name in ("vx", "vy", "vz", "yaw_rate"):
+        value = getattr(cmd, name)
+        if not abs(value) <= MAX_COMMAND:
+            return f"VelocityCommand.{name}: {value:g} outside +-{MAX_COMMAND:g}"
+    return None
+
+
+def check_wind(req: ResetRequest, key: str) -> None:
+    """Raise MessageError for a wind no vehicle flies in."""
+    for name in ("wind_mps", "gust_mps"):
+        if getattr(req, name) > MAX_WIND_MPS:
+            raise MessageError(key, f"ResetRequest.{name}: {getattr(req, name):g} m/s above {MAX_WIND_MPS:g}")
 
 
 class SimNode:
@@ -49,13 +68,19 @@ class SimNode:
         self.token = session.liveliness().declare_token(keys.alive("sim"))
         self.trial = ""
         self.generation = 0  # counts accepted resets
-        self.stale = 0
+        self.stale = 0  # commands of another seq or trial, ignored while waiting
+        self.drained = 0  # commands that arrived with no trial waiting for them
         self.last_cmd, self.last_cmd_wall = None, 0.0
 
     def _on_cmd(self, sample) -> None:
         cmd = self.inbox.decode(VelocityCommand, payload_bytes(sample), self.keys.cmd)
-        if cmd is not None:
-            self.cmds.put(cmd)
+        if cmd is None:
+            return
+        why = impossible_command(cmd)
+        if why is not None:
+            self.inbox.drop(self.keys.cmd, why)
+            return
+        self.cmds.put(cmd)
 
     # --- resets -----------------------------------------------------------
     def poll_reset(self) -> bool:
@@ -65,9 +90,10 @@ class SimNode:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
             req = ResetRequest.decode(payload, self.keys.reset)
+            check_wind(req, self.keys.reset)
             self.core.reset(req, self.keys.reset)
         except MessageError as e:
-            log.warning("reset refused: %s", e)
+            self.inbox.drop(self.keys.reset, f"reset refused: {e.reason}")  # counted, logged once per kind
             query.reply(self.keys.reset, ResetReply(ok=False, error=str(e)).encode())
             return True
         self.trial = req.trial
@@ -79,8 +105,10 @@ class SimNode:
         return True
 
     def _drain(self) -> None:
+        """Forget queued commands (of a trial over, or of none), counted in ``drained``."""
         while not self.cmds.empty():
             self.cmds.get_nowait()
+            self.drained += 1
 
     # --- stepping ---------------------------------------------------------
     def publish_observation(self) -> None:
@@ -126,6 +154,7 @@ class SimNode:
         while not stop.is_set():
             self.poll_reset()
             if self.core.req is None or self.core.done:
+                self._drain()  # no trial to command: the queue must not grow while idle
                 time.sleep(0.002)
                 continue
             if self.core.req.mode == "lockstep":
@@ -165,34 +194,49 @@ def main(args: argparse.Namespace) -> None:
         log.info("sim ready on %s (camera %dx%d, %.0f deg, physics %.0f Hz)", keys.ns, cfg.width, cfg.height,
                  cfg.fov_deg, cfg.physics_hz)
         node.run(stop)
-        log.info("sim stopped; %d bad messages dropped, %d stale commands ignored", node.inbox.dropped, node.stale)
+        by_key = " ".join(f"{k}={n}" for k, n in sorted(node.inbox.by_key.items())) or "none"
+        log.info("sim stopped; %d bad messages dropped (%s), %d stale commands ignored, %d with no trial waiting",
+                 node.inbox.dropped, by_key, node.stale, node.drained)
 
 
 def _ranged(kind, lo, hi, name):
+    """An argparse type: a ``kind`` in lo..hi (NaN is outside). ``name`` says where the value came from."""
     def parse(text):
         try:
             v = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not {'an integer' if kind is int else 'a number'}") from None
         if not lo <= v <= hi:
             raise argparse.ArgumentTypeError(f"{name}: {v} outside {lo}..{hi}")
         return v
     return parse
 
 
+def _choice(choices, name):
+    """An argparse type that checks membership (argparse skips ``choices`` for a default from the environment)."""
+    def parse(text):
+        if text not in choices:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not one of {', '.join(choices)}")
+        return text
+    return parse
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__.splitlines()[0])
     env = os.environ.get
-    p.add_argument("--physics-hz", type=_ranged(float, 250, 2000, "--physics-hz"), default=env("SIM_PHYSICS_HZ", "300"),
-                   help="JSBSim rate, Hz (250..2000; env SIM_PHYSICS_HZ)")
-    p.add_argument("--cmd-timeout-s", type=_ranged(float, 0.05, 600, "--cmd-timeout-s"),
+    p.add_argument("--physics-hz", type=_ranged(float, 250, 2000, "--physics-hz (or env SIM_PHYSICS_HZ)"),
+                   default=env("SIM_PHYSICS_HZ", "300"), help="JSBSim rate, Hz (250..2000; env SIM_PHYSICS_HZ)")
+    p.add_argument("--cmd-timeout-s", type=_ranged(float, 0.05, 600, "--cmd-timeout-s (or env SIM_CMD_TIMEOUT_S)"),
                    default=env("SIM_CMD_TIMEOUT_S", "5"), help="lock-step wait for a command, s (env SIM_CMD_TIMEOUT_S)")
-    p.add_argument("--encoding", choices=("rgb8", "jpeg"), default=env("SIM_ENCODING", "rgb8"),
+    p.add_argument("--encoding", type=_choice(Frame.ENCODINGS, "--encoding (or env SIM_ENCODING)"),
+                   metavar="{" + ",".join(Frame.ENCODINGS) + "}", default=env("SIM_ENCODING", "rgb8"),
                    help="frame encoding (env SIM_ENCODING)")
-    p.add_argument("--width", type=_ranged(int, 32, 4096, "--width"), default=env("SIM_WIDTH", "448"), help="frame width, px")
-    p.add_argument("--height", type=_ranged(int, 32, 4096, "--height"), default=env("SIM_HEIGHT", "448"), help="frame height, px")
-    p.add_argument("--fov-deg", type=_ranged(float, 10, 150, "--fov-deg"), default=env("SIM_FOV_DEG", "90"),
-                   help="horizontal field of view, deg")
+    p.add_argument("--width", type=_ranged(int, 32, 4096, "--width (or env SIM_WIDTH)"), default=env("SIM_WIDTH", "448"),
+                   help="frame width, px (env SIM_WIDTH)")
+    p.add_argument("--height", type=_ranged(int, 32, 4096, "--height (or env SIM_HEIGHT)"),
+                   default=env("SIM_HEIGHT", "448"), help="frame height, px (env SIM_HEIGHT)")
+    p.add_argument("--fov-deg", type=_ranged(float, 10, 150, "--fov-deg (or env SIM_FOV_DEG)"),
+                   default=env("SIM_FOV_DEG", "90"), help="horizontal field of view, deg (env SIM_FOV_DEG)")
     zs.add_args(p)
     return p.parse_args(argv)
 
