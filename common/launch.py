@@ -74,6 +74,7 @@ ROUTER_READY_S = 20.0      # how long the router may take to accept TCP, s
 POLL_S = 0.1               # supervision period, s
 
 POLICIES = ("no", "on-failure", "always", "unless-stopped")
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 PYTHONS = ("python", "python3")
 
 Sink = Callable[[str, str], None]
@@ -711,17 +712,40 @@ def _namespace(text: str) -> str:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--port: {text!r} is not an integer") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"--port: {port} outside 1..65535")
+    return port
+
+
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"--only: {text!r} names no service")
+    return names
+
+
+def _log_level(text: str) -> str:
+    if text not in LOG_LEVELS:
+        raise argparse.ArgumentTypeError(f"--log-level (env LOG_LEVEL): {text!r} is not one of {', '.join(LOG_LEVELS)}")
+    return text
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m common.launch", description=__doc__.splitlines()[0])
     p.add_argument("compose", nargs="?", default="compose.yaml", help="compose file (default %(default)s)")
-    p.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: compose's, 7447)")
-    p.add_argument("--only", type=lambda s: [n.strip() for n in s.split(",") if n.strip()], default=None,
+    p.add_argument("--port", type=_port, default=None, help="router port on 127.0.0.1, 1..65535 (default: compose's, 7447)")
+    p.add_argument("--only", type=_names, default=None,
                    help="comma-separated services to run (the router always runs)")
     p.add_argument("--env", type=_key_value, action="append", default=[], metavar="KEY=VAL",
                    help="environment override for every service; repeatable (e.g. FUSION_MODE=near)")
     p.add_argument("--namespace", type=_namespace, default=None, help="AAV_NAMESPACE for every service")
-    p.add_argument("--log-level", default=os.environ.get("LOG_LEVEL", "INFO"),
-                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="the launcher's own logging level")
+    p.add_argument("--log-level", type=_log_level, default=os.environ.get("LOG_LEVEL", "INFO"),
+                   metavar="{" + ",".join(LOG_LEVELS) + "}", help="the launcher's own logging level (env LOG_LEVEL)")
     return p.parse_args(argv)
 
 

@@ -40,6 +40,7 @@ log = logging.getLogger("session")
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 MODES = ("client", "peer")
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/\S+$")
 
 # The trials harness and the tests that only observe (subscribe everywhere,
@@ -67,6 +68,15 @@ def _namespace(text: str) -> str:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def one_of(choices: tuple[str, ...], option: str):
+    """An argparse type accepting only ``choices`` (checked for environment defaults too)."""
+    def check(text: str) -> str:
+        if text not in choices:
+            raise argparse.ArgumentTypeError(f"{option}: {text!r} is not one of {', '.join(choices)}")
+        return text
+    return check
+
+
 def _pem_file(option: str):
     """An argparse type: a path that must name an existing file (a PEM certificate or key)."""
     def check(text: str) -> str:
@@ -79,18 +89,21 @@ def _pem_file(option: str):
 def add_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the Zenoh and logging options every service shares."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--connect", type=lambda s: endpoints(s, "--connect"),
-                   default=endpoints(os.environ.get("ZENOH_CONNECT", DEFAULT_CONNECT), "ZENOH_CONNECT"),
+    env = os.environ.get
+    # String defaults from the environment go through `type`, so a bad ZENOH_* value
+    # is refused like a bad option (argparse checks `choices` only on the command line).
+    g.add_argument("--connect", type=lambda s: endpoints(s, "--connect (env ZENOH_CONNECT)"),
+                   default=env("ZENOH_CONNECT", DEFAULT_CONNECT),
                    help="router endpoint(s), comma-separated (env ZENOH_CONNECT; default %(default)s)")
-    g.add_argument("--listen", type=lambda s: endpoints(s, "--listen"),
-                   default=endpoints(os.environ.get("ZENOH_LISTEN", ""), "ZENOH_LISTEN"),
-                   help="endpoint(s) to listen on (env ZENOH_LISTEN; default none)")
-    g.add_argument("--mode", choices=MODES, default=os.environ.get("ZENOH_MODE", "client"),
-                   help="zenoh mode (env ZENOH_MODE; default %(default)s)")
-    g.add_argument("--namespace", type=_namespace, default=os.environ.get("AAV_NAMESPACE", DEFAULT_NAMESPACE),
+    g.add_argument("--listen", type=lambda s: endpoints(s, "--listen (env ZENOH_LISTEN)"),
+                   default=env("ZENOH_LISTEN", ""), help="endpoint(s) to listen on (env ZENOH_LISTEN; default none)")
+    g.add_argument("--mode", type=one_of(MODES, "--mode (env ZENOH_MODE)"), default=env("ZENOH_MODE", "client"),
+                   metavar="{" + ",".join(MODES) + "}", help="zenoh mode (env ZENOH_MODE; default %(default)s)")
+    g.add_argument("--namespace", type=_namespace, default=env("AAV_NAMESPACE", DEFAULT_NAMESPACE),
                    help="key prefix of this vehicle (env AAV_NAMESPACE; default %(default)s)")
-    parser.add_argument("--log-level", default=os.environ.get("LOG_LEVEL", "INFO"),
-                        choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level (env LOG_LEVEL)")
+    parser.add_argument("--log-level", type=one_of(LOG_LEVELS, "--log-level (env LOG_LEVEL)"),
+                        default=env("LOG_LEVEL", "INFO"), metavar="{" + ",".join(LOG_LEVELS) + "}",
+                        help="logging level (env LOG_LEVEL)")
     _add_security_args(parser)
     return parser
 
