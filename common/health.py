@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 import time
 
 import zenoh
 
+from common.argtypes import number
 from common.keys import Keys, validate_namespace
 from common.session import add_args, config_from_args, open_failure, open_session
 
@@ -55,16 +55,6 @@ def check(conf: zenoh.Config, key: str, timeout_s: float = DEFAULT_TIMEOUT_S) ->
         return False, f"{key}: no liveliness token"
 
 
-def _timeout(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
-    return value
-
-
 def _service(text: str) -> str:
     # A service name is one key chunk: the same rule as a namespace chunk.
     try:
@@ -79,7 +69,7 @@ def _service(text: str) -> str:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m common.health", description=__doc__.splitlines()[0])
     p.add_argument("service", type=_service, help="service name, e.g. sim, far_expert, fusion")
-    p.add_argument("--timeout", type=_timeout, default=DEFAULT_TIMEOUT_S,
+    p.add_argument("--timeout", type=number("--timeout", above=0), default=DEFAULT_TIMEOUT_S,
                    help="seconds to wait for the router and the token (default %(default)s)")
     add_args(p)
     return p.parse_args(argv)

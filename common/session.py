@@ -34,6 +34,7 @@ import time
 
 import zenoh
 
+from common.argtypes import one_of
 from common.keys import DEFAULT_NAMESPACE, Keys, validate_namespace
 
 log = logging.getLogger("session")
@@ -66,15 +67,6 @@ def _namespace(text: str) -> str:
         return validate_namespace(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def one_of(choices: tuple[str, ...], option: str):
-    """An argparse type accepting only ``choices`` (checked for environment defaults too)."""
-    def check(text: str) -> str:
-        if text not in choices:
-            raise argparse.ArgumentTypeError(f"{option}: {text!r} is not one of {', '.join(choices)}")
-        return text
-    return check
 
 
 def _pem_file(option: str):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from common.argtypes import number
 from common.keys import validate_namespace
 
 # Options whose values are comma-separated numbers that may start with '-'.
@@ -55,75 +56,38 @@ def interval(name: str):
 
 
 def non_negative(name: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
-        if not (math.isfinite(v) and v >= 0):
-            raise argparse.ArgumentTypeError(f"{name}: must be a finite number >= 0, got {text}")
-        return v
-    return parse
+    """A finite number >= 0."""
+    return number(name, float, 0.0)
 
 
 def positive_int(name: str):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not an integer") from None
-        if v <= 0:
-            raise argparse.ArgumentTypeError(f"{name}: must be a positive integer, got {text}")
-        return v
-    return parse
+    """An integer >= 1."""
+    return number(name, int, 1)
 
 
 def positive_float(name: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"{name}: must be a finite number > 0, got {text}")
-        return v
-    return parse
+    """A finite number > 0."""
+    return number(name, float, above=0.0)
 
 
 def finite(name: str):
-    """A parser of any finite number."""
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
-        if not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"{name}: must be a finite number, got {text}")
-        return v
-    return parse
+    """Any finite number."""
+    return number(name, float)
 
 
 def non_negative_int(name: str):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not an integer") from None
-        if v < 0:
-            raise argparse.ArgumentTypeError(f"{name}: must be an integer >= 0, got {text}")
-        return v
-    return parse
+    """An integer >= 0."""
+    return number(name, int, 0)
 
 
 def unit_interval(name: str, closed_high: bool = True):
-    """A parser of a number in [0, 1] (or [0, 1) with ``closed_high=False``)."""
+    """A number in [0, 1] (or [0, 1) with ``closed_high=False``)."""
+    unit = number(name, float, 0.0, 1.0)
+
     def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not a number") from None
-        if not (0.0 <= v <= 1.0 and (closed_high or v < 1.0)):
-            raise argparse.ArgumentTypeError(f"{name}: must be in [0, 1{']' if closed_high else ')'}, got {text}")
+        v = unit(text)
+        if not closed_high and v == 1.0:
+            raise argparse.ArgumentTypeError(f"{name}: must be in [0, 1), got {text}")
         return v
     return parse
 

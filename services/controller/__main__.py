@@ -23,6 +23,7 @@ from collections import Counter
 
 import zenoh
 
+from common.argtypes import number
 from common.keys import Keys
 from common.messages import Event, Target, VehicleState
 from common.service import Inbox, payload_bytes, stop_on_signals
@@ -49,20 +50,6 @@ def env_name(field_name: str) -> str:
     return f"CONTROLLER_{field_name.upper()}"
 
 
-def _number(typ: type, low: float, env: str):
-    """An argparse type: a finite number of ``typ`` that is >= ``low`` (``env``: where its default comes from)."""
-    def parse(text: str):
-        try:
-            value = typ(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{text!r} is not a{'n integer' if typ is int else ' number'} (option or env {env})") from None
-        if not (value >= low and value != float("inf")):
-            raise argparse.ArgumentTypeError(f"must be a finite number >= {low}, got {text} (option or env {env})")
-        return value
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Options; each default also comes from CONTROLLER_<FIELD> in the environment (the option wins)."""
     d = ControllerConfig()
@@ -71,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     for option, (name, typ, text) in OPTIONS.items():
         env = env_name(name)
         default = os.environ.get(env, str(getattr(d, name)))
-        g.add_argument(option, dest=name, type=_number(typ, 0, env), default=default, metavar="N" if typ is int else "X",
+        g.add_argument(option, dest=name, type=number(f"{option} (or env {env})", typ, 0), default=default, metavar="N" if typ is int else "X",
                        help=f"{text} (env {env}; default %(default)s)")
     add_args(p)
     return p

@@ -32,6 +32,7 @@ os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(Frame.MAX_SIDE ** 2))
 import numpy as np  # noqa: E402
 
 from common import session as zs  # noqa: E402
+from common.argtypes import number  # noqa: E402
 from common.keys import Keys  # noqa: E402
 from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
 
@@ -134,30 +135,17 @@ def main(expert: str, args: argparse.Namespace) -> None:
                  node.processed, node.slot.overwritten, node.inbox.dropped, skipped)
 
 
-def _ranged(kind, lo, hi, name: str):
-    """An argparse type: a ``kind`` in lo..hi (NaN is outside). ``name`` says where the value came from."""
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not {'an integer' if kind is int else 'a number'}") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"{name}: {text} outside {lo}..{hi}")
-        return v
-    return parse
-
-
 def parse_args(expert: str, argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog=f"python -m services.{expert}_expert",
                                 description=f"The {expert}-range helipad expert: frames in, detections out.")
     env = os.environ.get
     p.add_argument("--weights", default=env("EXPERT_WEIGHTS", DEFAULT_WEIGHTS[expert]),
                    help="weights file (env EXPERT_WEIGHTS; default %(default)s); its input size is the expert's")
-    p.add_argument("--conf", type=_ranged(float, 0.0, 1.0, "--conf (or env EXPERT_CONF)"),
+    p.add_argument("--conf", type=number("--conf (or env EXPERT_CONF)", float, 0.0, 1.0),
                    default=env("EXPERT_CONF", "0.25"), help="confidence threshold 0..1 (env EXPERT_CONF)")
-    p.add_argument("--nms-iou", type=_ranged(float, 0.0, 1.0, "--nms-iou (or env EXPERT_NMS_IOU)"),
+    p.add_argument("--nms-iou", type=number("--nms-iou (or env EXPERT_NMS_IOU)", float, 0.0, 1.0),
                    default=env("EXPERT_NMS_IOU", "0.5"), help="NMS IoU 0..1 (env EXPERT_NMS_IOU)")
-    p.add_argument("--threads", type=_ranged(int, 1, 64, "--threads (or env EXPERT_THREADS)"),
+    p.add_argument("--threads", type=number("--threads (or env EXPERT_THREADS)", int, 1, 64),
                    default=env("EXPERT_THREADS", "1"), help="torch threads 1..64 (env EXPERT_THREADS)")
     zs.add_args(p)
     return p.parse_args(argv)

@@ -20,6 +20,7 @@ import time
 
 import zenoh
 
+from common.argtypes import number, one_of
 from common.keys import EXPERTS, Keys
 from common.messages import Detections, Event, Target
 from common.service import Inbox, payload_bytes, stop_on_signals
@@ -48,66 +49,30 @@ def impossible_box(det: Detections, width: int, height: int) -> str | None:
 # -- command line -----------------------------------------------------------------
 
 
-# Each type names the environment variable its default comes from: argparse names the option.
-
-
-def _choice(choices: tuple[str, ...], env: str):
-    """An argparse type that checks membership (argparse skips ``choices`` for env defaults)."""
-    def parse(text: str) -> str:
-        if text not in choices:
-            raise argparse.ArgumentTypeError(f"{text!r} is not one of {', '.join(choices)} (option or env {env})")
-        return text
-    return parse
-
-
-def _int_at_least(low: int, env: str):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer (option or env {env})") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value} (option or env {env})")
-        return value
-    return parse
-
-
-def _positive_float(env: str):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number (option or env {env})") from None
-        if not value > 0 or value == float("inf"):
-            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text} (option or env {env})")
-        return value
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Options; every default also comes from an environment variable (the option wins)."""
     env = os.environ.get
     d = FusionConfig()
     p = argparse.ArgumentParser(prog="python -m services.fusion", description=__doc__.splitlines()[0])
     g = p.add_argument_group("fusion")
-    g.add_argument("--fusion-mode", "--expert-mode", dest="fusion_mode", type=_choice(MODES, "FUSION_MODE"),
+    g.add_argument("--fusion-mode", "--expert-mode", dest="fusion_mode", type=one_of(MODES, "--fusion-mode (or env FUSION_MODE)"),
                    metavar="{" + ",".join(MODES) + "}",
                    default=env("FUSION_MODE", d.mode),
                    help="dual: gate between both experts; near/far: that expert alone (env FUSION_MODE; default %(default)s)")
-    g.add_argument("--gate", type=_choice(GATES, "FUSION_GATE"), metavar="{" + ",".join(GATES) + "}",
+    g.add_argument("--gate", type=one_of(GATES, "--gate (or env FUSION_GATE)"), metavar="{" + ",".join(GATES) + "}",
                    default=env("FUSION_GATE", d.gate),
                    help="paper: argmin L1 distance to the centre; confidence; tracked: Kalman track with "
                         "chi-square gate (env FUSION_GATE; default %(default)s)")
-    g.add_argument("--smoothing", type=_choice(SMOOTHINGS, "FUSION_SMOOTHING"), metavar="{" + ",".join(SMOOTHINGS) + "}",
+    g.add_argument("--smoothing", type=one_of(SMOOTHINGS, "--smoothing (or env FUSION_SMOOTHING)"), metavar="{" + ",".join(SMOOTHINGS) + "}",
                    default=env("FUSION_SMOOTHING", d.smoothing),
                    help="ma5: moving average over --window frames; kalman; none (env FUSION_SMOOTHING; default %(default)s)")
-    g.add_argument("--window", type=_int_at_least(1, "FUSION_WINDOW"), default=env("FUSION_WINDOW", str(d.window)),
+    g.add_argument("--window", type=number("--window (or env FUSION_WINDOW)", int, 1), default=env("FUSION_WINDOW", str(d.window)),
                    help="moving-average length N, frames, >= 1 (env FUSION_WINDOW; default %(default)s)")
-    g.add_argument("--deadline-s", type=_positive_float("FUSION_DEADLINE_S"), default=env("FUSION_DEADLINE_S", str(d.deadline_s)),
+    g.add_argument("--deadline-s", type=number("--deadline-s (or env FUSION_DEADLINE_S)", above=0), default=env("FUSION_DEADLINE_S", str(d.deadline_s)),
                    help="wall time a frame waits for the slower expert, s, > 0 (env FUSION_DEADLINE_S; default %(default)s)")
-    g.add_argument("--frame-width", type=_int_at_least(1, "FUSION_FRAME_WIDTH"), default=env("FUSION_FRAME_WIDTH", str(d.width)),
+    g.add_argument("--frame-width", type=number("--frame-width (or env FUSION_FRAME_WIDTH)", int, 1), default=env("FUSION_FRAME_WIDTH", str(d.width)),
                    help="camera frame width, px; c_x = width/2 (env FUSION_FRAME_WIDTH; default %(default)s)")
-    g.add_argument("--frame-height", type=_int_at_least(1, "FUSION_FRAME_HEIGHT"), default=env("FUSION_FRAME_HEIGHT", str(d.height)),
+    g.add_argument("--frame-height", type=number("--frame-height (or env FUSION_FRAME_HEIGHT)", int, 1), default=env("FUSION_FRAME_HEIGHT", str(d.height)),
                    help="camera frame height, px; c_y = height/2 (env FUSION_FRAME_HEIGHT; default %(default)s)")
     add_args(p)
     return p

@@ -23,6 +23,7 @@ import time
 import zenoh
 
 from common import session as zs
+from common.argtypes import number, one_of
 from common.keys import Keys
 from common.messages import Event, Frame, MessageError, ResetReply, ResetRequest, VelocityCommand
 from common.service import Inbox, payload_bytes, stop_on_signals
@@ -199,43 +200,21 @@ def main(args: argparse.Namespace) -> None:
                  node.inbox.dropped, by_key, node.stale, node.drained)
 
 
-def _ranged(kind, lo, hi, name):
-    """An argparse type: a ``kind`` in lo..hi (NaN is outside). ``name`` says where the value came from."""
-    def parse(text):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not {'an integer' if kind is int else 'a number'}") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"{name}: {v} outside {lo}..{hi}")
-        return v
-    return parse
-
-
-def _choice(choices, name):
-    """An argparse type that checks membership (argparse skips ``choices`` for a default from the environment)."""
-    def parse(text):
-        if text not in choices:
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not one of {', '.join(choices)}")
-        return text
-    return parse
-
-
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__.splitlines()[0])
     env = os.environ.get
-    p.add_argument("--physics-hz", type=_ranged(float, 250, 2000, "--physics-hz (or env SIM_PHYSICS_HZ)"),
+    p.add_argument("--physics-hz", type=number("--physics-hz (or env SIM_PHYSICS_HZ)", float, 250, 2000),
                    default=env("SIM_PHYSICS_HZ", "300"), help="JSBSim rate, Hz (250..2000; env SIM_PHYSICS_HZ)")
-    p.add_argument("--cmd-timeout-s", type=_ranged(float, 0.05, 600, "--cmd-timeout-s (or env SIM_CMD_TIMEOUT_S)"),
+    p.add_argument("--cmd-timeout-s", type=number("--cmd-timeout-s (or env SIM_CMD_TIMEOUT_S)", float, 0.05, 600),
                    default=env("SIM_CMD_TIMEOUT_S", "5"), help="lock-step wait for a command, s (env SIM_CMD_TIMEOUT_S)")
-    p.add_argument("--encoding", type=_choice(Frame.ENCODINGS, "--encoding (or env SIM_ENCODING)"),
+    p.add_argument("--encoding", type=one_of(Frame.ENCODINGS, "--encoding (or env SIM_ENCODING)"),
                    metavar="{" + ",".join(Frame.ENCODINGS) + "}", default=env("SIM_ENCODING", "rgb8"),
                    help="frame encoding (env SIM_ENCODING)")
-    p.add_argument("--width", type=_ranged(int, 32, 4096, "--width (or env SIM_WIDTH)"), default=env("SIM_WIDTH", "448"),
+    p.add_argument("--width", type=number("--width (or env SIM_WIDTH)", int, 32, 4096), default=env("SIM_WIDTH", "448"),
                    help="frame width, px (env SIM_WIDTH)")
-    p.add_argument("--height", type=_ranged(int, 32, 4096, "--height (or env SIM_HEIGHT)"),
+    p.add_argument("--height", type=number("--height (or env SIM_HEIGHT)", int, 32, 4096),
                    default=env("SIM_HEIGHT", "448"), help="frame height, px (env SIM_HEIGHT)")
-    p.add_argument("--fov-deg", type=_ranged(float, 10, 150, "--fov-deg (or env SIM_FOV_DEG)"),
+    p.add_argument("--fov-deg", type=number("--fov-deg (or env SIM_FOV_DEG)", float, 10, 150),
                    default=env("SIM_FOV_DEG", "90"), help="horizontal field of view, deg (env SIM_FOV_DEG)")
     zs.add_args(p)
     return p.parse_args(argv)
