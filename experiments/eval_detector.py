@@ -11,7 +11,8 @@ experts are scored on the same frames (pass the same seed), so the table
 shows how each does outside its own regime.
 
 Writes ``DIR/metrics.json`` (overall and per-band COCO mAP50 / mAP50-95 by
-pycocotools; precision and recall at the operating threshold; decoy false
+pycocotools, each band on its own frames (``bands``) and also with the
+pad-free frames added (``bands_with_negatives``); precision and recall at the operating threshold; decoy false
 positives per 100 pad-free frames; inference ms) and ``DIR/pr_curve.png``.
 """
 from __future__ import annotations
@@ -71,6 +72,22 @@ def precision_recall(items, dets, thr: float) -> tuple[float, float, float]:
     return prec, rec, 100.0 * neg_fp / max(n_neg, 1)
 
 
+def band_maps(items, dets, extra: list[int]) -> dict:
+    """mAP per altitude band on that band's frames, plus the frames ``extra``.
+
+    ``bands`` (extra = none) is the analogue of COCO's area ranges, which
+    ignore what lies outside the range; ``bands_with_negatives`` (extra = the
+    pad-free frames) also charges every band with the decoys' false positives,
+    which ``decoy_fp_per_100`` reports on their own.
+    """
+    out = {}
+    for name in BANDS:
+        own = [i for i, it in enumerate(items) if it["band"] == name]
+        m = coco_map([items[i]["gt"] for i in own + extra], [dets[i] for i in own + extra])
+        out[name] = {"map50": m["map50"], "map50_95": m["map50_95"], "n": len(own)}
+    return out
+
+
 def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float) -> tuple[dict, dict]:
     from detector.expert import Expert
 
@@ -81,14 +98,10 @@ def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float) -> 
     neg = [i for i, it in enumerate(items) if not it["gt"]]
     overall = coco_map([it["gt"] for it in items], dets)
     curve = overall.pop("precision_curve", None)
-    bands = {}
-    for name in BANDS:
-        idx = [i for i, it in enumerate(items) if it["band"] == name] + neg  # decoys count against every band
-        m = coco_map([items[i]["gt"] for i in idx], [dets[i] for i in idx])
-        bands[name] = {"map50": m["map50"], "map50_95": m["map50_95"], "n": sum(items[i]["band"] == name for i in idx)}
     prec, rec, fp100 = precision_recall(items, dets, thr)
     metrics = {"expert": expert_name, "weights": str(weights), "input_size": ex.input_size, "threshold": thr,
-               "overall": {"map50": overall["map50"], "map50_95": overall["map50_95"]}, "bands": bands,
+               "overall": {"map50": overall["map50"], "map50_95": overall["map50_95"]},
+               "bands": band_maps(items, dets, []), "bands_with_negatives": band_maps(items, dets, neg),
                "precision": prec, "recall": rec, "decoy_fp_per_100": fp100, "n_images": len(items),
                "n_negative": len(neg), "ms_per_frame_1_thread": round(ms, 1)}
     return metrics, curve

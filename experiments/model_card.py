@@ -41,10 +41,18 @@ def metrics_table(metrics: dict[str, dict]) -> list[str]:
     lines = ["| expert | overall mAP50 | mAP50-95 | " + " | ".join(f"{b} m" for b in BANDS) +
              " | P | R | decoy FP/100 |", "|---" * (6 + len(BANDS)) + "|"]
     for name, m in metrics.items():
-        bands = " | ".join(f"{m['bands'][b]['map50']:.3f}" for b in BANDS)
+        bands = " | ".join(_band_cell(m, b) for b in BANDS)
         lines.append(f"| {name} | {m['overall']['map50']:.3f} | {m['overall']['map50_95']:.3f} | {bands} | "
                      f"{m['precision']:.3f} | {m['recall']:.3f} | {m['decoy_fp_per_100']:.1f} |")
     return lines
+
+
+def _band_cell(m: dict, band: str) -> str:
+    """mAP50 on the band's own frames, and in brackets with the pad-free frames added."""
+    cell = f"{m['bands'][band]['map50']:.3f}"
+    if "bands_with_negatives" in m:
+        cell += f" ({m['bands_with_negatives'][band]['map50']:.3f})"
+    return cell
 
 
 def expert_section(name: str, path: Path) -> list[str]:
@@ -79,9 +87,10 @@ def main(a) -> Path:
     if metrics:
         out += ["## Held-out test set (rendered from unseen scene seeds; both experts on the same frames)", "",
                 *metrics_table(metrics), "",
-                "Bands are the camera's height above the pad. Pad-free frames (decoy roofs and clutter) count "
-                "against every band, so a false positive on a decoy lowers every band's mAP. P and R at the "
-                "services' operating threshold (0.25), IoU 0.5.", ""]
+                "Bands are the camera's height above the pad; each band's mAP50 is on its own frames (as COCO's "
+                "area ranges ignore what lies outside the range), and in brackets with the pad-free frames "
+                "(decoy roofs and clutter) added, where every false positive on a decoy lowers every band. "
+                "P and R at the services' operating threshold (0.25), IoU 0.5.", ""]
     path = a.weights_dir / "MODEL_CARD.md"
     path.write_text("\n".join(out))
     return path

@@ -362,3 +362,18 @@ def test_weights_errors_are_one_line(tmp_path, tiny_model):
             load_weights(path)
         assert "\n" not in str(err.value), kind
         assert isinstance(err.value, ValueError)
+
+
+def test_band_maps_score_each_band_on_its_frames_and_charge_decoys_only_with_negatives():
+    from experiments.eval_detector import BANDS, band_maps
+
+    gt = [100.0, 120.0, 40.0, 40.0]
+    items = [{"band": b, "gt": [gt]} for b in BANDS for _ in range(3)] + [{"band": "negative", "gt": []}] * 4
+    hit = np.array([[*gt, 0.6]], dtype=np.float32)
+    decoy = np.array([[300.0, 300.0, 40.0, 40.0, 0.9]], dtype=np.float32)  # surer than any hit
+    dets = [hit for it in items if it["gt"]] + [decoy] * 4
+    neg = [i for i, it in enumerate(items) if not it["gt"]]
+    own, charged = band_maps(items, dets, []), band_maps(items, dets, neg)
+    for b in BANDS:
+        assert own[b]["n"] == 3 and own[b]["map50"] == pytest.approx(1.0)
+        assert charged[b]["map50"] < 0.7, "decoy false positives above every hit must lower the band"
