@@ -3,7 +3,7 @@
 Equivalent to::
 
     python -m experiments.trials --models dual,near,far --trials 10 --seed 0 --out runs/paper --resume --video 0 \
-        --time-limit-s 90
+        --time-limit-s 90 --parallel 2
 
 ``--resume`` makes a second ``make run`` continue (or just re-report) the
 same run instead of starting over. The time limit is 90 s of flight instead
@@ -11,7 +11,9 @@ of the protocol's 300 s so that the run fits in about 20 minutes on two
 cores: every landing that succeeds here takes under 60 s, and a far-only
 flight that hunts up and down over the pad would otherwise cost 3.5 minutes
 of wall time for each 300 s of failure. Pass ``--time-limit-s 300`` for the
-full protocol. Extra arguments are passed on, e.g.
+full protocol. Two vehicles fly at once (``--parallel 2``, each its own
+stack on one router): on two cores the experts of one vehicle leave a core
+half idle, and lock-step results do not depend on it. Extra arguments are passed on, e.g.
 ``python -m experiments.main --trials 100 --out runs/paper100``.
 """
 from __future__ import annotations
@@ -22,7 +24,7 @@ import sys
 from experiments import trials
 
 DEFAULTS = ["--models", "dual,near,far", "--trials", "10", "--seed", "0", "--out", "runs/paper", "--resume",
-            "--video", "0", "--time-limit-s", "90"]
+            "--video", "0", "--time-limit-s", "90", "--parallel", "2"]
 
 
 def main(argv: list[str]) -> None:
