@@ -75,6 +75,7 @@ class _Recorder:
         self.done = threading.Event()
         self.lock = threading.Lock()
         self.last_state: VehicleState | None = None
+        self.by_seq: dict[int, VehicleState] = {}
         self.expert_by_seq: dict[int, str] = {}
         self.phase = ""
         self.result_event: Event | None = None
@@ -83,7 +84,10 @@ class _Recorder:
     def on_state(self, st: VehicleState) -> None:
         if st.trial == self.trial:
             with self.lock:
-                self.last_state = st
+                end = self.result_event
+                if end is not None and st.seq > end.seq:
+                    return  # the sim flies on after a controller's abort: not part of the trial
+                self.last_state = self.by_seq[st.seq] = st
                 self.r_track.append([round(st.t, 2), round(st.x, 3), round(st.y, 3), round(st.z, 3), round(st.agl, 3),
                                      self.phase, self.expert_by_seq.get(st.seq - 1, "")])
 
@@ -270,7 +274,12 @@ class LandingRunner:
         if finished and ev is not None:
             res.outcome, res.reason, res.sim_time_s = ev.kind, ev.reason, round(ev.t, 2)
             res.success = ev.kind == "touchdown"
-        end = ev if (ev is not None and ev.source == "sim") else rec.last_state
+        # Where it ended: the sim's Event says; for the controller's (abort), the state
+        # of the frame it answered last, not whichever state arrived last (a race).
+        if ev is not None and ev.source == "sim":
+            end = ev
+        else:
+            end = rec.by_seq.get(ev.seq, rec.last_state) if ev is not None else rec.last_state
         if end is not None:
             res.touchdown = [round(end.x, 3), round(end.y, 3), round(end.z, 3)]
             res.error_m = math.hypot(end.x - req.helipad_x, end.y - req.helipad_y)

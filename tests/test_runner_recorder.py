@@ -1,0 +1,33 @@
+"""The harness's per-trial recorder: what a trial is, whatever the arrival order.
+
+After a controller's terminal Event (an abort at seq k) the sim keeps flying
+and publishing states; those are not part of the trial. Where it ended is
+the state of frame k, not whichever state happened to arrive last (that was
+a race: two runs of the same trial could record different end points).
+"""
+from __future__ import annotations
+
+from common.messages import Event, VehicleState
+from experiments.runner import _Recorder
+
+
+def state(seq: int, z: float) -> VehicleState:
+    return VehicleState(seq=seq, t=seq / 10, trial="t", x=1.0, y=2.0, z=z)
+
+
+def test_states_after_a_controller_abort_are_not_part_of_the_trial():
+    rec = _Recorder("t")
+    for k in range(6):
+        rec.on_state(state(k, 50.0 + k))
+    rec.on_event(Event(kind="abort", seq=5, t=0.5, trial="t", source="controller", reason="not reacquired"))
+    for k in (6, 7):
+        rec.on_state(state(k, 60.0 + k))  # the sim flies on until the next reset
+    assert rec.done.is_set() and rec.result_event.kind == "abort"
+    assert len(rec.r_track) == 6 and rec.last_state.seq == 5
+    assert rec.by_seq[5].z == 55.0 and 6 not in rec.by_seq
+
+
+def test_other_trials_states_are_ignored():
+    rec = _Recorder("t")
+    rec.on_state(VehicleState(seq=0, trial="other", z=9.0))
+    assert rec.last_state is None and rec.r_track == []
