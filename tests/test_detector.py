@@ -377,3 +377,35 @@ def test_band_maps_score_each_band_on_its_frames_and_charge_decoys_only_with_neg
     for b in BANDS:
         assert own[b]["n"] == 3 and own[b]["map50"] == pytest.approx(1.0)
         assert charged[b]["map50"] < 0.7, "decoy false positives above every hit must lower the band"
+
+
+def test_frozen_network_gives_bit_identical_outputs(tiny_model):
+    # The expert runs a traced, frozen copy for speed; lock-step results rely on it
+    # computing exactly what the eager model computes.
+    from detector.expert import Expert
+
+    ex = Expert(model=tiny_model, input_size=64, threads=1)
+    assert ex.net is not ex.model, "tracing fell back to eager"
+    x = torch.rand(1, 3, 64, 64).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        a, b = ex.model(x), ex.net(x)
+    a = a if isinstance(a, (list, tuple)) else [a]
+    b = b if isinstance(b, (list, tuple)) else [b]
+    assert all(torch.equal(p, q) for p, q in zip(a, b))
+
+
+def test_shipped_experts_frozen_match_eager_on_a_rendered_frame():
+    from detector.expert import Expert, preprocess
+    from services.sim.camera import CameraModel, Renderer, WEATHER_PRESETS
+    from services.sim.scene import make_scene
+
+    img = Renderer(make_scene(7, (-80.0, 75.0)), CameraModel(448, 448, 90.0), noise_seed=7).render(
+        (-78.0, 73.0, 60.0, 0.0, 0.0, 0.3), WEATHER_PRESETS["clear"], np.random.default_rng(0))
+    for name in ("far", "near"):
+        ex = Expert(f"weights/{name}.pt", input_size=None, threads=1)
+        x = preprocess(img, ex.input_size)
+        with torch.inference_mode():
+            a, b = ex.model(x), ex.net(x)
+        a = a if isinstance(a, (list, tuple)) else [a]
+        b = b if isinstance(b, (list, tuple)) else [b]
+        assert all(torch.equal(p, q) for p, q in zip(a, b)), f"{name}: frozen outputs differ"
