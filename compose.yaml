@@ -72,6 +72,8 @@ services:
       EXPERT_CONF: "0.25"              # confidence threshold, 0..1
       EXPERT_NMS_IOU: "0.5"            # NMS IoU threshold, 0..1
       EXPERT_THREADS: "1"              # torch intra-op threads (two experts share 2 cores)
+      EXPERT_NICE: "10"                # yield the CPU to the light services (router, sim, fusion, controller)
+      EXPERT_CPUS: ""                  # CPU numbers to run on, e.g. "1"; empty = any (bench.latency --pin-experts)
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "common.health", "far_expert", "--timeout", "5"]
@@ -87,6 +89,8 @@ services:
       EXPERT_CONF: "0.25"
       EXPERT_NMS_IOU: "0.5"
       EXPERT_THREADS: "1"
+      EXPERT_NICE: "10"
+      EXPERT_CPUS: ""
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "common.health", "near_expert", "--timeout", "5"]

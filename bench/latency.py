@@ -1,6 +1,6 @@
 """Latency of the loop in real time, from real-time landings.
 
-    python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K]
+    python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K] [--pin-experts]
 
 Runs the dual stack (router and service processes from compose.yaml) with
 the sim in real-time mode (wall-clock pacing, 10 Hz camera) and one landing
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
@@ -145,11 +146,19 @@ def merge(reports: list[dict]) -> dict:
     return out
 
 
+def pinning() -> dict:
+    """The far expert (the loop's long pole) alone on the last CPU, the near one on the others."""
+    cpus = sorted(os.sched_getaffinity(0))
+    near = cpus[:-1] or cpus
+    return {"far_expert": {"EXPERT_CPUS": str(cpus[-1])}, "near_expert": {"EXPERT_CPUS": ",".join(map(str, near))}}
+
+
 def main(a) -> int:
     model = ModelConfig("dual")
     reports, results = [], []
     # In real time a frame an expert skipped never comes: decide after ~one frame period.
-    with LandingRunner(model, namespace="bench/latency", extra_env={"FUSION_DEADLINE_S": "0.08"}) as runner:
+    with LandingRunner(model, namespace="bench/latency", extra_env={"FUSION_DEADLINE_S": "0.08"},
+                       service_env=pinning() if a.pin_experts else None) as runner:
         for req in requests(a):
             probe = Probe(runner, req.trial)
             res = runner.fly(req)
@@ -181,6 +190,8 @@ def parse_args(argv=None):
     p.add_argument("--start", type=floats(3, "--start"), default=[-72.0, 68.0, 80.0], help="start X,Y,Z, m")
     p.add_argument("--scene-seed", type=int, default=0)
     p.add_argument("--time-limit-s", type=positive_float("--time-limit-s"), default=150.0, help="per landing, s")
+    p.add_argument("--pin-experts", action="store_true",
+                   help="run the far expert alone on the last CPU and the near expert on the others")
     p.add_argument("--paper-starts", type=positive_int("--paper-starts"), default=None, metavar="K",
                    help="fly the first K starts of the paper's protocol (seed 0) instead of --start")
     return p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))

@@ -244,10 +244,12 @@ def _volume(v) -> tuple[str, str]:
 
 def build_specs(compose: Mapping, base_dir: Path, *, port: int | None = None,
                 env: Mapping[str, str] | None = None, only: Iterable[str] | None = None,
-                namespace: str | None = None) -> tuple[list[ServiceSpec], int]:
+                namespace: str | None = None,
+                service_env: Mapping[str, Mapping[str, str]] | None = None) -> tuple[list[ServiceSpec], int]:
     """Turn a compose document into local process specs, the router first.
 
-    Returns (specs, router port).
+    ``env`` overrides every service's environment, ``service_env[name]`` one
+    service's (applied last). Returns (specs, router port).
     """
     services: Mapping[str, Mapping] = compose["services"]
     router = find_router(services)
@@ -261,7 +263,8 @@ def build_specs(compose: Mapping, base_dir: Path, *, port: int | None = None,
     specs = [_router_spec(router, services[router], base_dir, port)]
     for name in chosen:
         svc = services[name]
-        merged = {**compose_env(svc), **overrides}
+        own = {str(k): str(v) for k, v in ((service_env or {}).get(name) or {}).items()}
+        merged = {**compose_env(svc), **overrides, **own}
         merged = {k: rewrite_router_endpoint(v, router, target, port) for k, v in merged.items()}
         specs.append(ServiceSpec(name, command_argv(svc.get("command")), merged,
                                  RestartPolicy.parse(svc.get("restart"))))
@@ -465,18 +468,22 @@ class Stack:
             gets ``[name] line`` lines; default sys.stdout.
         router: True runs compose's router; False joins one that already
             listens on 127.0.0.1:``port`` (several vehicles, one router).
+        service_env: per-service environment overrides, ``{name: {KEY: VAL}}``.
     """
 
     def __init__(self, compose_path: str | os.PathLike = "compose.yaml", *, port: int | None = None,
                  env: Mapping[str, str] | None = None, only: Iterable[str] | None = None,
                  namespace: str | None = None, log_sink: Sink | TextIO | str | os.PathLike | None = None,
-                 router: bool = True):
+                 router: bool = True, service_env: Mapping[str, Mapping[str, str]] | None = None):
         self.compose_path = Path(compose_path).resolve()
         compose = load_compose(self.compose_path)
         if not router and port is None:
             raise ValueError("Stack(router=False) needs the port of the running router")
+        unknown = set(service_env or {}) - set(compose["services"])
+        if unknown:
+            raise ComposeError(f"service_env: unknown service(s) {sorted(unknown)}")
         self.specs, self.port = build_specs(compose, self.compose_path.parent, port=port, env=env,
-                                            only=only, namespace=namespace)
+                                            only=only, namespace=namespace, service_env=service_env)
         self.owns_router = router
         if not router:
             self.specs = [s for s in self.specs if not s.router]

@@ -167,9 +167,10 @@ class LandingRunner:
 
     def __init__(self, model: ModelConfig, *, compose: str | Path = "compose.yaml", namespace: str | None = None,
                  log_path: Path | None = None, extra_env: dict | None = None, ready_timeout_s: float = 120.0,
-                 router_port: int | None = None):
+                 router_port: int | None = None, service_env: dict | None = None):
         """``router_port``: join the router already listening on that local
-        port (several vehicles, one router); None starts the stack's own."""
+        port (several vehicles, one router); None starts the stack's own.
+        ``extra_env`` goes to every service, ``service_env[name]`` to one."""
         self.model = model
         self.namespace = namespace or f"trials/{model.name}"
         self.keys = Keys(self.namespace)
@@ -181,7 +182,7 @@ class LandingRunner:
         sink = self._write_log if self._log_file else (lambda name, line: None)
         self.stack = Stack(compose, port=free_port() if router_port is None else router_port, env=env,
                            only=SERVICES[model.mode], namespace=self.namespace, log_sink=sink,
-                           router=router_port is None)
+                           router=router_port is None, service_env=service_env)
         self.stack.start()
         try:
             self.session = open_session(make_config("client", [self.stack.endpoint], **harness_login()), max_wait_s=30)

@@ -275,6 +275,16 @@ def test_specs_from_compose(compose):
         build_specs(compose, ROOT, only=["nope"])
 
 
+def test_service_env_reaches_only_its_service_and_wins(compose):
+    specs, _ = build_specs(compose, ROOT, port=5123, env={"EXPERT_CPUS": "0,1"},
+                           service_env={"far_expert": {"EXPERT_CPUS": "1"}})
+    by_name = {s.name: s for s in specs}
+    assert by_name["far_expert"].env["EXPERT_CPUS"] == "1"
+    assert by_name["near_expert"].env["EXPERT_CPUS"] == "0,1"
+    with pytest.raises(ComposeError):
+        Stack(COMPOSE, port=5123, service_env={"nope": {"A": "1"}})
+
+
 def test_sink_prefixes_lines():
     out = io.StringIO()
     make_sink(out)("fusion", "up")

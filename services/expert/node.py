@@ -120,15 +120,31 @@ def load_detector(expert: str, args):
         raise SystemExit(f"{expert}_expert: --weights: {e}") from None
 
 
+def claim_cpu(nice: int, cpus: set[int] | None) -> None:
+    """Lower this process's priority by ``nice`` and keep it on ``cpus``.
+
+    Called before torch and Zenoh start their threads, which inherit both. A
+    niced expert still gets every idle cycle, but the light services it shares
+    cores with (router, sim, fusion, controller) preempt it at once, so a
+    frame's hops do not queue behind a convolution.
+    """
+    if nice:
+        os.nice(nice)
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+
+
 def main(expert: str, args: argparse.Namespace) -> None:
     keys = zs.keys_from_args(args)
     conf = zs.config_from_args(args)  # a bad login/TLS combination exits here, before torch loads
+    claim_cpu(args.nice, args.cpus)
     detector = load_detector(expert, args)
     stop = stop_on_signals()
     with zs.open_session(conf, stop) as session:
         node = ExpertNode(session, keys, ExpertCore(expert, detector))
-        log.info("%s expert ready on %s (input %d, conf %.2f, %d threads, weights %s)", expert, keys.ns,
-                 detector.input_size, args.conf, args.threads, args.weights)
+        log.info("%s expert ready on %s (input %d, conf %.2f, %d threads, nice %d, cpus %s, weights %s)", expert,
+                 keys.ns, detector.input_size, args.conf, args.threads, os.nice(0),
+                 ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights)
         node.run(stop)
         skipped = " ".join(f"{k}={n}" for k, n in sorted(node.core.counts.items())) or "none"
         log.info("%s expert stopped: %d frames processed, %d overwritten unseen, %d bad dropped, skipped: %s", expert,
@@ -147,8 +163,28 @@ def parse_args(expert: str, argv=None) -> argparse.Namespace:
                    default=env("EXPERT_NMS_IOU", "0.5"), help="NMS IoU 0..1 (env EXPERT_NMS_IOU)")
     p.add_argument("--threads", type=number("--threads (or env EXPERT_THREADS)", int, 1, 64),
                    default=env("EXPERT_THREADS", "1"), help="torch threads 1..64 (env EXPERT_THREADS)")
+    p.add_argument("--nice", type=number("--nice (or env EXPERT_NICE)", int, 0, 19), default=env("EXPERT_NICE", "10"),
+                   help="niceness added at start, 0..19: the experts yield the CPU to the light services "
+                        "(env EXPERT_NICE; default %(default)s)")
+    p.add_argument("--cpus", type=_cpus, default=env("EXPERT_CPUS", ""),
+                   help="CPU numbers to run on, comma-separated, e.g. 1 (env EXPERT_CPUS; default any)")
     zs.add_args(p)
     return p.parse_args(argv)
+
+
+def _cpus(text: str) -> set[int] | None:
+    """``"0,1"`` -> {0, 1}; empty -> None (any CPU). Only CPUs this process may use."""
+    if not text.strip():
+        return None
+    allowed = os.sched_getaffinity(0)
+    try:
+        cpus = {int(c) for c in text.split(",") if c.strip()}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--cpus (or env EXPERT_CPUS): {text!r} is not comma-separated CPU numbers") from None
+    if not cpus or not cpus <= allowed:
+        raise argparse.ArgumentTypeError(f"--cpus (or env EXPERT_CPUS): {text!r} not among this machine's CPUs "
+                                         f"{sorted(allowed)}")
+    return cpus
 
 
 def entry(expert: str) -> None:
