@@ -162,18 +162,20 @@ def test_far_expert_killed_low_near_expert_lands_and_far_rejoins(lockstep):
 
 def test_far_expert_killed_high_vehicle_holds_then_reacquires(lockstep):
     """From the paper's 110 m start (out of the near expert's reach) the far
-    expert dies at t = 1 s for 6 s: the vehicle must hold, then go on down
-    once the far expert is back. The trial is cut at 25 s, well into the descent."""
+    expert dies at t = 1 s for 4 s of wall time plus its start-up: the vehicle
+    must hold, then go on down once the far expert is back. Without the far
+    expert, lock-step flies faster than real time (up to ~2x), so the outage
+    may cost ~30 s of flight; the trial is cut at 60 s of flight."""
     def fault(watch):
         while (st := watch.latest()) is None or st.t < 1.0:
             time.sleep(0.02)
-        lockstep.stack.kill("far_expert", hold_s=6.0)
+        lockstep.stack.kill("far_expert", hold_s=4.0)
         wait_alive(lockstep, ["far_expert"], 40.0)
         with watch.lock:
             t_back = watch.states[-1][1].t
         return st, t_back
 
-    req = request("fault-far-high", 84.0, time_limit_s=25.0)
+    req = request("fault-far-high", 84.0, time_limit_s=60.0)
     r, (killed, t_back), watch = fly_with(lockstep, req, fault)
     outage = [s for _, s in watch.states if killed.t <= s.t <= t_back]
     after = [s for _, s in watch.states if s.t > t_back]
