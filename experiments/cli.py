@@ -100,3 +100,12 @@ def namespace(name: str):
         except ValueError as e:
             raise argparse.ArgumentTypeError(f"{name}: {e}") from None
     return parse
+
+
+def check_start(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """The checks ``--start X,Y,Z`` and ``--scene-seed`` need together with the
+    rest of a one-landing command line: Z above ground, a 32-bit seed."""
+    if args.start[2] <= 0:
+        parser.error(f"--start: Z must be above ground, got {args.start[2]}")
+    if not 0 <= args.scene_seed < 2**32:
+        parser.error(f"--scene-seed: {args.scene_seed} outside 0..2^32-1")

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from common.messages import WEATHERS, ResetRequest
-from experiments.cli import finite, floats, join_negative_values, non_negative, positive_float
+from experiments.cli import check_start, finite, floats, join_negative_values, non_negative, positive_float
 from experiments.runner import MODELS, LandingRunner, ModelConfig
 
 log = logging.getLogger("land")
@@ -37,10 +37,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--time-limit-s", type=positive_float("--time-limit-s"), default=300.0)
     p.add_argument("--log", type=Path, default=Path("runs/land.log"), help="service logs go here")
     a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-    if a.start[2] <= 0:
-        p.error(f"--start: Z must be above ground, got {a.start[2]}")
-    if not 0 <= a.scene_seed < 2**32:
-        p.error(f"--scene-seed: {a.scene_seed} outside 0..2^32-1")
+    check_start(p, a)
     return a
 
 

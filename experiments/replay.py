@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.messages import ResetRequest
-from experiments.cli import floats, join_negative_values, non_negative
+from experiments.cli import check_start, floats, join_negative_values, non_negative
 from services.controller.core import Controller, ControllerConfig
 from services.expert.node import ExpertCore
 from services.fusion.core import Fusion, FusionConfig
@@ -125,10 +125,7 @@ def parse_args(argv=None):
     p.add_argument("--out", type=Path, default=None, help="write every step as JSON here")
     p.add_argument("--oracle", action="store_true", help="true pad boxes instead of the detectors (loop testing only)")
     a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-    if a.start[2] <= 0:
-        p.error(f"--start: Z must be above ground, got {a.start[2]}")
-    if not 0 <= a.scene_seed < 2**32:
-        p.error(f"--scene-seed: {a.scene_seed} outside 0..2^32-1")
+    check_start(p, a)
     return a
 
 
