@@ -93,6 +93,20 @@ def load_weights(path) -> tuple[Detector, DetectorConfig, int, dict]:
     return fuse_for_inference(model), cfg, input_size, meta
 
 
+def init_from(path, model: Detector) -> dict:
+    """Load the parameters of weights file ``path`` into the trainable (unfused)
+    ``model`` of the same architecture, to fine-tune it; returns the file's meta.
+
+    Raises WeightsError as :func:`load_weights` does, or if the architectures differ.
+    """
+    payload = _read_payload(path)
+    cfg = _parse_config(path, payload)
+    if cfg != model.cfg:
+        raise WeightsError(f"{path}: architecture {cfg} is not the model's {model.cfg}")
+    _load_state(path, model, payload.get("state_dict"))
+    return payload.get("meta") or {}
+
+
 def _one_line(exc: BaseException) -> str:
     """``Type: first sentence`` of an exception; torch's messages run to many lines of advice."""
     text = str(exc).strip().splitlines()

@@ -191,6 +191,11 @@ def train(args) -> dict:
         val = (val[0][: args.val_n], val[1][: args.val_n])
     cfg = default_config(args.expert)
     model = build_model(cfg).train()
+    if args.init:
+        from detector.expert import init_from
+
+        init_from(args.init, model)
+        log.info("starting from %s (fine-tuning)", args.init)
     log.info("%s expert: %d parameters, input %d, crop %d, %d train images%s", args.expert, count_parameters(model),
              size, crop, len(images), f", {len(val[0])} val" if val else "")
     loss_fn = DetectionLoss(model)
@@ -272,6 +277,8 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=positive_int("--threads"), default=2, help="torch threads")
     p.add_argument("--seed", type=non_negative_int("--seed"), default=0)
     p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
+    p.add_argument("--init", type=Path, default=None, metavar="WEIGHTS",
+                   help="start from these weights instead of random ones (fine-tuning; same architecture)")
     a = p.parse_args(argv)
     if a.crop and (a.crop % 32 or a.crop < 64):
         p.error(f"--crop must be a multiple of 32 and >= 64, got {a.crop}")

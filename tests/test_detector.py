@@ -409,3 +409,21 @@ def test_shipped_experts_frozen_match_eager_on_a_rendered_frame():
         a = a if isinstance(a, (list, tuple)) else [a]
         b = b if isinstance(b, (list, tuple)) else [b]
         assert all(torch.equal(p, q) for p, q in zip(a, b)), f"{name}: frozen outputs differ"
+
+
+def test_init_from_loads_a_weights_file_into_a_trainable_model(tmp_path, tiny_model):
+    from dataclasses import replace
+
+    from detector.expert import WeightsError, init_from
+
+    path = tmp_path / "w.pt"
+    _randomise_bn(tiny_model)
+    save_weights(path, tiny_model, TINY, 256, {"epochs": 3})
+    torch.manual_seed(1)
+    fresh = build_model(TINY)
+    assert init_from(path, fresh) == {"epochs": 3}
+    assert not fresh.is_fused
+    for (k, a), b in zip(tiny_model.state_dict().items(), fresh.state_dict().values()):
+        assert torch.equal(a, b), k
+    with pytest.raises(WeightsError, match="architecture"):
+        init_from(path, build_model(replace(TINY, box_channels=TINY.box_channels + 16)))
