@@ -256,6 +256,18 @@ class Detections(Message):
         return max(self.boxes, key=lambda b: b[4]) if self.boxes else None
 
 
+# A box side, or its centre's offset from the frame centre, beyond this many
+# frame sizes cannot be a detection: finite but huge numbers would overflow
+# fusion's smoothing and the controller's loop into inf/NaN.
+MAX_BOX_FRAMES = 10.0
+
+
+def box_within_reach(u: float, v: float, w: float, h: float, width: float, height: float) -> bool:
+    """Whether a box (centre u, v; size w, h; px) can be in a ``width`` x ``height`` frame (NaN: no)."""
+    lw, lh = MAX_BOX_FRAMES * width, MAX_BOX_FRAMES * height
+    return abs(u - width / 2) <= lw and abs(v - height / 2) <= lh and w <= lw and h <= lh
+
+
 @dataclass
 class Target(Message):
     """Fusion's output: which expert was chosen, its raw box, the smoothed box.

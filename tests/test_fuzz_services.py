@@ -45,7 +45,8 @@ from common.messages import (EVENT_KINDS, Detections, Event, Frame, Message, Mes
                              Target, VehicleState, VelocityCommand)
 from services.controller.core import Controller
 from services.fusion.__main__ import impossible_box
-from services.sim.__main__ import MAX_WIND_MPS, check_wind, impossible_command
+from services.sim.__main__ import impossible_command
+from services.sim.core import MAX_WIND_MPS, check_wind
 from tests.conftest import ROOT, spawn, stop_process
 
 N_FUZZ = 100_000  # messages per subscription

@@ -75,14 +75,13 @@ import math
 from collections import Counter, deque
 from dataclasses import dataclass
 
-from common.messages import Event, Target, VehicleState, VelocityCommand
+from common.messages import Event, Target, VehicleState, VelocityCommand, box_within_reach
 
 log = logging.getLogger("controller")
 
 ACQUIRE, ALIGN, DESCEND, FINAL, LOST, ABORT = "acquire", "align", "descend", "final", "lost", "abort"
 STATES = (ACQUIRE, ALIGN, DESCEND, FINAL, LOST, ABORT)
 ENDED_TRIALS = 32  # trial ids remembered as ended
-MAX_BOX_FRAMES = 10.0  # a box side, or its centre's offset, beyond this many frame sizes is impossible, frames
 
 
 @dataclass(frozen=True)
@@ -174,7 +173,7 @@ def measure(target: Target | None) -> Measurement | None:
     """The errors of a valid target with a usable box, else None.
 
     A geometrically impossible box is not usable: a frame or box of no size,
-    or a side or centre offset beyond ``MAX_BOX_FRAMES`` frame sizes (finite
+    or a side or centre offset beyond ``common.messages.MAX_BOX_FRAMES`` frame sizes (finite
     but huge numbers would overflow the loop into NaN commands).
     """
     if target is None or not target.valid or len(target.box) != 4:
@@ -183,11 +182,9 @@ def measure(target: Target | None) -> Measurement | None:
     if not (fw > 0 and fh > 0):
         return None
     u, v, w, h = target.box
-    cx, cy = fw / 2.0, fh / 2.0
-    lim = MAX_BOX_FRAMES
-    if not (0 < w <= lim * fw and 0 < h <= lim * fh and abs(cx - u) <= lim * fw and abs(cy - v) <= lim * fh):
+    if not (w > 0 and h > 0 and box_within_reach(u, v, w, h, fw, fh)):
         return None
-    m = Measurement(cx - u, cy - v, math.sqrt(w * h), w * h, fw)
+    m = Measurement(fw / 2.0 - u, fh / 2.0 - v, math.sqrt(w * h), w * h, fw)
     return m if m.area_px2 > 0 and math.isfinite(m.norm_err) else None
 
 

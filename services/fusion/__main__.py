@@ -22,7 +22,7 @@ import zenoh
 
 from common.argtypes import number, one_of
 from common.keys import EXPERTS, Keys
-from common.messages import Detections, Event, Target
+from common.messages import MAX_BOX_FRAMES, Detections, Event, Target, box_within_reach
 from common.service import Inbox, payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
 from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
@@ -32,15 +32,10 @@ log = logging.getLogger("fusion")
 
 POLL_S = 0.01          # deadline poll period, s
 LIVELINESS_GET_S = 1.0  # how long the start-up liveliness query may take, s
-MAX_BOX_FRAMES = 10.0  # a box side, or its centre's offset from the frame centre, beyond this many frame sizes
-                       # is impossible: the Detections are dropped (huge finite boxes overflowed into inf/NaN Targets)
-
-
 def impossible_box(det: Detections, width: int, height: int) -> str | None:
     """Why a box of ``det`` cannot be in a ``width`` x ``height`` frame (None if every box can)."""
-    lim_w, lim_h = MAX_BOX_FRAMES * width, MAX_BOX_FRAMES * height
     for i, (u, v, w, h, _) in enumerate(det.boxes):
-        if not (abs(u - width / 2) <= lim_w and abs(v - height / 2) <= lim_h and w <= lim_w and h <= lim_h):
+        if not box_within_reach(u, v, w, h, width, height):
             return (f"Detections.boxes[{i}]: ({u:g}, {v:g}, {w:g}, {h:g}) px is more than {MAX_BOX_FRAMES:g} "
                     f"frames out or across a {width}x{height} frame")
     return None

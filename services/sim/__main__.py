@@ -34,7 +34,6 @@ log = logging.getLogger("sim")
 HOVER_AFTER_S = 0.5  # real time: hover when the newest command is older than this, s
 MAX_COMMAND = 100.0  # |vx|, |vy|, |vz| (m/s) or |yaw_rate| (rad/s) beyond this is impossible: dropped
                      # (the autopilot clips to 12 m/s anyway; ~1e308 overflowed its clip into NaN states)
-MAX_WIND_MPS = 50.0  # a reset's wind_mps or gust_mps beyond this is refused, m/s (1e308 gave NaN states)
 
 
 def impossible_command(cmd: VelocityCommand) -> str | None:
@@ -44,13 +43,6 @@ def impossible_command(cmd: VelocityCommand) -> str | None:
         if not abs(value) <= MAX_COMMAND:
             return f"VelocityCommand.{name}: {value:g} outside +-{MAX_COMMAND:g}"
     return None
-
-
-def check_wind(req: ResetRequest, key: str) -> None:
-    """Raise MessageError for a wind no vehicle flies in."""
-    for name in ("wind_mps", "gust_mps"):
-        if getattr(req, name) > MAX_WIND_MPS:
-            raise MessageError(key, f"ResetRequest.{name}: {getattr(req, name):g} m/s above {MAX_WIND_MPS:g}")
 
 
 class SimNode:
@@ -91,7 +83,6 @@ class SimNode:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
             req = ResetRequest.decode(payload, self.keys.reset)
-            check_wind(req, self.keys.reset)
             self.core.reset(req, self.keys.reset)
         except MessageError as e:
             self.inbox.drop(self.keys.reset, f"reset refused: {e.reason}")  # counted, logged once per kind

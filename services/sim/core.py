@@ -30,6 +30,15 @@ from services.sim.scene import make_scene
 
 log = logging.getLogger("sim.core")
 
+MAX_WIND_MPS = 50.0  # a reset's wind_mps or gust_mps beyond this is refused, m/s (1e308 gave NaN states)
+
+
+def check_wind(req: ResetRequest, key: str) -> None:
+    """Raise MessageError for a wind no vehicle flies in."""
+    for name in ("wind_mps", "gust_mps"):
+        if getattr(req, name) > MAX_WIND_MPS:
+            raise MessageError(key, f"ResetRequest.{name}: {getattr(req, name):g} m/s above {MAX_WIND_MPS:g}")
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -85,6 +94,7 @@ class SimCore:
             raise MessageError(key, f"ResetRequest.scene_seed: {req.scene_seed} outside 0..2^32-1")
         if not req.trial:
             raise MessageError(key, "ResetRequest.trial: empty trial id")
+        check_wind(req, key)
 
     def _renderer(self, seed: int, pad_xy) -> Renderer:
         k = (seed, float(pad_xy[0]), float(pad_xy[1]))
