@@ -5,7 +5,12 @@
 Writes ``DIR/images/*.png`` (448x448 frames from the sim's own camera),
 ``DIR/labels/*.txt`` (YOLO: ``0 cx cy w h`` normalised to the frame; empty
 for pad-free images), ``DIR/data.yaml`` and ``DIR/manifest.jsonl`` (per
-image: altitude above the pad, scene seed, weather, pose, box in pixels).
+image: altitude above the pad, scene seed, weather, pose, box in pixels,
+and the boxes of decoy roofs in view, which the trainer uses to aim crops).
+A hard-negative set (pad-free frames looking at decoys) for fine-tuning:
+
+    python -m experiments.make_dataset --regime near --n 1500 --out data/near_hard \
+        --negative-fraction 1 --decoy-share 0.9 --first-scene-seed 170000
 
 Regimes (height of the camera above the pad's roof, m):
 far 40-130 (small pads), near 3-50 (large pads). Frames are stored at the
@@ -28,7 +33,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from experiments.cli import non_negative_int, positive_int
+from experiments.cli import interval, non_negative_int, positive_int, unit_interval
 from services.sim.camera import CameraModel, Renderer, Weather, pad_box
 from services.sim.scene import make_scene
 
@@ -38,6 +43,7 @@ REGIMES = {"far": (40.0, 130.0), "near": (3.0, 50.0)}  # height above the pad, m
 TRIAL_SEEDS_END = 10_000  # landing trials use scene seeds 0..9999
 SPLIT_SEEDS = {"train": 100_000, "val": 200_000, "test": 300_000}  # first scene seed of each split
 NEGATIVE_FRACTION = 0.25  # share of pad-free frames (decoys and clutter only)
+DECOY_SHARE = 0.6  # share of pad-free frames aimed at a decoy roof (the rest: clutter away from the pad)
 IMAGES_PER_SCENE = 12
 MIN_VISIBLE = 0.3  # a pad cut by the frame edge is labelled if this much of its box is inside
 
@@ -67,11 +73,13 @@ class SampleSource:
     """Draws frames of one regime from a stream of scene seeds."""
 
     def __init__(self, regime: str, first_seed: int, rng: np.random.Generator, cam: CameraModel = CameraModel(),
-                 altitude_m: tuple[float, float] | None = None):
+                 altitude_m: tuple[float, float] | None = None, negative_fraction: float = NEGATIVE_FRACTION,
+                 decoy_share: float = DECOY_SHARE):
         if regime not in REGIMES and altitude_m is None:
             raise ValueError(f"unknown regime {regime!r}; expected one of {tuple(REGIMES)}")
         self.regime, self.rng, self.cam = regime, rng, cam
         self.altitude_m = altitude_m or REGIMES[regime]
+        self.negative_fraction, self.decoy_share = negative_fraction, decoy_share
         self.seed, self.used = first_seed - 1, IMAGES_PER_SCENE
         self.renderer = None
 
@@ -87,7 +95,7 @@ class SampleSource:
     def draw(self, negative: bool | None = None) -> Sample:
         r = self._scene()
         rng = self.rng
-        negative = rng.random() < NEGATIVE_FRACTION if negative is None else negative
+        negative = rng.random() < self.negative_fraction if negative is None else negative
         lo, hi = self.altitude_m
         for _ in range(50):
             pose, h = self._pose(r.scene, lo, hi, negative)
@@ -100,7 +108,8 @@ class SampleSource:
         img = r.render(pose, weather, rng)
         meta = {"regime": self.regime, "scene_seed": self.seed, "altitude_m": round(h, 3), "weather": kind,
                 "pose": [round(float(p), 4) for p in pose], "pad_style": r.scene.pad.style,
-                "box_px": None if box is None else [round(float(b), 2) for b in box]}
+                "box_px": None if box is None else [round(float(b), 2) for b in box],
+                "decoy_boxes_px": [[round(float(b), 2) for b in d] for d in decoy_boxes(r.scene, pose, self.cam)]}
         return Sample(img, box, meta)
 
     def _pose(self, scene, lo, hi, negative):
@@ -108,7 +117,7 @@ class SampleSource:
         rng, pad = self.rng, scene.pad
         h = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
         reach = h * np.tan(np.radians(self.cam.fov_deg) / 2)  # half-width of the view at the pad, m
-        if negative and scene.decoys and rng.random() < 0.6:
+        if negative and scene.decoys and rng.random() < self.decoy_share:
             d = scene.decoys[int(rng.integers(len(scene.decoys)))]
             cx, cy = d.x + rng.uniform(-0.5, 0.5) * reach, d.y + rng.uniform(-0.5, 0.5) * reach
         elif negative:
@@ -122,6 +131,16 @@ class SampleSource:
         ground = pad.z if not negative else max(scene.surface_height(cx, cy), pad.z)
         tilt = np.clip(rng.normal(0, np.radians(5), 2), -np.radians(15), np.radians(15))
         return (cx, cy, ground + h, tilt[0], tilt[1], rng.uniform(-np.pi, np.pi)), h
+
+
+def decoy_boxes(scene, pose, cam: CameraModel) -> list[tuple]:
+    """Boxes (u, v, w, h) px of the decoy markings in view (at least half inside the frame).
+
+    Not labels (a decoy is not a helipad): the trainer centres some crops of
+    pad-free frames on them, so the hard negatives are not cropped away.
+    """
+    boxes = (pad_box(d, pose, cam, 0.5) for d in scene.decoys)
+    return [b for b in boxes if b is not None]
 
 
 def pad_hidden(scene, cam_xyz, samples: int = 9) -> bool:
@@ -152,11 +171,24 @@ def label_line(box, cam: CameraModel) -> str:
     return f"0 {u / cam.width:.6f} {v / cam.height:.6f} {w / cam.width:.6f} {h / cam.height:.6f}\n"
 
 
-def write_dataset(regime: str, n: int, out: Path, split: str = "train", seed: int = 0, first_scene_seed: int | None = None) -> Path:
-    """Render ``n`` frames of ``regime`` into ``out`` (YOLO layout); returns ``out``."""
+def split_range(split: str) -> tuple[int, int]:
+    """Scene seeds ``[lo, hi)`` that belong to ``split`` (up to the next split's first seed)."""
+    lo = SPLIT_SEEDS[split]
+    return lo, min([v for v in SPLIT_SEEDS.values() if v > lo], default=lo + 100_000)
+
+
+def write_dataset(regime: str, n: int, out: Path, split: str = "train", seed: int = 0, first_scene_seed: int | None = None,
+                  altitude_m: tuple[float, float] | None = None, negative_fraction: float = NEGATIVE_FRACTION,
+                  decoy_share: float = DECOY_SHARE) -> Path:
+    """Render ``n`` frames of ``regime`` into ``out`` (YOLO layout); returns ``out``.
+
+    ``altitude_m`` overrides the regime's height range (m above the pad);
+    ``negative_fraction`` and ``decoy_share`` set how many frames are
+    pad-free and how many of those look at a decoy (1 and 1: a hard-negative set).
+    """
     cam = CameraModel()
     first = SPLIT_SEEDS[split] + (0 if regime == "far" else 50_000) if first_scene_seed is None else first_scene_seed
-    src = SampleSource(regime, first, np.random.default_rng([seed, first]), cam)
+    src = SampleSource(regime, first, np.random.default_rng([seed, first]), cam, altitude_m, negative_fraction, decoy_share)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
     with open(out / "manifest.jsonl", "w") as manifest:
@@ -169,7 +201,8 @@ def write_dataset(regime: str, n: int, out: Path, split: str = "train", seed: in
     (out / "data.yaml").write_text(
         f"# {regime} regime, {split} split, scene seeds {first}..{src.seed}\n"
         f"path: {out.resolve()}\n{split}: images\nnames:\n  0: helipad\nnc: 1\n"
-        f"frame_size: [{cam.width}, {cam.height}]\nregime: {regime}\naltitude_m: {list(REGIMES[regime])}\n")
+        f"frame_size: [{cam.width}, {cam.height}]\nregime: {regime}\naltitude_m: {list(src.altitude_m)}\n"
+        f"negative_fraction: {negative_fraction}\ndecoy_share: {decoy_share}\n")
     log.info("wrote %d images to %s (scene seeds %d..%d)", n, out, first, src.seed)
     return out
 
@@ -181,10 +214,25 @@ def parse_args(argv=None):
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--split", default="train", choices=tuple(SPLIT_SEEDS), help="which disjoint scene-seed range")
     p.add_argument("--seed", type=non_negative_int("--seed"), default=0, help="random seed of poses and weather")
-    return p.parse_args(argv)
+    p.add_argument("--first-scene-seed", type=non_negative_int("--first-scene-seed"), default=None,
+                   help="first scene seed (default: the split's own range); must not overlap another split's scenes")
+    p.add_argument("--altitude-m", type=interval("--altitude-m"), default=None, metavar="LO,HI",
+                   help="height range above the pad, m (default: the regime's)")
+    p.add_argument("--negative-fraction", type=unit_interval("--negative-fraction"), default=NEGATIVE_FRACTION,
+                   help="share of pad-free frames, 0..1")
+    p.add_argument("--decoy-share", type=unit_interval("--decoy-share"), default=DECOY_SHARE,
+                   help="share of the pad-free frames aimed at a decoy roof, 0..1")
+    a = p.parse_args(argv)
+    lo, hi = split_range(a.split)
+    if a.first_scene_seed is not None and not lo <= a.first_scene_seed < hi:
+        p.error(f"--first-scene-seed {a.first_scene_seed} is outside the {a.split} split's scene seeds {lo}..{hi - 1}")
+    if a.altitude_m and a.altitude_m[0] <= 0:
+        p.error(f"--altitude-m must be above 0 m, got {a.altitude_m[0]}")
+    return a
 
 
 if __name__ == "__main__":
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     a = parse_args()
-    write_dataset(a.regime, a.n, a.out, a.split, a.seed)
+    write_dataset(a.regime, a.n, a.out, a.split, a.seed, a.first_scene_seed, a.altitude_m, a.negative_fraction,
+                  a.decoy_share)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import logging
 import math
 import sys
@@ -40,8 +41,12 @@ log = logging.getLogger("train_expert")
 DEFAULT_CROP = {"far": 320, "near": 352}  # training crop side, px of the expert's input
 
 
-def load_split(root: Path) -> tuple[list[np.ndarray], list[list]]:
-    """All frames (RGB uint8) and their boxes (u, v, w, h, frame px) of a YOLO dataset."""
+def load_split(root: Path) -> tuple[list[np.ndarray], list[list], list[list]]:
+    """All frames (RGB uint8), their boxes (u, v, w, h, frame px) and decoy boxes of a YOLO dataset.
+
+    Decoy boxes come from the manifest (``decoy_boxes_px``; none when it has
+    no such field): they are no labels, only where to aim crops of pad-free frames.
+    """
     images, boxes = [], []
     files = sorted((root / "images").glob("*.png"))
     if not files:
@@ -55,7 +60,23 @@ def load_split(root: Path) -> tuple[list[np.ndarray], list[list]]:
         rows = [list(map(float, line.split()[1:])) for line in lab.read_text().splitlines() if line.strip()]
         images.append(img[..., ::-1].copy())
         boxes.append([[r[0] * w, r[1] * h, r[2] * w, r[3] * h] for r in rows])
-    return images, boxes
+    return images, boxes, _decoy_hints(root, files)
+
+
+def _decoy_hints(root: Path, files: list[Path]) -> list[list]:
+    path = root / "manifest.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    by_image = {Path(r.get("image", "")).stem: r.get("decoy_boxes_px") or [] for r in rows}
+    return [by_image.get(f.stem, []) for f in files]
+
+
+def load_splits(roots: list[Path]) -> tuple[list, list, list]:
+    """:func:`load_split` of every directory, concatenated."""
+    out = ([], [], [])
+    for root in roots:
+        for acc, part in zip(out, load_split(root)):
+            acc.extend(part)
+    return out
 
 
 class Augment:
@@ -64,12 +85,16 @@ class Augment:
     def __init__(self, input_size: int, crop: int, rng: np.random.Generator):
         self.s, self.c, self.rng = input_size, crop, rng
 
-    def __call__(self, img: np.ndarray, boxes: list) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, img: np.ndarray, boxes: list, decoys: list = ()) -> tuple[np.ndarray, np.ndarray]:
         rng, s, c = self.rng, self.s, self.c
         scale = s / img.shape[1]
         big = cv2.resize(img, (s, s), interpolation=cv2.INTER_LINEAR)  # == detector.expert.preprocess
         b = np.array(boxes, np.float32).reshape(-1, 4) * scale
-        x0, y0 = self._crop_origin(b)
+        # A pad-free frame's crop is aimed at a decoy as a pad frame's is at the pad.
+        aim = b if len(b) else np.array(decoys, np.float32).reshape(-1, 4) * scale
+        if len(aim) > 1:  # several decoys in view: aim at one of them
+            aim = aim[int(rng.integers(len(aim))):]
+        x0, y0 = self._crop_origin(aim)
         out = big[y0:y0 + c, x0:x0 + c]
         b = self._clip(b, x0, y0)
         if rng.random() < 0.5:  # horizontal flip
@@ -121,10 +146,10 @@ class Augment:
         return np.clip(f * gain, 0, 255).astype(np.uint8)
 
 
-def make_batch(aug: Augment, images, boxes, idx) -> tuple[torch.Tensor, torch.Tensor]:
+def make_batch(aug: Augment, images, boxes, idx, decoys=None) -> tuple[torch.Tensor, torch.Tensor]:
     ims, targets = [], []
     for j, i in enumerate(idx):
-        im, b = aug(images[i], boxes[i])
+        im, b = aug(images[i], boxes[i], decoys[i] if decoys else ())
         ims.append(im)
         c = aug.c
         for u, v, w, h in b:
@@ -185,8 +210,8 @@ def train(args) -> dict:
     rng = np.random.default_rng(args.seed)
     size = EXPERT_INPUT_SIZE[args.expert]
     crop = args.crop or DEFAULT_CROP[args.expert]
-    images, boxes = load_split(args.data)
-    val = load_split(args.val) if args.val else None
+    images, boxes, decoys = load_splits(args.data)
+    val = load_split(args.val)[:2] if args.val else None
     if args.val_n and val:
         val = (val[0][: args.val_n], val[1][: args.val_n])
     cfg = default_config(args.expert)
@@ -226,7 +251,7 @@ def train(args) -> dict:
             it = epoch * per_epoch + k
             for g in opt.param_groups:
                 g["lr"] = lr_at(it, total, warmup, args.lr, args.lrf)
-            x, t = make_batch(aug, images, boxes, order[k * args.batch:(k + 1) * args.batch])
+            x, t = make_batch(aug, images, boxes, order[k * args.batch:(k + 1) * args.batch], decoys)
             loss, parts = loss_fn(model(x), t, crop)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -249,7 +274,7 @@ def train(args) -> dict:
 
 def _save(args, model, cfg, size, crop, history, t_spent, n_train):
     meta = {"expert": args.expert, "epochs": len(history), "batch": args.batch, "crop": crop, "lr": args.lr,
-            "optimizer": "SGD nesterov", "seed": args.seed, "train_images": n_train, "data": str(args.data),
+            "optimizer": "SGD nesterov", "seed": args.seed, "train_images": n_train, "data": " ".join(map(str, args.data)),
             "val": str(args.val), "train_time_s": round(t_spent, 1), "history": history,
             "command": "python -m experiments.train_expert " + " ".join(sys.argv[1:])}
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -259,7 +284,8 @@ def _save(args, model, cfg, size, crop, history, t_spent, n_train):
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.train_expert", description=__doc__.splitlines()[0])
     p.add_argument("--expert", required=True, choices=tuple(EXPERT_INPUT_SIZE))
-    p.add_argument("--data", required=True, type=Path, help="training dataset directory (make_dataset output)")
+    p.add_argument("--data", required=True, type=Path, nargs="+", metavar="DIR",
+                   help="training dataset directories (make_dataset output), used together")
     p.add_argument("--val", type=Path, default=None, help="validation dataset directory")
     p.add_argument("--val-n", type=non_negative_int("--val-n"), default=0,
                    help="use only the first N validation images (0 = all)")
