@@ -146,11 +146,19 @@ def merge(reports: list[dict]) -> dict:
     return out
 
 
-def pinning() -> dict:
-    """The far expert (the loop's long pole) alone on the last CPU, the near one on the others."""
-    cpus = sorted(os.sched_getaffinity(0))
-    near = cpus[:-1] or cpus
-    return {"far_expert": {"EXPERT_CPUS": str(cpus[-1])}, "near_expert": {"EXPERT_CPUS": ",".join(map(str, near))}}
+def expert_env(pin: bool, policy: str | None) -> dict:
+    """Per-expert environment: with ``pin`` the far expert (the loop's long pole)
+    alone on the last CPU and the near one on the others; ``policy`` their
+    scheduling policy (``--policy`` of the experts)."""
+    env = {e: {} for e in ("far_expert", "near_expert")}
+    if pin:
+        cpus = sorted(os.sched_getaffinity(0))
+        env["far_expert"]["EXPERT_CPUS"] = str(cpus[-1])
+        env["near_expert"]["EXPERT_CPUS"] = ",".join(map(str, cpus[:-1] or cpus))
+    if policy:
+        for e in env.values():
+            e["EXPERT_POLICY"] = policy
+    return env
 
 
 def main(a) -> int:
@@ -158,7 +166,7 @@ def main(a) -> int:
     reports, results = [], []
     # In real time a frame an expert skipped never comes: decide after ~one frame period.
     with LandingRunner(model, namespace="bench/latency", extra_env={"FUSION_DEADLINE_S": "0.08"},
-                       service_env=pinning() if a.pin_experts else None) as runner:
+                       service_env=expert_env(a.pin_experts, a.expert_policy)) as runner:
         for req in requests(a):
             probe = Probe(runner, req.trial)
             res = runner.fly(req)
@@ -192,6 +200,8 @@ def parse_args(argv=None):
     p.add_argument("--time-limit-s", type=positive_float("--time-limit-s"), default=150.0, help="per landing, s")
     p.add_argument("--pin-experts", action="store_true",
                    help="run the far expert alone on the last CPU and the near expert on the others")
+    p.add_argument("--expert-policy", choices=("other", "batch", "idle"), default=None,
+                   help="the experts' Linux scheduling policy (default: compose.yaml's EXPERT_POLICY)")
     p.add_argument("--paper-starts", type=positive_int("--paper-starts"), default=None, metavar="K",
                    help="fly the first K starts of the paper's protocol (seed 0) instead of --start")
     return p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))

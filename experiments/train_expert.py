@@ -219,7 +219,7 @@ def train(args) -> dict:
     if args.init:
         from detector.expert import init_from
 
-        init_from(args.init, model)
+        args.init_meta = lineage(args.init, init_from(args.init, model))
         log.info("starting from %s (fine-tuning)", args.init)
     log.info("%s expert: %d parameters, input %d, crop %d, %d train images%s", args.expert, count_parameters(model),
              size, crop, len(images), f", {len(val[0])} val" if val else "")
@@ -272,11 +272,19 @@ def train(args) -> dict:
     return {"history": history, "time_s": t_spent}
 
 
+def lineage(path: Path, meta: dict) -> dict:
+    """What a fine-tuned file started from: the parent file's training, and its own parents."""
+    keep = ("epochs", "batch", "crop", "lr", "seed", "train_images", "data", "train_time_s", "command", "init")
+    return {"weights": str(path), **{k: meta[k] for k in keep if k in meta}}
+
+
 def _save(args, model, cfg, size, crop, history, t_spent, n_train):
     meta = {"expert": args.expert, "epochs": len(history), "batch": args.batch, "crop": crop, "lr": args.lr,
             "optimizer": "SGD nesterov", "seed": args.seed, "train_images": n_train, "data": " ".join(map(str, args.data)),
             "val": str(args.val), "train_time_s": round(t_spent, 1), "history": history,
             "command": "python -m experiments.train_expert " + " ".join(sys.argv[1:])}
+    if getattr(args, "init_meta", None):
+        meta["init"] = args.init_meta
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_weights(args.out, model, cfg, size, meta)
 

@@ -92,7 +92,7 @@ BAD_OPTIONS = [
     case("far_expert", ["--conf", "abc"]), case("far_expert", ["--conf", "nan"]), case("far_expert", ["--conf", "1.5"]),
     case("far_expert", ["--nms-iou", "-0.1"]), case("far_expert", ["--threads", "0"]),
     case("far_expert", ["--threads", "two"]), case("near_expert", ["--conf", "inf"]),
-    case("near_expert", ["--connect", "tcp/"]),
+    case("near_expert", ["--connect", "tcp/"]), case("far_expert", ["--policy", "fifo"]),
     case("fusion", ["--window", "0"]), case("fusion", ["--window", "2.5"]), case("fusion", ["--deadline-s", "nan"]),
     case("fusion", ["--deadline-s", "-1"]), case("fusion", ["--gate", "best"]), case("fusion", ["--fusion-mode", "both"]),
     case("fusion", ["--smoothing", "ema"]), case("fusion", ["--frame-width", "0"]),
@@ -143,7 +143,7 @@ BAD_OPTIONS = [
     case("bench_detector", ["--frames", "0"]), case("bench_detector", ["--frames", "abc"]),
     case("bench_latency", ["--start", "1,2"]), case("bench_latency", ["--time-limit-s", "nan"]),
     case("bench_latency", ["--time-limit-s", "-1"]), case("bench_latency", ["--scene-seed", "x"]),
-    case("bench_latency", ["--paper-starts", "0"]),
+    case("bench_latency", ["--paper-starts", "0"]), case("bench_latency", ["--expert-policy", "fifo"]),
 ]
 
 
@@ -174,6 +174,7 @@ BAD_ENVIRONMENT = [
     env_case("far_expert", {"EXPERT_CONF": "abc"}, "--conf", "EXPERT_CONF"),
     env_case("near_expert", {"EXPERT_NMS_IOU": "nan"}, "--nms-iou", "EXPERT_NMS_IOU"),
     env_case("far_expert", {"EXPERT_THREADS": "0"}, "--threads", "EXPERT_THREADS"),
+    env_case("near_expert", {"EXPERT_POLICY": "realtime"}, "--policy", "EXPERT_POLICY"),
     env_case("fusion", {"FUSION_WINDOW": "0"}, "--window", "FUSION_WINDOW"),
     env_case("fusion", {"FUSION_DEADLINE_S": "nan"}, "--deadline-s", "FUSION_DEADLINE_S"),
     env_case("fusion", {"FUSION_GATE": "best"}, "--gate", "FUSION_GATE"),

@@ -13,6 +13,7 @@ start-up with one line naming ``--weights``.
 """
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -208,3 +209,15 @@ def test_missing_weights_exit_with_one_line_naming_the_option(router):
     assert len(lines) == 1, f"expected one line on stderr, got:\n{r.stderr}"
     assert "--weights" in lines[0] and "/nonexistent.pt" in lines[0], lines[0]
     assert time.monotonic() - t0 < 120
+
+
+@pytest.mark.parametrize("policy,want", [("idle", "SCHED_IDLE"), ("batch", "SCHED_BATCH"), ("other", "SCHED_OTHER")])
+def test_claim_cpu_sets_the_scheduling_policy_nice_and_cpus(policy, want):
+    """In a child process (the policy cannot be undone without privilege): policy, nice and affinity all take."""
+    code = ("import os; from services.expert.node import claim_cpu; cpu = min(os.sched_getaffinity(0)); "
+            f"claim_cpu(3, {{cpu}}, {policy!r}); "
+            "print(os.sched_getscheduler(0), os.nice(0), sorted(os.sched_getaffinity(0)) == [cpu])")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    sched, nice, pinned = out.stdout.split()
+    assert int(sched) == getattr(os, want) and int(nice) >= 3 and pinned == "True", out.stdout

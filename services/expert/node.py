@@ -32,7 +32,7 @@ os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(Frame.MAX_SIDE ** 2))
 import numpy as np  # noqa: E402
 
 from common import session as zs  # noqa: E402
-from common.argtypes import number  # noqa: E402
+from common.argtypes import number, one_of  # noqa: E402
 from common.keys import Keys  # noqa: E402
 from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
 
@@ -120,14 +120,22 @@ def load_detector(expert: str, args):
         raise SystemExit(f"{expert}_expert: --weights: {e}") from None
 
 
-def claim_cpu(nice: int, cpus: set[int] | None) -> None:
-    """Lower this process's priority by ``nice`` and keep it on ``cpus``.
+# Linux scheduling policies an expert may take (no privilege needed for any of them).
+POLICIES = {"other": os.SCHED_OTHER, "batch": os.SCHED_BATCH, "idle": os.SCHED_IDLE}
 
-    Called before torch and Zenoh start their threads, which inherit both. A
-    niced expert still gets every idle cycle, but the light services it shares
-    cores with (router, sim, fusion, controller) preempt it at once, so a
-    frame's hops do not queue behind a convolution.
+
+def claim_cpu(nice: int, cpus: set[int] | None, policy: str = "other") -> None:
+    """Lower this process's priority (``policy``, ``nice``) and keep it on ``cpus``.
+
+    Called before torch and Zenoh start their threads, which inherit all three.
+    A lowered expert still gets every idle cycle, but the light services it
+    shares cores with (router, sim, fusion, controller) should preempt it at
+    once, so a frame's hops do not queue behind a convolution. A nice value
+    only weights the fair share; ``idle`` (SCHED_IDLE) makes every normal task
+    that wakes preempt the expert (the scheduler's rule for that class).
     """
+    if policy != "other":
+        os.sched_setscheduler(0, POLICIES[policy], os.sched_param(0))
     if nice:
         os.nice(nice)
     if cpus:
@@ -137,13 +145,13 @@ def claim_cpu(nice: int, cpus: set[int] | None) -> None:
 def main(expert: str, args: argparse.Namespace) -> None:
     keys = zs.keys_from_args(args)
     conf = zs.config_from_args(args)  # a bad login/TLS combination exits here, before torch loads
-    claim_cpu(args.nice, args.cpus)
+    claim_cpu(args.nice, args.cpus, args.policy)
     detector = load_detector(expert, args)
     stop = stop_on_signals()
     with zs.open_session(conf, stop) as session:
         node = ExpertNode(session, keys, ExpertCore(expert, detector))
-        log.info("%s expert ready on %s (input %d, conf %.2f, %d threads, nice %d, cpus %s, weights %s)", expert,
-                 keys.ns, detector.input_size, args.conf, args.threads, os.nice(0),
+        log.info("%s expert ready on %s (input %d, conf %.2f, %d threads, policy %s, nice %d, cpus %s, weights %s)",
+                 expert, keys.ns, detector.input_size, args.conf, args.threads, args.policy, os.nice(0),
                  ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights)
         node.run(stop)
         skipped = " ".join(f"{k}={n}" for k, n in sorted(node.core.counts.items())) or "none"
@@ -166,6 +174,10 @@ def parse_args(expert: str, argv=None) -> argparse.Namespace:
     p.add_argument("--nice", type=number("--nice (or env EXPERT_NICE)", int, 0, 19), default=env("EXPERT_NICE", "10"),
                    help="niceness added at start, 0..19: the experts yield the CPU to the light services "
                         "(env EXPERT_NICE; default %(default)s)")
+    p.add_argument("--policy", type=one_of(tuple(POLICIES), "--policy (or env EXPERT_POLICY)"),
+                   default=env("EXPERT_POLICY", "other"),
+                   help="Linux scheduling policy: other, batch or idle (SCHED_IDLE: any light service that wakes "
+                        "preempts the expert) (env EXPERT_POLICY; default %(default)s)")
     p.add_argument("--cpus", type=_cpus, default=env("EXPERT_CPUS", ""),
                    help="CPU numbers to run on, comma-separated, e.g. 1 (env EXPERT_CPUS; default any)")
     zs.add_args(p)

@@ -1,0 +1,56 @@
+"""A tiny training smoke run of ``experiments.train_expert``: files, resume, fine-tuning lineage.
+
+Eight rendered frames, 128 px crops, batch 4: seconds on one thread. What is
+checked is the plumbing a long run depends on, not accuracy (the shipped
+weights' accuracy is tests/test_weights_live.py's and the model card's).
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from detector.expert import load_weights
+from experiments.make_dataset import SPLIT_SEEDS, write_dataset
+from experiments.train_expert import parse_args, train
+
+FIRST = SPLIT_SEEDS["train"] + 90_000  # a scene no shipped set uses
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    pads = write_dataset("near", 8, root / "pads", "train", first_scene_seed=FIRST, negative_fraction=0.0)
+    hard = write_dataset("near", 4, root / "hard", "train", first_scene_seed=FIRST + 1, negative_fraction=1.0,
+                         decoy_share=1.0)
+    return root, pads, hard
+
+
+def _args(root, pads, hard, out, *extra):
+    return parse_args(["--expert", "near", "--data", str(pads), str(hard), "--val", str(pads), "--val-n", "4",
+                       "--epochs", "1", "--batch", "4", "--crop", "128", "--threads", "1", "--warmup-iters", "1",
+                       "--out", str(root / out), *extra])
+
+
+def test_train_writes_weights_and_checkpoint_and_resume_continues(data):
+    root, pads, hard = data
+    first = train(_args(root, pads, hard, "a.pt"))
+    assert len(first["history"]) == 1 and "val" in first["history"][0]
+    _, _, size, meta = load_weights(root / "a.pt")
+    assert size == 512 and meta["train_images"] == 12 and meta["epochs"] == 1
+    assert meta["data"] == f"{pads} {hard}" and "init" not in meta
+    ck = torch.load(root / "a.pt.ckpt", weights_only=False)
+    assert ck["epoch"] == 1
+    again = train(_args(root, pads, hard, "a.pt", "--epochs", "2", "--resume"))
+    assert [h["epoch"] for h in again["history"]] == [1, 2]  # epoch 1 was not trained again
+    assert load_weights(root / "a.pt")[3]["epochs"] == 2
+
+
+def test_fine_tuning_records_what_it_started_from(data):
+    root, pads, hard = data
+    if not (root / "a.pt").exists():
+        train(_args(root, pads, hard, "a.pt"))
+    train(_args(root, pads, hard, "b.pt", "--init", str(root / "a.pt")))
+    meta = load_weights(root / "b.pt")[3]
+    parent = load_weights(root / "a.pt")[3]
+    assert meta["init"]["weights"] == str(root / "a.pt")
+    assert meta["init"]["epochs"] == parent["epochs"] and meta["init"]["command"] == parent["command"]
