@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import yaml
@@ -17,6 +18,7 @@ from experiments.make_dataset import SPLIT_SEEDS, SampleSource, decoy_boxes, par
 from experiments.train_expert import Augment, load_splits
 from services.sim.camera import CameraModel
 from services.sim.scene import make_scene
+from tests.conftest import ROOT
 
 CAM = CameraModel()
 N = 24  # frames of the hard-negative set (two scenes)
@@ -98,3 +100,33 @@ def test_cli_rejects_bad_hard_negative_options(argv, option, capsys):
     with pytest.raises(SystemExit) as e:
         parse_args(["--regime", "near", "--n", "5", "--out", "x", *argv])
     assert e.value.code == 2 and option in capsys.readouterr().err
+
+
+def test_mining_keeps_exactly_the_frames_the_expert_fires_on(hard, tmp_path):
+    from detector.expert import Expert
+    from experiments.mine_negatives import mine
+
+    out, rows = hard
+    weights = ROOT / "weights" / "near.pt"
+    everything = mine(weights, out, tmp_path / "all", min_score=0.0)
+    assert len(everything) == len(rows)  # at score 0 every frame has some box
+    kept = mine(weights, out, tmp_path / "hard", min_score=0.3)
+    expert = Expert(weights, input_size=None, conf_threshold=0.3, threads=1)
+    fired = {r["image"] for r in rows if len(expert.detect(cv2.imread(str(out / r["image"]))[..., ::-1].copy()))}
+    assert {r["image"] for r in kept} == fired
+    written = [json.loads(line) for line in (tmp_path / "hard" / "manifest.jsonl").read_text().splitlines()]
+    assert written == kept and all(r["mined_score"] >= 0.3 for r in kept)
+    for r in kept:
+        assert (tmp_path / "hard" / r["image"]).is_file()
+        assert (tmp_path / "hard" / "labels" / (r["image"][7:-4] + ".txt")).read_text() == ""
+
+
+def test_mining_cli_rejects_a_pool_without_manifest(tmp_path, capsys):
+    from experiments.mine_negatives import parse_args as mine_args
+
+    with pytest.raises(SystemExit) as e:
+        mine_args(["--weights", str(ROOT / "weights" / "near.pt"), "--pool", str(tmp_path), "--out", "x"])
+    assert e.value.code == 2 and "--pool" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mine_args(["--weights", "w.pt", "--pool", str(tmp_path), "--out", "x", "--min-score", "2"])
+    assert "--min-score" in capsys.readouterr().err
