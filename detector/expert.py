@@ -216,7 +216,7 @@ class Expert:
         weights_path=None,
         *,
         input_size,
-        conf_threshold: float = 0.25,
+        conf_threshold: float = 0.5,  # the services' operating threshold (chosen on validation scenes)
         nms_iou: float = 0.5,
         threads: int | None = 1,
         model: Detector | None = None,

@@ -131,7 +131,7 @@ def parse_args(argv=None):
     p.add_argument("--test-seed", type=non_negative_int("--test-seed"), default=SPLIT_SEEDS["test"], help="first scene seed of the test set")
     p.add_argument("--n-per-band", type=positive_int("--n-per-band"), default=60, help="frames with the pad per band")
     p.add_argument("--n-negative", type=positive_int("--n-negative"), default=100, help="pad-free frames")
-    p.add_argument("--conf", type=float, default=0.25, help="operating confidence threshold (the services' default)")
+    p.add_argument("--conf", type=float, default=0.5, help="operating confidence threshold (the services' default)")
     a = p.parse_args(argv)
     if not a.weights.is_file():
         p.error(f"--weights: {a.weights} not found")

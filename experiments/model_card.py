@@ -69,10 +69,22 @@ def expert_section(name: str, path: Path) -> list[str]:
              f"{meta.get('lr')}, crops {meta.get('crop')} px, seed {meta.get('seed')}, on {meta.get('train_images')} "
              f"frames (`{meta.get('data')}`) in {meta.get('train_time_s', 0) / 60:.0f} min",
              f"- command recorded in the file: `{meta.get('command')}` (the exact commands are listed above)"]
+    lines += [f"  - fine-tuned from `{p.get('weights')}`: {p.get('epochs')} epochs, crops {p.get('crop')} px, lr "
+              f"{p.get('lr')}, {p.get('train_images')} frames (`{p.get('data')}`) in {p.get('train_time_s', 0) / 60:.0f} min"
+              for p in _parents(meta)]
     if last_val:
         lines.append(f"- last validation (`{meta.get('val')}`): mAP50 {last_val['map50']:.3f}, "
                      f"mAP50-95 {last_val['map50_95']:.3f}")
     return lines + [""]
+
+
+def _parents(meta: dict) -> list[dict]:
+    """The runs a file was fine-tuned from, newest first (``meta["init"]`` chain)."""
+    out, node = [], meta.get("init")
+    while node:
+        out.append(node)
+        node = node.get("init")
+    return out
 
 
 def main(a) -> Path:
@@ -90,7 +102,7 @@ def main(a) -> Path:
                 "Bands are the camera's height above the pad; each band's mAP50 is on its own frames (as COCO's "
                 "area ranges ignore what lies outside the range), and in brackets with the pad-free frames "
                 "(decoy roofs and clutter) added, where every false positive on a decoy lowers every band. "
-                "P and R at the services' operating threshold (0.25), IoU 0.5.", ""]
+                "P and R at the services' operating threshold (0.5, chosen on validation scenes), IoU 0.5.", ""]
     path = a.weights_dir / "MODEL_CARD.md"
     path.write_text("\n".join(out))
     return path

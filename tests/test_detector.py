@@ -278,7 +278,7 @@ def test_postprocess_thresholds_and_suppresses_duplicates():
 
 
 def test_expert_returns_boxes_in_frame_px_sorted_by_conf():
-    expert = Expert(input_size=128, model=_StubModel())
+    expert = Expert(input_size=128, model=_StubModel(), conf_threshold=0.25)
     frame = np.zeros((256, 448, 3), np.uint8)  # H 256 (x2), W 448 (x3.5) of the 128 px input
     det = expert.detect(frame)
     assert det.shape == (2, 5) and det.dtype == np.float32

@@ -166,7 +166,8 @@ def parse_args(expert: str, argv=None) -> argparse.Namespace:
     p.add_argument("--weights", default=env("EXPERT_WEIGHTS", DEFAULT_WEIGHTS[expert]),
                    help="weights file (env EXPERT_WEIGHTS; default %(default)s); its input size is the expert's")
     p.add_argument("--conf", type=number("--conf (or env EXPERT_CONF)", float, 0.0, 1.0),
-                   default=env("EXPERT_CONF", "0.25"), help="confidence threshold 0..1 (env EXPERT_CONF)")
+                   default=env("EXPERT_CONF", "0.5"),
+                   help="confidence threshold 0..1, chosen on validation scenes (env EXPERT_CONF)")
     p.add_argument("--nms-iou", type=number("--nms-iou (or env EXPERT_NMS_IOU)", float, 0.0, 1.0),
                    default=env("EXPERT_NMS_IOU", "0.5"), help="NMS IoU 0..1 (env EXPERT_NMS_IOU)")
     p.add_argument("--threads", type=number("--threads (or env EXPERT_THREADS)", int, 1, 64),
