@@ -55,10 +55,11 @@ def renderers():
     return out
 
 
-# The shipped far expert sizes one 22 px pad at 110 m too small (IoU 0.65, seed 3, 3 m
-# off), in line with its 90-130 m band mAP50 of 0.864 against the 0.90 target (weights/
+# The shipped far expert boxes one of the six 22 px pads at 110 m a little small (seed 3,
+# 3 m off: IoU 0.66, conf 0.82; the other five 0.85-0.98). Its 90-130 m band meets the
+# mAP50 target (0.967) but boxes the smallest pads less tightly (mAP50-95 0.815, weights/
 # MODEL_CARD.md). Strict: better weights that pass make this fail until it is removed.
-_FAR_110 = pytest.mark.xfail(strict=True, reason="far expert below target at 90-130 m (mAP50 0.864 < 0.90)")
+_FAR_110 = pytest.mark.xfail(strict=True, reason="far expert: one 22 px pad at 110 m boxed at IoU 0.66 < 0.7")
 
 
 @pytest.mark.parametrize("expert,height", [("far", 80.0), pytest.param("far", 110.0, marks=_FAR_110),
