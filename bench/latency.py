@@ -1,6 +1,6 @@
 """Latency of the loop in real time, from real-time landings.
 
-    python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K] [--pin-experts]
+    python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K] [--pin-experts [split|shared]]
 
 Runs the dual stack (router and service processes from compose.yaml) with
 the sim in real-time mode (wall-clock pacing, 10 Hz camera) and one landing
@@ -146,15 +146,18 @@ def merge(reports: list[dict]) -> dict:
     return out
 
 
-def expert_env(pin: bool, policy: str | None) -> dict:
-    """Per-expert environment: with ``pin`` the far expert (the loop's long pole)
-    alone on the last CPU and the near one on the others; ``policy`` their
-    scheduling policy (``--policy`` of the experts)."""
+def expert_env(pin: str | None, policy: str | None) -> dict:
+    """Per-expert environment: ``pin`` "split" puts the far expert (the loop's
+    long pole) alone on the last CPU and the near one on the others; "shared"
+    puts both on the last CPU, leaving the others to the router, sim, fusion
+    and controller (the transport path); ``policy`` is their scheduling policy
+    (``--policy`` of the experts)."""
     env = {e: {} for e in ("far_expert", "near_expert")}
     if pin:
         cpus = sorted(os.sched_getaffinity(0))
         env["far_expert"]["EXPERT_CPUS"] = str(cpus[-1])
-        env["near_expert"]["EXPERT_CPUS"] = ",".join(map(str, cpus[:-1] or cpus))
+        near = cpus[-1:] if pin == "shared" else cpus[:-1] or cpus
+        env["near_expert"]["EXPERT_CPUS"] = ",".join(map(str, near))
     if policy:
         for e in env.values():
             e["EXPERT_POLICY"] = policy
@@ -198,8 +201,9 @@ def parse_args(argv=None):
     p.add_argument("--start", type=floats(3, "--start"), default=[-72.0, 68.0, 80.0], help="start X,Y,Z, m")
     p.add_argument("--scene-seed", type=int, default=0)
     p.add_argument("--time-limit-s", type=positive_float("--time-limit-s"), default=150.0, help="per landing, s")
-    p.add_argument("--pin-experts", action="store_true",
-                   help="run the far expert alone on the last CPU and the near expert on the others")
+    p.add_argument("--pin-experts", nargs="?", const="split", choices=("split", "shared"), default=None,
+                   help="split (the default when given): the far expert alone on the last CPU, the near expert "
+                        "on the others; shared: both experts on the last CPU, the others left to the transport path")
     p.add_argument("--expert-policy", choices=("other", "batch", "idle"), default=None,
                    help="the experts' Linux scheduling policy (default: compose.yaml's EXPERT_POLICY)")
     p.add_argument("--paper-starts", type=positive_int("--paper-starts"), default=None, metavar="K",

@@ -144,6 +144,7 @@ BAD_OPTIONS = [
     case("bench_latency", ["--start", "1,2"]), case("bench_latency", ["--time-limit-s", "nan"]),
     case("bench_latency", ["--time-limit-s", "-1"]), case("bench_latency", ["--scene-seed", "x"]),
     case("bench_latency", ["--paper-starts", "0"]), case("bench_latency", ["--expert-policy", "fifo"]),
+    case("bench_latency", ["--pin-experts", "bogus"]),
 ]
 
 

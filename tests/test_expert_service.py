@@ -221,3 +221,20 @@ def test_claim_cpu_sets_the_scheduling_policy_nice_and_cpus(policy, want):
     assert out.returncode == 0, out.stderr
     sched, nice, pinned = out.stdout.split()
     assert int(sched) == getattr(os, want) and int(nice) >= 3 and pinned == "True", out.stdout
+
+
+@pytest.mark.parametrize("pin", ["split", "shared", None])
+def test_bench_latency_pins_the_experts_as_asked(pin):
+    """bench.latency's CPU layouts: split = far alone on the last CPU; shared = both there; none = unpinned."""
+    from bench.latency import expert_env
+
+    env = expert_env(pin, "idle")
+    last = str(max(os.sched_getaffinity(0)))
+    assert all(e["EXPERT_POLICY"] == "idle" for e in env.values())
+    if pin is None:
+        assert not any("EXPERT_CPUS" in e for e in env.values())
+        return
+    assert env["far_expert"]["EXPERT_CPUS"] == last
+    near = env["near_expert"]["EXPERT_CPUS"].split(",")
+    others = [str(c) for c in sorted(os.sched_getaffinity(0))[:-1]] or [last]
+    assert near == ([last] if pin == "shared" else others)
