@@ -56,7 +56,9 @@ def renderers():
 
 
 # The shipped far expert boxes one of the six 22 px pads at 110 m a little small (seed 3,
-# 3 m off: IoU 0.66, conf 0.82; the other five 0.85-0.98). Its 90-130 m band meets the
+# 3 m off: IoU 0.66, conf 0.82; the other five 0.85-0.98): the pad's thin white ring barely
+# shows on that pale roof, and the expert boxes the green disc inside it (17.7 x 18.5 px
+# against the label's 22.2 px, same centre). Its 90-130 m band meets the
 # mAP50 target (0.967) but boxes the smallest pads less tightly (mAP50-95 0.815, weights/
 # MODEL_CARD.md). Strict: better weights that pass make this fail until it is removed.
 _FAR_110 = pytest.mark.xfail(strict=True, reason="far expert: one 22 px pad at 110 m boxed at IoU 0.66 < 0.7")
