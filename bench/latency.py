@@ -155,8 +155,9 @@ def expert_env(pin: str | None, policy: str | None) -> dict:
     env = {e: {} for e in ("far_expert", "near_expert")}
     if pin:
         cpus = sorted(os.sched_getaffinity(0))
-        env["far_expert"]["EXPERT_CPUS"] = str(cpus[-1])
-        near = cpus[-1:] if pin == "shared" else cpus[:-1] or cpus
+        far = cpus[-1:]
+        near = far if pin == "shared" else (cpus[:-1] or far)  # one CPU only: nothing to split
+        env["far_expert"]["EXPERT_CPUS"] = ",".join(map(str, far))
         env["near_expert"]["EXPERT_CPUS"] = ",".join(map(str, near))
     if policy:
         for e in env.values():
