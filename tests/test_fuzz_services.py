@@ -65,6 +65,7 @@ TRIALS = (TRIAL, TRIAL, TRIAL, "fuzz-2", "", "ü" * 40)  # what a mutated trial 
 NS = {name: f"fuzz/{name}" for name in ("sim", "experts", "fusion", "controller")}
 KEYS = {name: Keys(ns) for name, ns in NS.items()}
 BLOCK = zenoh.CongestionControl.BLOCK
+CATCH_UP_EVERY = 10_000  # messages between waits for a fuzzed service to drain its backlog (see flood)
 
 
 # -- payloads -------------------------------------------------------------------------
@@ -443,13 +444,23 @@ def publishers(client, keys: list[str], svc: Service) -> list:
     return pubs
 
 
-def flood(pubs: list, payloads: list[list[bytes]]) -> float:
-    """Publish payloads[i][j] on pubs[i], interleaved; returns the messages per second."""
-    t0 = time.monotonic()
-    puts = [p.put for p in pubs]
-    for row in zip(*payloads):
-        for put, payload in zip(puts, row):
-            put(payload)
+def flood(pubs: list, payloads: list[list[bytes]], catch_up: Service | None = None) -> float:
+    """Publish payloads[i][j] on pubs[i], interleaved; returns the messages per second, pauses included.
+
+    With ``catch_up``, pause every CATCH_UP_EVERY messages until that service has
+    drained its backlog: its subscriber callbacks do all their work inline, so
+    an unbounded flood can hold the router's queue to it full for longer than
+    Zenoh's ``wait_before_close`` (5 s), and the router then closes that
+    session, losing the queued messages (seen once on a busy machine).
+    """
+    t0, puts = time.monotonic(), [p.put for p in pubs]
+    rows = max(1, CATCH_UP_EVERY // len(pubs))
+    for start in range(0, len(payloads[0]), rows):
+        for row in zip(*(ps[start:start + rows] for ps in payloads)):
+            for put, payload in zip(puts, row):
+                put(payload)
+        if catch_up is not None:
+            wait_idle(catch_up, window_s=0.2, busy_s=0.02)
     return len(pubs) * len(payloads[0]) / (time.monotonic() - t0)
 
 
@@ -543,7 +554,7 @@ def test_controller_survives_fuzz_and_still_answers(services, client):
     wait_alive(client, svc)
     pubs = publishers(client, list(loads), svc)
     outputs = [Outputs(client, keys.cmd, VelocityCommand), Outputs(client, keys.controller_event, Event)]
-    rate = flood(pubs, [ps for _, ps in loads.values()])
+    rate = flood(pubs, [ps for _, ps in loads.values()], catch_up=svc)
     wait_idle(svc)
     published = [o.check() for o in outputs]
     cmds = client.declare_subscriber(keys.cmd)
@@ -589,7 +600,7 @@ def test_fusion_survives_fuzz_and_still_answers(services, client):
     wait_alive(client, svc)
     pubs = publishers(client, list(loads), svc)
     outputs = Outputs(client, keys.target, Target)
-    rate = flood(pubs, list(loads.values()))
+    rate = flood(pubs, list(loads.values()), catch_up=svc)
     wait_idle(svc)
     published = outputs.check()
     targets = client.declare_subscriber(keys.target)
