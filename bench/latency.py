@@ -8,7 +8,8 @@ the sim in real-time mode (wall-clock pacing, 10 Hz camera) and one landing
 ``make run`` draws them, one after another), and reports, pooled over the
 landings, p50/p95/p99 of:
 
-- frame transport: publish (Frame.stamp_ns) to receipt here, through the router;
+- frame transport: publish (Frame.stamp_ns) to receipt by each expert's
+  subscriber, through the router (pooled, and per expert);
 - each expert's inference (Detections.inference_ms, resize + network + NMS);
 - fusion: the later expert's Detections published -> Target published;
 - controller: Target published -> VelocityCommand published;
@@ -30,7 +31,7 @@ from collections import defaultdict
 import numpy as np
 
 from common.keys import EXPERTS
-from common.messages import Detections, Frame, MessageError, ResetRequest, Target, VelocityCommand
+from common.messages import Detections, Frame, MessageError, ResetRequest, Target, VehicleState, VelocityCommand
 from experiments.cli import floats, join_negative_values, positive_float, positive_int
 from experiments.runner import LandingRunner, ModelConfig
 
@@ -41,18 +42,28 @@ PAPER = {"helipad": (-80.0, 75.0), "x0": (-95.0, -65.0), "y0": (60.0, 90.0), "z0
 
 
 class Probe:
-    """Subscribes to every hop and keeps publish/receive stamps per seq."""
+    """Subscribes to every hop and keeps publish/receive stamps per seq.
 
-    def __init__(self, runner: LandingRunner, trial: str):
+    Frame transport is what each expert saw: its Detections carry the frame's
+    stamp and the wall clock at which its subscriber had the frame. The probe
+    counts frames by the sim's VehicleState (published with each frame) and
+    does not subscribe to frames itself unless ``probe_frames``: a third
+    602 kB copy per frame, decoded in this busy process, would load the very
+    path it measures (its own receipt times are then a row of their own).
+    """
+
+    def __init__(self, runner: LandingRunner, trial: str, probe_frames: bool = False):
         self.trial, self.lock = trial, threading.Lock()
-        self.frame_pub, self.transport_ms, self.cmd_recv = {}, [], {}
+        self.frames, self.frame_stamp, self.cmd_recv = set(), {}, {}
         self.det_pub = defaultdict(dict)  # expert -> seq -> stamp
-        self.infer_ms = defaultdict(list)
+        self.infer_ms, self.transport_ms = defaultdict(list), defaultdict(list)  # by expert (or "probe")
         self.target_pub, self.cmd_pub = {}, {}
         k, s = runner.keys, runner.session
-        self.subs = [s.declare_subscriber(k.frame, self._frame), s.declare_subscriber(k.target, self._target),
+        self.subs = [s.declare_subscriber(k.state, self._state), s.declare_subscriber(k.target, self._target),
                      s.declare_subscriber(k.cmd, self._cmd)]
         self.subs += [s.declare_subscriber(k.detections(e), self._det) for e in EXPERTS]
+        if probe_frames:
+            self.subs.append(s.declare_subscriber(k.frame, self._frame))
 
     def _decode(self, cls, sample):
         try:
@@ -61,13 +72,18 @@ class Probe:
             return None
         return msg if msg.trial == self.trial else None
 
+    def _state(self, sample):
+        st = self._decode(VehicleState, sample)
+        if st:
+            with self.lock:
+                self.frames.add(st.seq)
+
     def _frame(self, sample):
         now = time.time_ns()
         f = self._decode(Frame, sample)
         if f:
             with self.lock:
-                self.frame_pub[f.seq] = f.stamp_ns
-                self.transport_ms.append((now - f.stamp_ns) / 1e6)
+                self.transport_ms["probe"].append((now - f.stamp_ns) / 1e6)
 
     def _det(self, sample):
         d = self._decode(Detections, sample)
@@ -75,6 +91,9 @@ class Probe:
             with self.lock:
                 self.det_pub[d.expert][d.seq] = d.stamp_ns
                 self.infer_ms[d.expert].append(d.inference_ms)
+                if d.frame_stamp_ns and d.received_ns:
+                    self.frame_stamp[d.seq] = d.frame_stamp_ns
+                    self.transport_ms[d.expert].append((d.received_ns - d.frame_stamp_ns) / 1e6)
 
     def _target(self, sample):
         t = self._decode(Target, sample)
@@ -94,12 +113,14 @@ class Probe:
             fusion = [(self.target_pub[s] - max(d[s] for d in self.det_pub.values() if s in d)) / 1e6
                       for s in self.target_pub if any(s in d for d in self.det_pub.values())]
             ctrl = [(self.cmd_pub[s] - self.target_pub[s]) / 1e6 for s in self.cmd_pub if s in self.target_pub]
-            e2e = [(self.cmd_recv[s] - self.frame_pub[s]) / 1e6 for s in self.cmd_recv if s in self.frame_pub]
-            rows = {"frame transport": self.transport_ms, "fusion": fusion, "controller": ctrl, "end to end": e2e}
+            e2e = [(self.cmd_recv[s] - self.frame_stamp[s]) / 1e6 for s in self.cmd_recv if s in self.frame_stamp]
+            rows = {"frame transport": [v for e in EXPERTS for v in self.transport_ms[e]]}
+            rows.update({f"transport to {name}": v for name, v in sorted(self.transport_ms.items())})
+            rows.update({"fusion": fusion, "controller": ctrl, "end to end": e2e})
             rows.update({f"{e} inference": self.infer_ms[e] for e in EXPERTS})
-            dropped = {e: len(self.frame_pub) - len(self.det_pub[e]) for e in EXPERTS}
+            dropped = {e: len(self.frames) - len(self.det_pub[e]) for e in EXPERTS}
             gaps = {e: _max_gap(sorted(self.det_pub[e])) for e in EXPERTS}
-        return {"samples": rows, "frames": len(self.frame_pub), "dropped": dropped, "max_gap": gaps}
+        return {"samples": rows, "frames": len(self.frames), "dropped": dropped, "max_gap": gaps}
 
     def close(self) -> None:
         for sub in self.subs:
@@ -172,7 +193,7 @@ def main(a) -> int:
     with LandingRunner(model, namespace="bench/latency", extra_env={"FUSION_DEADLINE_S": "0.08"},
                        service_env=expert_env(a.pin_experts, a.expert_policy)) as runner:
         for req in requests(a):
-            probe = Probe(runner, req.trial)
+            probe = Probe(runner, req.trial, a.probe_frames)
             res = runner.fly(req)
             time.sleep(0.3)
             probe.close()
@@ -184,10 +205,10 @@ def main(a) -> int:
     landed = sum(r.success for r in results)
     print(f"landed {landed} of {len(results)}; mean error of the landings "
           f"{np.mean([r.error_m for r in results if r.success] or [float('nan')]):.2f} m")
-    print(f"{'hop':>18} {'n':>6} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8}")
+    print(f"{'hop':>20} {'n':>6} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8}")
     for name, r in rep["rows"].items():
         if r["n"]:
-            print(f"{name:>18} {r['n']:6d} {r['p50']:8.2f} {r['p95']:8.2f} {r['p99']:8.2f}")
+            print(f"{name:>20} {r['n']:6d} {r['p50']:8.2f} {r['p95']:8.2f} {r['p99']:8.2f}")
     for e in EXPERTS:
         print(f"{e} expert: {rep['dropped'][e]} of {rep['frames']} frames not processed, "
               f"at most {rep['max_gap'][e]} in a row")
@@ -207,6 +228,8 @@ def parse_args(argv=None):
                         "on the others; shared: both experts on the last CPU, the others left to the transport path")
     p.add_argument("--expert-policy", choices=("other", "batch", "idle"), default=None,
                    help="the experts' Linux scheduling policy (default: compose.yaml's EXPERT_POLICY)")
+    p.add_argument("--probe-frames", action="store_true",
+                   help="also receive every frame here and report its transport to this process (adds load)")
     p.add_argument("--paper-starts", type=positive_int("--paper-starts"), default=None, metavar="K",
                    help="fly the first K starts of the paper's protocol (seed 0) instead of --start")
     return p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))

@@ -242,6 +242,10 @@ class Detections(Message):
     boxes: list[list[float]] = field(default_factory=list)
     inference_ms: float = 0.0
     input_size: int = 0
+    # The frame's own stamp_ns, and this expert's wall clock when its subscriber
+    # received it (ns; 0 = not recorded): frame transport as the consumer saw it.
+    frame_stamp_ns: int = 0
+    received_ns: int = 0
     KIND: ClassVar[str] = "Detections"
 
     def validate(self, key: str) -> None:
@@ -378,3 +382,4 @@ class ResetReply(Message):
 # Fields that may be absent: those added after version 1 (none yet), and every
 # field of a ResetRequest, whose defaults are the paper's trial settings.
 _OPTIONAL[ResetRequest] = tuple(f.name for f in dataclasses.fields(ResetRequest))
+_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns")  # schema 1 gained them later

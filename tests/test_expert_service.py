@@ -142,9 +142,14 @@ def link(router, client, tmp_path_factory):
 
 def test_a_frame_is_answered_with_detections_in_frame_pixels(link, scene_frame):
     img, truth = scene_frame
-    det = link.answer(frame(img, seq=5), seq=5)
+    payload = frame(img, seq=5)
+    sent_ns = Frame.decode(payload).stamp_ns
+    det = link.answer(payload, seq=5)
     assert det.expert == "near" and det.trial == "x" and det.seq == 5 and det.t == pytest.approx(0.5)
     assert det.input_size == 512 and det.inference_ms > 0
+    # Transport as the expert saw it: the frame's own stamp, and a receipt after it
+    # and before the answer was published (one machine, one wall clock).
+    assert det.frame_stamp_ns == sent_ns and sent_ns < det.received_ns < det.stamp_ns
     assert det.boxes, "no box on a frame that shows the pad 15 m below"
     best = max(det.boxes, key=lambda b: b[4])
     # Frame px, not the 512 px network input: a box left in input px would sit ~14 % off

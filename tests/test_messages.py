@@ -142,6 +142,14 @@ def test_unknown_fields_are_ignored_and_reset_fields_are_optional():
     assert set(_OPTIONAL[ResetRequest]) == set(_fields(ResetRequest))
 
 
+def test_detections_of_an_expert_from_before_the_transport_stamps_still_decode():
+    d = _wire(SAMPLES[Detections])
+    for name in ("frame_stamp_ns", "received_ns"):
+        del d[name]
+    det = Detections.decode(_pack(d), "k")
+    assert det.frame_stamp_ns == det.received_ns == 0 and det.boxes == SAMPLES[Detections].boxes
+
+
 def test_detections_best_is_highest_confidence():
     assert SAMPLES[Detections].best() == [224.0, 200.5, 30.0, 31.0, 0.9]
     assert Detections().best() is None

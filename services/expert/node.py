@@ -68,8 +68,10 @@ class ExpertCore:
                 frame.seq, frame.trial, self._last[1], kind, self.counts[kind])
         return False
 
-    def update(self, frame: Frame, key: str = "frame") -> Detections:
-        """Detect on ``frame`` (raises MessageError for a JPEG that does not decode)."""
+    def update(self, frame: Frame, key: str = "frame", received_ns: int = 0) -> Detections:
+        """Detect on ``frame`` (raises MessageError for a JPEG that does not decode).
+        ``received_ns``: wall clock when the frame arrived (0 = unknown), passed on
+        with the frame's stamp so that transport is measured where frames are used."""
         img = frame.image(key)
         t0 = time.perf_counter()
         boxes = self.detector.detect(img)
@@ -78,7 +80,8 @@ class ExpertCore:
         rows[:, 4] = np.clip(rows[:, 4], 0.0, 1.0)
         self._last = (frame.trial, frame.seq)
         return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows.tolist(),
-                          inference_ms=ms, input_size=int(self.detector.input_size))
+                          inference_ms=ms, input_size=int(self.detector.input_size),
+                          frame_stamp_ns=frame.stamp_ns, received_ns=received_ns)
 
 
 class ExpertNode:
@@ -87,22 +90,27 @@ class ExpertNode:
     def __init__(self, session, keys: Keys, core: ExpertCore):
         self.keys, self.core = keys, core
         self.inbox = Inbox(log)
-        self.slot: Latest[bytes] = Latest()
+        self.slot: Latest[tuple[int, bytes]] = Latest()  # (received_ns, payload)
         self.pub = session.declare_publisher(keys.detections(core.name))
-        self.sub = session.declare_subscriber(keys.frame, lambda s: self.slot.put(payload_bytes(s)))
+        self.sub = session.declare_subscriber(keys.frame, self._receive)
         self.token = session.liveliness().declare_token(keys.alive(f"{core.name}_expert"))
         self.processed = 0
 
+    def _receive(self, sample) -> None:
+        payload = payload_bytes(sample)
+        self.slot.put((time.time_ns(), payload))  # stamped after the copy out of Zenoh: part of transport
+
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            payload = self.slot.take(timeout=0.1)
-            if payload is None:
+            item = self.slot.take(timeout=0.1)
+            if item is None:
                 continue
+            received_ns, payload = item
             frame = self.inbox.decode(Frame, payload, self.keys.frame)
             if frame is None or not self.core.admit(frame):
                 continue
             try:
-                det = self.core.update(frame, self.keys.frame)
+                det = self.core.update(frame, self.keys.frame, received_ns)
             except (MessageError, ValueError) as e:  # undecodable JPEG, impossible image
                 self.inbox.drop(self.keys.frame, e.reason if isinstance(e, MessageError) else str(e))
                 continue
