@@ -65,17 +65,21 @@ def expert_section(name: str, path: Path) -> list[str]:
              f"- input {size}x{size}; YOLOv8 layout, width {cfg.width_multiple}, depth {cfg.depth_multiple}, "
              f"head box/cls channels {cfg.box_channels}/{cfg.cls_channels}, reg_max {cfg.reg_max}, 1 class",
              f"- {params:,} parameters (batch-norm folded), {flops / 1e9:.2f} GFLOPs per frame at {size}x{size}",
-             f"- trained {meta.get('epochs')} epochs, batch {meta.get('batch')}, {meta.get('optimizer')}, lr "
+             f"- trained {_epochs(meta.get('epochs'))}, batch {meta.get('batch')}, {meta.get('optimizer')}, lr "
              f"{meta.get('lr')}, crops {meta.get('crop')} px, seed {meta.get('seed')}, on {meta.get('train_images')} "
              f"frames (`{meta.get('data')}`) in {meta.get('train_time_s', 0) / 60:.0f} min",
              f"- command recorded in the file: `{meta.get('command')}` (the exact commands are listed above)"]
-    lines += [f"  - fine-tuned from `{p.get('weights')}`: {p.get('epochs')} epochs, crops {p.get('crop')} px, lr "
+    lines += [f"  - fine-tuned from `{p.get('weights')}`: {_epochs(p.get('epochs'))}, crops {p.get('crop')} px, lr "
               f"{p.get('lr')}, {p.get('train_images')} frames (`{p.get('data')}`) in {p.get('train_time_s', 0) / 60:.0f} min"
               for p in _parents(meta)]
     if last_val:
         lines.append(f"- last validation (`{meta.get('val')}`): mAP50 {last_val['map50']:.3f}, "
                      f"mAP50-95 {last_val['map50_95']:.3f}")
     return lines + [""]
+
+
+def _epochs(n) -> str:
+    return f"{n} epoch" if n == 1 else f"{n} epochs"
 
 
 def _parents(meta: dict) -> list[dict]:

@@ -30,6 +30,7 @@ MODULES = {
     "replay": "experiments.replay", "make_dataset": "experiments.make_dataset",
     "train_expert": "experiments.train_expert", "eval_detector": "experiments.eval_detector",
     "bench_sim": "bench.sim", "bench_detector": "bench.detector", "bench_latency": "bench.latency",
+    "live_iou": "experiments.live_iou",
 }
 # Options every case of a command line needs besides the bad one.
 REQUIRED = {
@@ -38,6 +39,7 @@ REQUIRED = {
     "train_expert": ["--expert", "far", "--data", "data", "--out", "out.pt"],
     "eval_detector": ["--expert", "far", "--weights", "weights/far.pt", "--out", "out"],
     "report": ["runs/none"],
+    "live_iou": ["--expert", "far", "--weights", "weights/far.pt"],
 }
 
 
@@ -136,6 +138,9 @@ BAD_OPTIONS = [
     case("eval_detector", ["--conf", "nan"]), case("eval_detector", ["--conf", "1"]),
     case("eval_detector", ["--n-per-band", "0"]), case("eval_detector", ["--expert", "x"]),
     case("eval_detector", ["--weights", "/nonexistent.pt"]), case("eval_detector", ["--test-seed", "-1"]),
+    case("live_iou", ["--heights", "80,x"]), case("live_iou", ["--heights", "-5"]),
+    case("live_iou", ["--cities", "0"]), case("live_iou", ["--first-seed", "300000"]),
+    case("live_iou", ["--weights", "/nonexistent.pt"]), case("live_iou", ["--offset-m", "nan"]),
     case("report", ["--n-boot", "0"]), case("report", ["--n-boot", "x"]), case("report", ["--seed", "-1"]),
     # bench
     case("bench_sim", ["--frames", "0"]), case("bench_sim", ["--physics-s", "nan"]), case("bench_sim", ["--clock", "x"]),
@@ -221,7 +226,7 @@ def test_good_values_still_parse(monkeypatch):
 
 LIGHT = {name: MODULES[name] for name in ("sim", "fusion", "controller", "router", "launch", "health", "trials",
                                           "land", "replay", "make_dataset", "eval_detector", "bench_sim",
-                                          "bench_latency")}
+                                          "bench_latency", "live_iou")}
 
 
 def test_light_command_lines_reject_before_importing_torch():

@@ -39,8 +39,6 @@ CAM = CameraModel()
 torch.set_num_threads(1)
 
 
-
-
 @pytest.fixture(scope="module")
 def experts():
     return {name: Expert(str(path), input_size=None, threads=1) for name, path in WEIGHTS.items()}
@@ -55,17 +53,7 @@ def renderers():
     return out
 
 
-# The shipped far expert boxes one of the six 22 px pads at 110 m a little small (seed 3,
-# 3 m off: IoU 0.66, conf 0.82; the other five 0.85-0.98): the pad's thin white ring barely
-# shows on that pale roof, and the expert boxes the green disc inside it (17.7 x 18.5 px
-# against the label's 22.2 px, same centre). Its 90-130 m band meets the
-# mAP50 target (0.967) but boxes the smallest pads less tightly (mAP50-95 0.815, weights/
-# MODEL_CARD.md). Strict: better weights that pass make this fail until it is removed.
-_FAR_110 = pytest.mark.xfail(strict=True, reason="far expert: one 22 px pad at 110 m boxed at IoU 0.66 < 0.7")
-
-
-@pytest.mark.parametrize("expert,height", [("far", 80.0), pytest.param("far", 110.0, marks=_FAR_110),
-                                           ("near", 10.0), ("near", 25.0)])
+@pytest.mark.parametrize("expert,height", [("far", 80.0), ("far", 110.0), ("near", 10.0), ("near", 25.0)])
 def test_weights_find_the_pad_in_unseen_cities(expert, height, experts, renderers):
     assert height in HEIGHTS_M[expert]
     det = experts[expert]
@@ -147,3 +135,19 @@ def test_bad_weight_files_raise_one_line_weights_error(kind, tmp_path):
         assert "\n" not in text.strip(), f"{kind}: message spans lines: {text!r}"
         assert phrase in text and str(path) in text, f"{kind}: {text!r}"
         assert len(text) < 400, f"{kind}: message too long ({len(text)} chars): {text!r}"
+
+
+def test_live_iou_measures_the_protocol_over_validation_cities(tmp_path):
+    """experiments.live_iou, which chose the far file on validation cities: the same
+    protocol, its numbers written out; the far expert boxes the pad at 80 m there too."""
+    import json
+
+    from experiments.live_iou import main
+
+    out = tmp_path / "live.json"
+    res = main(["--expert", "far", "--weights", str(WEIGHTS["far"]), "--cities", "2", "--heights", "80",
+                "--out", str(out)])
+    assert json.loads(out.read_text())["heights"] == res
+    r = res["80"]
+    assert r["frames"] == 4 and r["no_box"] == 0 and r["share_iou_0.7"] == 1.0
+    assert 0.7 <= r["mean_iou"] <= 1.0 and 0.8 < r["size_ratio"] < 1.25
