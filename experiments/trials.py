@@ -19,13 +19,15 @@ defaults of models that do not name theirs.
 
 Output under ``--out``: ``trials.jsonl`` (one line per finished trial and
 model, appended and flushed at once: a crash loses at most the trial in
-flight; ``--resume`` skips what is there), ``tracks/``, ``results.json``,
+flight; ``--resume`` skips what is there, and refuses a run whose
+``run.json`` names other settings, experts' weights or thresholds), ``tracks/``, ``results.json``,
 ``report.md`` and ``figures/``. Failures enter the statistics as large
 errors (see :mod:`experiments.stats`).
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import math
@@ -38,7 +40,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from common.launch import Stack, free_port
+from common.launch import Stack, compose_env, free_port, load_compose
 from common.messages import WEATHERS, ResetRequest
 from experiments import stats
 from experiments.cli import (floats, interval, join_negative_values, namespace, non_negative, non_negative_int,
@@ -163,6 +165,41 @@ def config_of(a, models) -> dict:
             "parallel": a.parallel}
 
 
+def run_record(a, models, compose: Path = COMPOSE) -> dict:
+    """What a run's trials depend on: its settings, and each expert's weights
+    file (sha256) and thresholds as compose.yaml gives them. ``--parallel`` is
+    left out: in lock-step it changes no result."""
+    config = {k: v for k, v in config_of(a, models).items() if k != "parallel"}
+    services = load_compose(compose)["services"]
+    experts = {}
+    for name in ("far_expert", "near_expert"):
+        env = compose_env(services[name])
+        path = compose.parent / env.get("EXPERT_WEIGHTS", "")
+        experts[name] = {"weights": env.get("EXPERT_WEIGHTS"), "conf": env.get("EXPERT_CONF"),
+                         "nms_iou": env.get("EXPERT_NMS_IOU"),
+                         "sha256": hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None}
+    return json.loads(json.dumps({"config": config, "experts": experts}))  # as run.json reads back
+
+
+def check_run_record(out: Path, record: dict) -> None:
+    """Write ``out/run.json``, or, resuming, refuse a run flown with other settings or weights:
+    its finished trials would be mixed with trials of another experiment."""
+    path = out / "run.json"
+    if not path.exists():
+        if (out / "trials.jsonl").exists():
+            log.warning("%s: no run.json (a run from before it was written): settings and weights not checked", out)
+        path.write_text(json.dumps(record, indent=1) + "\n")
+        return
+    old = json.loads(path.read_text())
+    changed = [k for k in sorted(set(old.get("config", {})) | set(record["config"]))
+               if old.get("config", {}).get(k) != record["config"].get(k)]
+    changed += [f"{name} {k}" for name in sorted(record["experts"]) for k in ("weights", "sha256", "conf", "nms_iou")
+                if old.get("experts", {}).get(name, {}).get(k) != record["experts"][name][k]]
+    if changed:
+        raise SystemExit(f"--resume: {out} was flown with other settings ({', '.join(changed)} changed; see "
+                         f"{path}); choose another --out, or delete {out} to fly it again")
+
+
 def finish(a, models, out: Path, wall_s: float) -> dict:
     """results.json, figures and report.md from what trials.jsonl holds."""
     from experiments.report import build
@@ -233,6 +270,7 @@ def main(a) -> dict:
     if (out / "trials.jsonl").exists() and not a.resume:
         raise SystemExit(f"--out: {out / 'trials.jsonl'} exists; pass --resume to continue it or choose another --out")
     (out / "tracks").mkdir(parents=True, exist_ok=True)
+    check_run_record(out, run_record(a, a.models_cfg))
     starts = draw_starts(a.trials, a.seed, a.x0, a.y0, a.z0)
     (out / "starts.json").write_text(json.dumps(starts, indent=1))
     t0 = time.monotonic()

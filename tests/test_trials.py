@@ -221,3 +221,45 @@ def test_bad_option_values_exit_2_naming_the_option(args, option, tmp_path, tag)
     assert not out.exists(), f"{args}: the harness created {out} before refusing"
     assert "started router" not in r.stdout + r.stderr
     assert not tagged_pids(tag), f"{args}: processes left running after a refused option"
+
+
+def _compose_with(tmp_path: Path, far_weights: bytes, conf: str = "0.5") -> Path:
+    """A copy of compose.yaml whose far expert reads its own weights file (and threshold)."""
+    text = (ROOT / "compose.yaml").read_text()
+    assert "EXPERT_WEIGHTS: weights/far.pt" in text and 'EXPERT_CONF: "0.5"' in text
+    (tmp_path / "w").mkdir(exist_ok=True)
+    (tmp_path / "w" / "far.pt").write_bytes(far_weights)
+    (tmp_path / "weights").mkdir(exist_ok=True)
+    (tmp_path / "weights" / "near.pt").write_bytes(b"near")
+    text = text.replace("EXPERT_WEIGHTS: weights/far.pt", "EXPERT_WEIGHTS: w/far.pt")
+    path = tmp_path / "compose.yaml"
+    path.write_text(text.replace('EXPERT_CONF: "0.5"', f'EXPERT_CONF: "{conf}"', 1))
+    return path
+
+
+def test_resume_refuses_a_run_flown_with_other_weights_or_settings(tmp_path):
+    """run.json pins what a run's trials depend on: resuming with another weights file,
+    threshold or setting would mix two experiments in one trials.jsonl."""
+    from experiments.trials import check_run_record, parse_args, run_record
+
+    out = tmp_path / "run"
+    out.mkdir()
+    a = parse_args(["--out", str(out)])
+    first = run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v1"))
+    assert first["experts"]["far_expert"]["weights"] == "w/far.pt"
+    check_run_record(out, first)  # a new run writes run.json
+    assert json.loads((out / "run.json").read_text()) == first
+    check_run_record(out, run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v1")))  # same: resumes
+
+    refused = {
+        "far_expert sha256": run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v2")),
+        "far_expert conf": run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v1", conf="0.3")),
+    }
+    b = parse_args(["--out", str(out), "--z0", "60"])
+    refused["z0"] = run_record(b, b.models_cfg, _compose_with(tmp_path, b"far v1"))
+    for what, record in refused.items():
+        with pytest.raises(SystemExit) as e:
+            check_run_record(out, record)
+        assert "--resume" in str(e.value) and what in str(e.value), str(e.value)
+    c = parse_args(["--out", str(out), "--parallel", "2"])  # no result depends on it
+    check_run_record(out, run_record(c, c.models_cfg, _compose_with(tmp_path, b"far v1")))
