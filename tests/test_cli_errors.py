@@ -30,7 +30,7 @@ MODULES = {
     "replay": "experiments.replay", "make_dataset": "experiments.make_dataset",
     "train_expert": "experiments.train_expert", "eval_detector": "experiments.eval_detector",
     "bench_sim": "bench.sim", "bench_detector": "bench.detector", "bench_latency": "bench.latency",
-    "live_iou": "experiments.live_iou",
+    "live_iou": "experiments.live_iou", "bench_transport": "bench.transport",
 }
 # Options every case of a command line needs besides the bad one.
 REQUIRED = {
@@ -150,6 +150,8 @@ BAD_OPTIONS = [
     case("bench_latency", ["--time-limit-s", "-1"]), case("bench_latency", ["--scene-seed", "x"]),
     case("bench_latency", ["--paper-starts", "0"]), case("bench_latency", ["--expert-policy", "fifo"]),
     case("bench_latency", ["--pin-experts", "bogus"]),
+    case("bench_transport", ["--frames", "0"]), case("bench_transport", ["--hz", "nan"]),
+    case("bench_transport", ["--link", "udp"]), case("bench_transport", ["--zenoh", "fast"]),
 ]
 
 
@@ -226,7 +228,7 @@ def test_good_values_still_parse(monkeypatch):
 
 LIGHT = {name: MODULES[name] for name in ("sim", "fusion", "controller", "router", "launch", "health", "trials",
                                           "land", "replay", "make_dataset", "eval_detector", "bench_sim",
-                                          "bench_latency", "live_iou")}
+                                          "bench_latency", "live_iou", "bench_transport")}
 
 
 def test_light_command_lines_reject_before_importing_torch():
