@@ -184,9 +184,9 @@ def run_record(a, models, compose: Path = COMPOSE) -> dict:
 def check_run_record(out: Path, record: dict) -> None:
     """Write ``out/run.json``, or, resuming, refuse a run flown with other settings or weights:
     its finished trials would be mixed with trials of another experiment."""
-    path = out / "run.json"
-    if not path.exists():
-        if (out / "trials.jsonl").exists():
+    path, flown = out / "run.json", (out / "trials.jsonl").exists()
+    if not (path.exists() and flown):  # no trial finished yet: nothing to mix with
+        if flown:
             log.warning("%s: no run.json (a run from before it was written): settings and weights not checked", out)
         path.write_text(json.dumps(record, indent=1) + "\n")
         return

@@ -247,16 +247,19 @@ def test_resume_refuses_a_run_flown_with_other_weights_or_settings(tmp_path):
     a = parse_args(["--out", str(out)])
     first = run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v1"))
     assert first["experts"]["far_expert"]["weights"] == "w/far.pt"
-    check_run_record(out, first)  # a new run writes run.json
+    b = parse_args(["--out", str(out), "--z0", "60"])
+    other = run_record(b, b.models_cfg, _compose_with(tmp_path, b"far v1"))
+    check_run_record(out, other)  # a new run writes run.json; no trial finished: a restart may change anything
+    check_run_record(out, first)
     assert json.loads((out / "run.json").read_text()) == first
+    (out / "trials.jsonl").write_text("")  # from here on trials of this run exist
     check_run_record(out, run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v1")))  # same: resumes
 
     refused = {
         "far_expert sha256": run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v2")),
         "far_expert conf": run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v1", conf="0.3")),
     }
-    b = parse_args(["--out", str(out), "--z0", "60"])
-    refused["z0"] = run_record(b, b.models_cfg, _compose_with(tmp_path, b"far v1"))
+    refused["z0"] = other
     for what, record in refused.items():
         with pytest.raises(SystemExit) as e:
             check_run_record(out, record)
