@@ -14,7 +14,6 @@ queue's batching, ``lowlatency`` Zenoh's low-latency transport (no QoS).
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import os
 import sys
@@ -25,6 +24,8 @@ import numpy as np
 import zenoh
 
 from common.launch import free_port
+from common.router import router_config
+from common.session import make_config
 from experiments.cli import positive_float, positive_int
 
 FRAME_BYTES = 448 * 448 * 3
@@ -38,10 +39,8 @@ VARIANTS = {
 
 
 def _config(mode: str, endpoint: str, variant: str) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([endpoint]))
+    """The project's own router or client config (common.router / common.session), plus the variant."""
+    c = router_config([endpoint]) if mode == "router" else make_config("client", [endpoint])
     for key, value in VARIANTS[variant].items():
         c.insert_json5(key, value)
     return c

@@ -22,17 +22,26 @@ from tqdm import tqdm
 
 from experiments.cli import floats, non_negative, positive_int
 from experiments.make_dataset import split_range
+from services.sim.camera import Weather, pad_box
 
 log = logging.getLogger("live_iou")
 
 PAD_XY = (-80.0, 75.0)  # pad centre, m (the tests' and the paper's)
 
 
+def top_box(det, renderer, pose, cam, seed: int):
+    """The expert's top-confidence box ``[u, v, w, h, conf]`` on the clear frame seen
+    from ``pose`` (None: no box), and the true pad box (None: the pad is out of view)."""
+    truth = pad_box(renderer.scene.pad, pose, cam)
+    boxes = det.detect(renderer.render(pose, Weather(), np.random.default_rng(seed)))
+    return (boxes[int(np.argmax(boxes[:, 4]))] if len(boxes) else None), truth
+
+
 def measure(expert: str, weights: Path, heights: list[float], seeds: range, offset_m: float, threads: int = 1) -> dict:
     """Per height: IoU statistics of the top box over ``seeds`` (two frames per city)."""
     from detector.expert import Expert  # torch is imported only here
     from experiments.coco import iou
-    from services.sim.camera import CameraModel, Renderer, Weather, pad_box
+    from services.sim.camera import CameraModel, Renderer
     from services.sim.scene import make_scene
 
     det, cam, rng = Expert(str(weights), input_size=None, threads=threads), CameraModel(), np.random.default_rng(0)
@@ -43,15 +52,12 @@ def measure(expert: str, weights: Path, heights: list[float], seeds: range, offs
         pad = renderer.scene.pad
         for h in heights:
             for dx, dy in ((0.0, 0.0), tuple(rng.uniform(-offset_m, offset_m, 2))):
-                pose = (pad.x + dx, pad.y + dy, pad.z + h, 0.0, 0.0, 0.0)
-                truth = pad_box(pad, pose, cam)
-                boxes = det.detect(renderer.render(pose, Weather(), np.random.default_rng(seed)))
+                best, truth = top_box(det, renderer, (pad.x + dx, pad.y + dy, pad.z + h, 0.0, 0.0, 0.0), cam, seed)
                 if truth is None:
                     continue  # pad out of view (a large offset from low down)
-                if len(boxes) == 0:
+                if best is None:
                     ious[h].append(0.0)
                     continue
-                best = boxes[np.argmax(boxes[:, 4])]
                 ious[h].append(iou(best[:4], truth))
                 ratios[h].append(float(np.sqrt(best[2] * best[3] / (truth[2] * truth[3]))))
     return {f"{h:g}": _summary(ious[h], ratios[h]) for h in heights}

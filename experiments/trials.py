@@ -41,6 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from common.launch import Stack, compose_env, free_port, load_compose
+from common.keys import EXPERTS
 from common.messages import WEATHERS, ResetRequest
 from experiments import stats
 from experiments.cli import (floats, interval, join_negative_values, namespace, non_negative, non_negative_int,
@@ -172,7 +173,7 @@ def run_record(a, models, compose: Path = COMPOSE) -> dict:
     config = {k: v for k, v in config_of(a, models).items() if k != "parallel"}
     services = load_compose(compose)["services"]
     experts = {}
-    for name in ("far_expert", "near_expert"):
+    for name in (f"{e}_expert" for e in EXPERTS):
         env = compose_env(services[name])
         path = compose.parent / env.get("EXPERT_WEIGHTS", "")
         experts[name] = {"weights": env.get("EXPERT_WEIGHTS"), "conf": env.get("EXPERT_CONF"),

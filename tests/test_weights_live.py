@@ -14,6 +14,7 @@ one-line WeightsError.
 from __future__ import annotations
 
 import io
+import json
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,10 @@ import torch
 
 from detector.expert import EXPERT_INPUT_SIZE, Expert, WeightsError, load_weights
 from experiments.coco import iou
+from experiments.live_iou import main as live_iou_main
+from experiments.live_iou import top_box
 from experiments.make_dataset import TRIAL_SEEDS_END
-from services.sim.camera import CameraModel, Renderer, Weather, pad_box
+from services.sim.camera import CameraModel, Renderer
 from services.sim.scene import make_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,16 +65,12 @@ def test_weights_find_the_pad_in_unseen_cities(expert, height, experts, renderer
         r = renderers[seed]
         pad = r.scene.pad
         for dx, dy in OFFSETS_M:
-            pose = (pad.x + dx, pad.y + dy, pad.z + height, 0.0, 0.0, 0.0)
-            img = r.render(pose, Weather(), np.random.default_rng(seed))
-            truth = pad_box(pad, pose, CAM)
+            best, truth = top_box(det, r, (pad.x + dx, pad.y + dy, pad.z + height, 0.0, 0.0, 0.0), CAM, seed)
             assert truth is not None
-            boxes = det.detect(img)
             where = f"seed {seed} ({pad.style}) {height:.0f} m off ({dx:+.0f}, {dy:+.0f}) m"
-            if len(boxes) == 0:
+            if best is None:
                 misses.append(f"{where}: no box (pad at {np.round(truth, 1)})")
                 continue
-            best = boxes[int(np.argmax(boxes[:, 4]))]
             score = iou(best[:4], truth)
             results.append(f"{where}: IoU {score:.2f} conf {best[4]:.2f}")
             if score < MIN_IOU:
@@ -140,12 +139,8 @@ def test_bad_weight_files_raise_one_line_weights_error(kind, tmp_path):
 def test_live_iou_measures_the_protocol_over_validation_cities(tmp_path):
     """experiments.live_iou, which chose the far file on validation cities: the same
     protocol, its numbers written out; the far expert boxes the pad at 80 m there too."""
-    import json
-
-    from experiments.live_iou import main
-
     out = tmp_path / "live.json"
-    res = main(["--expert", "far", "--weights", str(WEIGHTS["far"]), "--cities", "2", "--heights", "80",
+    res = live_iou_main(["--expert", "far", "--weights", str(WEIGHTS["far"]), "--cities", "2", "--heights", "80",
                 "--out", str(out)])
     assert json.loads(out.read_text())["heights"] == res
     r = res["80"]
