@@ -15,7 +15,17 @@ share one Zenoh network without crosstalk.
 | ``{ns}/fusion/target``            | fusion               | Target           |
 | ``{ns}/controller/cmd``           | controller           | VelocityCommand  |
 | ``{ns}/controller/event``         | controller           | Event            |
+| ``{ns}/camera/frame``             | camera               | Frame            |
+| ``{ns}/camera/event``             | camera               | Event            |
+| ``{ns}/mavlink/state``            | mavlink_bridge       | VehicleState     |
+| ``{ns}/mavlink/event``            | mavlink_bridge       | Event            |
 | ``{ns}/alive/<service>``          | every service        | liveliness token |
+| ``{ns}/**``                       | (recorder, viewer subscribe) | everything above |
+
+The camera and the MAVLink bridge are the vehicle's services (a real camera,
+a real autopilot: compose.vehicle.yaml); the experts read the camera's frames
+and the controller the bridge's state when told to (``--frame-source``,
+``--state-source``).
 """
 from __future__ import annotations
 
@@ -25,6 +35,10 @@ from dataclasses import dataclass
 DEFAULT_NAMESPACE = "aav/0"
 EXPERTS = ("far", "near")
 SERVICES = ("sim", "far_expert", "near_expert", "fusion", "controller")
+VEHICLE_SERVICES = ("camera", "mavlink_bridge")  # off the simulator: compose.vehicle.yaml
+OBSERVERS = ("recorder", "viewer")  # subscribe only (MCAP recorder, live viewer); each has a login of its own
+FRAME_SOURCES = ("sim", "camera")  # who publishes the frames an expert reads
+STATE_SOURCES = ("sim", "mavlink")  # who publishes the VehicleState the controller reads
 
 # Chunks of a key expression: no wildcards, no '$', no empty chunks.
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
@@ -58,6 +72,34 @@ class Keys:
         return f"{self.ns}/sim/state"
 
     @property
+    def camera_frame(self) -> str:
+        return f"{self.ns}/camera/frame"
+
+    @property
+    def camera_event(self) -> str:
+        return f"{self.ns}/camera/event"
+
+    @property
+    def mavlink_state(self) -> str:
+        return f"{self.ns}/mavlink/state"
+
+    @property
+    def mavlink_event(self) -> str:
+        return f"{self.ns}/mavlink/event"
+
+    def frames_from(self, source: str) -> str:
+        """The frame key of ``source`` (:data:`FRAME_SOURCES`)."""
+        if source not in FRAME_SOURCES:
+            raise ValueError(f"unknown frame source {source!r}; expected one of {FRAME_SOURCES}")
+        return self.frame if source == "sim" else self.camera_frame
+
+    def state_from(self, source: str) -> str:
+        """The VehicleState key of ``source`` (:data:`STATE_SOURCES`)."""
+        if source not in STATE_SOURCES:
+            raise ValueError(f"unknown state source {source!r}; expected one of {STATE_SOURCES}")
+        return self.state if source == "sim" else self.mavlink_state
+
+    @property
     def event(self) -> str:
         return f"{self.ns}/sim/event"
 
@@ -88,3 +130,8 @@ class Keys:
     @property
     def alive_any(self) -> str:
         return f"{self.ns}/alive/*"
+
+    @property
+    def everything(self) -> str:
+        """Every key of the namespace (what the recorder and the viewer subscribe to)."""
+        return f"{self.ns}/**"

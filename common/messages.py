@@ -154,6 +154,11 @@ def _numbers(key: str, where: str, value: Any) -> list[float]:
     return out
 
 
+def _intrinsics(key: str, msg: "Message") -> None:
+    if msg.fx < 0 or msg.fy < 0:
+        raise MessageError(key, f"{msg.KIND}.fx/fy: focal lengths must be positive (or 0 = unknown), got {msg.fx}, {msg.fy}")
+
+
 def _box(key: str, where: str, box: list[float], n: int) -> None:
     if box and len(box) != n:
         raise MessageError(key, f"{where}: expected {n} numbers or none, got {len(box)}")
@@ -193,6 +198,8 @@ class Frame(Message):
             import cv2
 
             ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 90])
+            if not ok:
+                raise ValueError(f"Frame.from_image: OpenCV could not encode a {w}x{h} image as JPEG")
             data = buf.tobytes()
         else:
             data = np.ascontiguousarray(img, dtype=np.uint8).tobytes()
@@ -246,9 +253,16 @@ class Detections(Message):
     # received it (ns; 0 = not recorded): frame transport as the consumer saw it.
     frame_stamp_ns: int = 0
     received_ns: int = 0
+    # The frame's pinhole intrinsics, px (0 = not sent): a box's ray needs them
+    # (the MAVLink bridge's LANDING_TARGET angles), and a real camera's are its own.
+    fx: float = 0.0
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
     KIND: ClassVar[str] = "Detections"
 
     def validate(self, key: str) -> None:
+        _intrinsics(key, self)
         for i, row in enumerate(self.boxes):
             if len(row) != 5:
                 raise MessageError(key, f"Detections.boxes[{i}]: expected 5 numbers (u, v, w, h, conf), got {len(row)}")
@@ -286,9 +300,14 @@ class Target(Message):
     valid: bool = False
     width: int = 448  # camera frame size, px
     height: int = 448
+    fx: float = 0.0  # the frame's intrinsics, px, from the experts' Detections (0 = unknown)
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
     KIND: ClassVar[str] = "Target"
 
     def validate(self, key: str) -> None:
+        _intrinsics(key, self)
         _box(key, "Target.raw_box", self.raw_box, 4)
         _box(key, "Target.box", self.box, 4)
         if self.valid and len(self.box) != 4:
@@ -308,7 +327,9 @@ class VelocityCommand(Message):
     KIND: ClassVar[str] = "VelocityCommand"
 
 
-EVENT_KINDS = ("reset", "touchdown", "crash", "timeout", "lost", "abort", "cmd_timeout")
+EVENT_KINDS = ("reset", "touchdown", "crash", "timeout", "lost", "abort", "cmd_timeout",
+               # a real camera's source (services.camera) and autopilot link (services.mavlink_bridge)
+               "source_end", "source_lost", "source_back", "link_lost", "link_back")
 FAILURE_KINDS = ("crash", "timeout", "lost", "abort")
 
 
@@ -382,4 +403,6 @@ class ResetReply(Message):
 # Fields that may be absent: those added after version 1 (none yet), and every
 # field of a ResetRequest, whose defaults are the paper's trial settings.
 _OPTIONAL[ResetRequest] = tuple(f.name for f in dataclasses.fields(ResetRequest))
-_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns")  # schema 1 gained them later
+_INTRINSICS = ("fx", "fy", "cx", "cy")
+_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS)  # schema 1 gained them later
+_OPTIONAL[Target] = _INTRINSICS

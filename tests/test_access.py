@@ -40,7 +40,7 @@ import yaml
 import zenoh
 
 from common import keys as keys_module
-from common.keys import SERVICES, Keys
+from common.keys import OBSERVERS, SERVICES, VEHICLE_SERVICES, Keys
 from common.launch import free_port
 from common.messages import Frame, ResetRequest, VelocityCommand
 from common.router import local_path
@@ -53,7 +53,7 @@ from tests.conftest import ROOT, ROUTER_READY_S, spawn, stop_process, wait_for_t
 COMPOSE = ROOT / "compose.yaml"
 ROUTER_CONFIG = ROOT / "zenoh" / "router.json5"
 DICTIONARY = ROOT / "zenoh" / "users.txt"
-USERS = (*SERVICES, HARNESS_USER)
+USERS = (*SERVICES, *VEHICLE_SERVICES, *OBSERVERS, HARNESS_USER)
 NAMESPACES = ("aav/0", "trials/dual/w1")  # one and several chunks: the rules must match both
 SETTLE_S = 0.5  # after the expected samples, how long extra (forbidden) ones get to show up, s
 WAIT_S = 10.0  # bound on any wait for samples that must arrive, s

@@ -23,8 +23,8 @@ from collections import Counter
 
 import zenoh
 
-from common.argtypes import number
-from common.keys import Keys
+from common.argtypes import number, one_of
+from common.keys import STATE_SOURCES, Keys
 from common.messages import Event, Target, VehicleState
 from common.service import Inbox, payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
@@ -60,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
         default = os.environ.get(env, str(getattr(d, name)))
         g.add_argument(option, dest=name, type=number(f"{option} (or env {env})", typ, 0), default=default, metavar="N" if typ is int else "X",
                        help=f"{text} (env {env}; default %(default)s)")
+    g.add_argument("--state-source", type=one_of(STATE_SOURCES, "--state-source (or env CONTROLLER_STATE_SOURCE)"),
+                   default=os.environ.get("CONTROLLER_STATE_SOURCE", "sim"), metavar="{" + ",".join(STATE_SOURCES) + "}",
+                   help="whose VehicleState feeds the safety limits: sim ({ns}/sim/state) or mavlink ({ns}/mavlink/state, "
+                        "a real autopilot through services.mavlink_bridge) (env CONTROLLER_STATE_SOURCE; default %(default)s)")
     add_args(p)
     return p
 
@@ -83,8 +87,9 @@ def config_from(args: argparse.Namespace) -> ControllerConfig:
 class ControllerService:
     """Wires a :class:`Controller` core to a Zenoh session (callbacks run on Zenoh threads)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, cfg: ControllerConfig):
+    def __init__(self, session: zenoh.Session, keys: Keys, cfg: ControllerConfig, state_source: str = "sim"):
         self.core = Controller(cfg)
+        self.state_key = keys.state_from(state_source)
         self.inbox = Inbox(log)
         self.phases: Counter[str] = Counter()
         self.events: Counter[str] = Counter()
@@ -94,7 +99,7 @@ class ControllerService:
         self._event_pub = session.declare_publisher(keys.controller_event)
         self._token = session.liveliness().declare_token(keys.alive("controller"))
         self._subs = [
-            session.declare_subscriber(keys.state, self._on_state),
+            session.declare_subscriber(self.state_key, self._on_state),
             session.declare_subscriber(keys.event, self._on_event),
             session.declare_subscriber(keys.target, self._on_target),
         ]
@@ -157,9 +162,9 @@ def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     keys = keys_from_args(args)
     stop = stop if stop is not None else stop_on_signals()
     with open_session(config_from_args(args), stop) as session:
-        svc = ControllerService(session, keys, cfg)
-        log.info("controller up: A_ref=%.0f px^2 kp=%.2f ki=%.3f kpx_max=%.4f, publishing %s",
-                 cfg.a_ref_px2, cfg.kp_lat_mps, cfg.ki_lat_mps_s, cfg.kpx_max_mps_per_px, keys.cmd)
+        svc = ControllerService(session, keys, cfg, args.state_source)
+        log.info("controller up: A_ref=%.0f px^2 kp=%.2f ki=%.3f kpx_max=%.4f, state from %s, publishing %s",
+                 cfg.a_ref_px2, cfg.kp_lat_mps, cfg.ki_lat_mps_s, cfg.kpx_max_mps_per_px, svc.state_key, keys.cmd)
         stop.wait()
         log.info("controller stopping: %s", svc.summary())
         svc.close()

@@ -3,7 +3,8 @@
     python -m services.far_expert  [--weights weights/far.pt]  [options]
     python -m services.near_expert [--weights weights/near.pt] [options]
 
-Reads ``{ns}/sim/frame``; publishes ``{ns}/expert/<far|near>/detections``
+Reads ``{ns}/sim/frame`` (or ``{ns}/camera/frame`` with ``--frame-source
+camera``: a real camera, services.camera); publishes ``{ns}/expert/<far|near>/detections``
 for every frame it processes (boxes in frame pixels, after NMS, with the
 frame's seq and the inference time); holds ``{ns}/alive/<far|near>_expert``.
 
@@ -33,7 +34,7 @@ import numpy as np  # noqa: E402
 
 from common import session as zs  # noqa: E402
 from common.argtypes import number, one_of  # noqa: E402
-from common.keys import Keys  # noqa: E402
+from common.keys import FRAME_SOURCES, Keys  # noqa: E402
 from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
 
 log = logging.getLogger("expert")
@@ -81,18 +82,20 @@ class ExpertCore:
         self._last = (frame.trial, frame.seq)
         return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows.tolist(),
                           inference_ms=ms, input_size=int(self.detector.input_size),
-                          frame_stamp_ns=frame.stamp_ns, received_ns=received_ns)
+                          frame_stamp_ns=frame.stamp_ns, received_ns=received_ns,
+                          fx=frame.fx, fy=frame.fy, cx=frame.cx, cy=frame.cy)
 
 
 class ExpertNode:
     """Thin Zenoh shell: subscriber -> newest-frame slot -> worker -> publisher."""
 
-    def __init__(self, session, keys: Keys, core: ExpertCore):
+    def __init__(self, session, keys: Keys, core: ExpertCore, frame_source: str = "sim"):
         self.keys, self.core = keys, core
+        self.frame_key = keys.frames_from(frame_source)
         self.inbox = Inbox(log)
         self.slot: Latest[tuple[int, bytes]] = Latest()  # (received_ns, payload)
         self.pub = session.declare_publisher(keys.detections(core.name))
-        self.sub = session.declare_subscriber(keys.frame, self._receive)
+        self.sub = session.declare_subscriber(self.frame_key, self._receive)
         self.token = session.liveliness().declare_token(keys.alive(f"{core.name}_expert"))
         self.processed = 0
 
@@ -106,13 +109,13 @@ class ExpertNode:
             if item is None:
                 continue
             received_ns, payload = item
-            frame = self.inbox.decode(Frame, payload, self.keys.frame)
+            frame = self.inbox.decode(Frame, payload, self.frame_key)
             if frame is None or not self.core.admit(frame):
                 continue
             try:
-                det = self.core.update(frame, self.keys.frame, received_ns)
+                det = self.core.update(frame, self.frame_key, received_ns)
             except (MessageError, ValueError) as e:  # undecodable JPEG, impossible image
-                self.inbox.drop(self.keys.frame, e.reason if isinstance(e, MessageError) else str(e))
+                self.inbox.drop(self.frame_key, e.reason if isinstance(e, MessageError) else str(e))
                 continue
             self.pub.put(det.encode())
             self.processed += 1
@@ -157,9 +160,10 @@ def main(expert: str, args: argparse.Namespace) -> None:
     detector = load_detector(expert, args)
     stop = stop_on_signals()
     with zs.open_session(conf, stop) as session:
-        node = ExpertNode(session, keys, ExpertCore(expert, detector))
-        log.info("%s expert ready on %s (input %d, conf %.2f, %d threads, policy %s, nice %d, cpus %s, weights %s)",
-                 expert, keys.ns, detector.input_size, args.conf, args.threads, args.policy, os.nice(0),
+        node = ExpertNode(session, keys, ExpertCore(expert, detector), args.frame_source)
+        log.info("%s expert ready on %s (frames %s, input %d, conf %.2f, %d threads, policy %s, nice %d, cpus %s, "
+                 "weights %s)", expert, keys.ns, node.frame_key, detector.input_size, args.conf, args.threads,
+                 args.policy, os.nice(0),
                  ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights)
         node.run(stop)
         skipped = " ".join(f"{k}={n}" for k, n in sorted(node.core.counts.items())) or "none"
@@ -187,6 +191,10 @@ def parse_args(expert: str, argv=None) -> argparse.Namespace:
                    default=env("EXPERT_POLICY", "other"),
                    help="Linux scheduling policy: other, batch or idle (SCHED_IDLE: any light service that wakes "
                         "preempts the expert) (env EXPERT_POLICY; default %(default)s)")
+    p.add_argument("--frame-source", type=one_of(FRAME_SOURCES, "--frame-source (or env EXPERT_FRAME_SOURCE)"),
+                   default=env("EXPERT_FRAME_SOURCE", "sim"), metavar="{" + ",".join(FRAME_SOURCES) + "}",
+                   help="whose frames to read: sim ({ns}/sim/frame) or camera ({ns}/camera/frame, services.camera) "
+                        "(env EXPERT_FRAME_SOURCE; default %(default)s)")
     p.add_argument("--cpus", type=_cpus, default=env("EXPERT_CPUS", ""),
                    help="CPU numbers to run on, comma-separated, e.g. 1 (env EXPERT_CPUS; default any)")
     zs.add_args(p)

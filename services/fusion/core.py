@@ -178,6 +178,14 @@ class _Pending:
     dets: dict[str, Detections] = field(default_factory=dict)
 
 
+def _intrinsics(p: _Pending) -> dict[str, float]:
+    """The frame's intrinsics as the experts reported them (every expert sees one frame)."""
+    for det in p.dets.values():
+        if det.fx > 0 and det.fy > 0:
+            return {"fx": det.fx, "fy": det.fy, "cx": det.cx, "cy": det.cy}
+    return {}
+
+
 class Fusion:
     """Pair, gate and smooth the experts' detections into one Target per frame.
 
@@ -341,7 +349,7 @@ class Fusion:
         self._last_seq, self._last_t = p.seq, p.t
         target = Target(seq=p.seq, t=p.t, trial=self.trial, mode=self.cfg.mode,
                         distances_px={e: l1_distance(c, self.cx, self.cy) for e, c in best.items()},
-                        width=self.cfg.width, height=self.cfg.height)
+                        width=self.cfg.width, height=self.cfg.height, **_intrinsics(p))
         self.counts["frames"] += 1
         if chosen is None:
             self._miss()
