@@ -105,3 +105,15 @@ def client(router):
         yield session
     finally:
         session.close()
+
+
+def wait_alive(session, key: str, timeout_s: float, proc: subprocess.Popen | None = None,
+               log_path: Path | None = None) -> None:
+    """Block until a liveliness token matches ``key``; fail early if ``proc`` exits, naming its log."""
+    deadline = time.monotonic() + timeout_s
+    while not any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)):
+        if proc is not None and proc.poll() is not None:
+            tail = log_path.read_text(errors="replace")[-2000:] if log_path else ""
+            raise RuntimeError(f"{key}: its process exited with {proc.returncode} before it was alive\n{tail}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{key}: not alive within {timeout_s:.0f} s")
