@@ -1,6 +1,7 @@
 """One landing, end to end, through the launcher (lock-step).
 
     python -m experiments.land --model dual|near|far --start X,Y,Z [--helipad X,Y] [--scene-seed S] [--wind MPS]
+                               [--record FILE.mcap]
 
 Starts the router and the model's services from compose.yaml, flies one
 trial, prints the touchdown error and the controller's state timeline, and
@@ -35,9 +36,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--gate", choices=("paper", "confidence", "tracked"), default="paper")
     p.add_argument("--smoothing", choices=("ma5", "kalman", "none"), default="ma5")
     p.add_argument("--time-limit-s", type=positive_float("--time-limit-s"), default=300.0)
+    p.add_argument("--record", type=Path, default=None, metavar="FILE",
+                   help="record the landing with services.recorder into this MCAP file (opens in Foxglove)")
     p.add_argument("--log", type=Path, default=Path("runs/land.log"), help="service logs go here")
     a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     check_start(p, a)
+    if a.record is not None and a.record.is_dir():
+        p.error(f"--record: {str(a.record)!r} is a directory; give the MCAP file to write")
     return a
 
 
@@ -48,7 +53,7 @@ def main(a: argparse.Namespace) -> int:
                        scene_seed=a.scene_seed, helipad_x=a.helipad[0], helipad_y=a.helipad[1], wind_mps=a.wind,
                        gust_mps=a.gust, weather=a.weather, time_limit_s=a.time_limit_s)
     with LandingRunner(model, log_path=a.log) as runner:
-        r = runner.fly(req)
+        r = runner.fly(req, record_mcap=a.record)
     for t, phase in r.phases:
         print(f"  t={t:7.2f} s  {phase}")
     print(f"{r.outcome}: {r.reason}; ended at {r.touchdown} after {r.sim_time_s} s sim, {r.wall_time_s} s wall, "

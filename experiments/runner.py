@@ -29,6 +29,7 @@ log = logging.getLogger("runner")
 
 MODELS = ("dual", "near", "far")
 TERMINAL = ("touchdown", "crash", "timeout", "abort")
+RECORD_LINGER_S = 0.5  # after a recorded trial's end, so that its last messages reach the recorder too, s
 SERVICES = {"dual": ["sim", "far_expert", "near_expert", "fusion", "controller"],
             "near": ["sim", "near_expert", "fusion", "controller"],
             "far": ["sim", "far_expert", "fusion", "controller"]}
@@ -248,20 +249,28 @@ class LandingRunner:
             raise RuntimeError(f"reset failed: {reply.err.payload.to_string()}")
         raise RuntimeError(f"no answer from the sim on {self.keys.reset} within {timeout_s} s")
 
-    def fly(self, req: ResetRequest, wall_timeout_s: float = 900.0, record_frames: Path | None = None) -> TrialResult:
+    def fly(self, req: ResetRequest, wall_timeout_s: float = 900.0, record_frames: Path | None = None,
+            record_mcap: Path | None = None) -> TrialResult:
         """Fly one trial to its end (or ``wall_timeout_s``) and return what happened.
-        With ``record_frames`` (a directory), its frames are kept for a video."""
+        With ``record_frames`` (a directory), its frames are kept for a video;
+        with ``record_mcap`` (a file), services.recorder records the trial's namespace there."""
         rec = _Recorder(req.trial)
         self.rec = rec
         subs = []
         if record_frames is not None:
             self.frames = _FrameRecorder(req.trial, Path(record_frames))
             subs = [self.session.declare_subscriber(key, cb) for key, cb in self._frame_subs]
+        mcap = self._recorder(req, Path(record_mcap)) if record_mcap is not None else None
         t0 = time.monotonic()
-        reply = self.reset(req)
-        if not reply.ok:
-            raise ValueError(reply.error)
-        finished = rec.done.wait(wall_timeout_s)
+        try:
+            reply = self.reset(req)
+            if not reply.ok:
+                raise ValueError(reply.error)
+            finished = rec.done.wait(wall_timeout_s)
+        finally:
+            if mcap is not None:
+                time.sleep(RECORD_LINGER_S)
+                mcap.stop()
         self.rec = None
         if self.frames is not None:
             for sub in subs:
@@ -288,6 +297,13 @@ class LandingRunner:
             if not res.sim_time_s:
                 res.sim_time_s = round(end.t, 2)
         return res
+
+    def _recorder(self, req: ResetRequest, out: Path):
+        from services.recorder.process import RecorderProcess
+
+        sink = (lambda line: self._write_log("recorder", line)) if self._log_file else None
+        return RecorderProcess(out, self.namespace, self.stack.endpoint, scene_seed=req.scene_seed,
+                               helipad=(req.helipad_x, req.helipad_y), log_sink=sink)
 
     def close(self) -> None:
         try:

@@ -21,7 +21,8 @@ Output under ``--out``: ``trials.jsonl`` (one line per finished trial and
 model, appended and flushed at once: a crash loses at most the trial in
 flight; ``--resume`` skips what is there, and refuses a run whose
 ``run.json`` names other settings, experts' weights or thresholds), ``tracks/``, ``results.json``,
-``report.md`` and ``figures/``. Failures enter the statistics as large
+``report.md``, ``figures/`` and, with ``--record``, ``recordings/`` (one MCAP
+per trial and model). Failures enter the statistics as large
 errors (see :mod:`experiments.stats`).
 """
 from __future__ import annotations
@@ -148,7 +149,8 @@ def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) ->
     """One trial flown by ``runner``: its trials.jsonl row (its track written beside)."""
     video = a.video is not None and s["index"] == a.video
     frames_dir = out / "frames" / model.name / s["trial"] if video else None
-    r = runner.fly(request(a, s), record_frames=frames_dir)
+    mcap = out / "recordings" / f"{s['trial']}_{model.name}.mcap" if a.record else None
+    r = runner.fly(request(a, s), record_frames=frames_dir, record_mcap=mcap)
     row = result_dict(r, with_track=False)
     track_file = Path("tracks") / f"{model.name}_{s['trial']}.json"
     (out / track_file).write_text(json.dumps(r.track))
@@ -245,6 +247,9 @@ def parse_args(argv=None):
     p.add_argument("--smoothing", choices=SMOOTHINGS, default="ma5", help="default smoothing of the models")
     p.add_argument("--time-limit-s", type=non_negative("--time-limit-s"), default=300.0)
     p.add_argument("--video", type=int, default=None, metavar="TRIAL", help="record trial number TRIAL and write an MP4")
+    p.add_argument("--record", action="store_true",
+                   help="record every trial with services.recorder: OUT/recordings/<trial>_<model>.mcap "
+                        "(opens in Foxglove; python -m experiments.replay_mcap replays it)")
     p.add_argument("--namespace", type=namespace("--namespace"), default="trials", help="namespace prefix of the stacks")
     p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
                    help="vehicles flying at once on one router, each its own namespace and stack "
