@@ -99,6 +99,17 @@ def test_resizing_scales_the_intrinsics_and_seq_counts_frames():
     Frame.decode(f.encode(), "k")  # a valid message
 
 
+def test_a_square_crop_shifts_the_principal_point_before_the_resize():
+    cal = Calibration(np.asarray(K640), np.zeros(5), 640, 480)
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[:, 80] = img[:, 559] = 255  # the crop's first and last columns
+    f = CameraCore("t", size=(240, 240), calibration=cal, crop_square=True).update(img, 0.0)
+    assert (f.width, f.height) == (240, 240)
+    assert (f.fx, f.fy, f.cx, f.cy) == pytest.approx((250.0, 252.5, 125.0, 119.0))
+    cols = f.image()[..., 0].max(axis=0)
+    assert cols[0] > 100 and cols[-1] > 100 and cols[120] == 0
+
+
 def test_undistortion_moves_a_point_where_the_lens_model_says():
     """A white dot drawn where the lens puts a ray lands, after undistortion, where a pinhole of K puts it."""
     cal = Calibration(np.asarray(K640), np.asarray(DIST), 640, 480)

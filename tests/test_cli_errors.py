@@ -31,6 +31,8 @@ MODULES = {
     "train_expert": "experiments.train_expert", "eval_detector": "experiments.eval_detector",
     "bench_sim": "bench.sim", "bench_detector": "bench.detector", "bench_latency": "bench.latency",
     "live_iou": "experiments.live_iou", "bench_transport": "bench.transport",
+    "camera": "services.camera.__main__", "mavlink_bridge": "services.mavlink_bridge.__main__",
+    "render_descent": "experiments.render_descent",
 }
 # Options every case of a command line needs besides the bad one.
 REQUIRED = {
@@ -40,6 +42,8 @@ REQUIRED = {
     "eval_detector": ["--expert", "far", "--weights", "weights/far.pt", "--out", "out"],
     "report": ["runs/none"],
     "live_iou": ["--expert", "far", "--weights", "weights/far.pt"],
+    "camera": ["--source", "video.mp4"], "mavlink_bridge": ["--mavlink", "udpout:127.0.0.1:14540"],
+    "render_descent": ["--out", "descent.avi"],
 }
 
 
@@ -104,6 +108,15 @@ BAD_OPTIONS = [
     case("controller", ["--max-retries", "1.5"]), case("controller", ["--max-retries", "-1"]),
     case("controller", ["--final-descent-mps", "9"]),  # above --max-descent-mps: a cross-field check
     case("controller", ["--t-lost-s", "0"]), case("controller", ["--max-lateral-mps", "inf"]),
+    case("far_expert", ["--frame-source", "usb"]), case("controller", ["--state-source", "gps"]),
+    case("camera", ["--rate", "-1"]), case("camera", ["--rate", "nan"]), case("camera", ["--size", "448"]),
+    case("camera", ["--size", "0x10"]), case("camera", ["--hfov-deg", "180"]), case("camera", ["--encoding", "png"]),
+    case("camera", ["--connect", "x"]),
+    case("mavlink_bridge", ["--mavlink", "udp:14550"]), case("mavlink_bridge", ["--mavlink", "/dev/ttyUSB0"]),
+    case("mavlink_bridge", ["--autopilot", "inav"]), case("mavlink_bridge", ["--system-id", "0"]),
+    case("mavlink_bridge", ["--component-id", "256"]), case("mavlink_bridge", ["--offboard-hz", "5"]),
+    case("mavlink_bridge", ["--hfov-deg", "nan"]), case("mavlink_bridge", ["--link-timeout-s", "0"]),
+    case("mavlink_bridge", ["--allow-arm"]),
     # common
     case("router", ["--listen", "bogus"]), case("router", ["--log-level", "x"]),
     case("launch", ["--port", "abc"]), case("launch", ["--env", "novalue"]), case("launch", ["--namespace", "/x"]),
@@ -124,7 +137,10 @@ BAD_OPTIONS = [
     case("land", ["--start", "1,2"]), case("land", ["--start", "1,2,nan"]), case("land", ["--start", "1,2,-5"]),
     case("land", ["--yaw-deg", "nan"]), case("land", ["--wind", "-1"]), case("land", ["--scene-seed", "-1"]),
     case("land", ["--time-limit-s", "0"]), case("land", ["--model", "x"]), case("land", ["--helipad", "a,b"]),
-    case("land", ["--weather", "fog"]), case("land", ["--gate", "x"]),
+    case("land", ["--weather", "fog"]), case("land", ["--gate", "x"]), case("land", ["--mavlink", "14550"]),
+    case("land", ["--mavlink-autopilot", "inav"]),
+    case("render_descent", ["--frames", "0"]), case("render_descent", ["--from-m", "-1"]),
+    case("render_descent", ["--quality", "101"]), case("render_descent", ["--fps", "nan"]),
     case("replay", ["--start", "1,2"]), case("replay", ["--wind", "nan"]), case("replay", ["--wind", "-3"]),
     case("replay", ["--start", "0,0,-5"]), case("replay", ["--scene-seed", "-1"]), case("replay", ["--gate", "x"]),
     case("make_dataset", ["--n", "0"]), case("make_dataset", ["--n", "abc"]), case("make_dataset", ["--regime", "mid"]),
@@ -198,6 +214,12 @@ BAD_ENVIRONMENT = [
     env_case("fusion", {"AAV_NAMESPACE": "/bad"}, "--namespace"),
     env_case("controller", {"ZENOH_TLS_ROOT_CA": "/nonexistent/ca.pem"}, "--tls-root-ca", "ZENOH_TLS_ROOT_CA"),
     env_case("sim", {"LOG_LEVEL": "LOUD"}, "--log-level"),
+    env_case("far_expert", {"EXPERT_FRAME_SOURCE": "usb"}, "--frame-source", "EXPERT_FRAME_SOURCE"),
+    env_case("controller", {"CONTROLLER_STATE_SOURCE": "gps"}, "--state-source", "CONTROLLER_STATE_SOURCE"),
+    env_case("camera", {"CAMERA_RATE_HZ": "fast"}, "--rate", "CAMERA_RATE_HZ"),
+    env_case("camera", {"CAMERA_SIZE": "big"}, "--size", "CAMERA_SIZE"),
+    env_case("mavlink_bridge", {"MAVLINK_OFFBOARD_HZ": "5"}, "--offboard-hz", "MAVLINK_OFFBOARD_HZ"),
+    env_case("mavlink_bridge", {"MAVLINK_AUTOPILOT": "inav"}, "--autopilot", "MAVLINK_AUTOPILOT"),
     env_case("controller", {"ZENOH_MODE": "router"}, "--mode"),
     env_case("fusion", {"ZENOH_CONNECT": "bogus"}, "--connect"),
     env_case("launch", {"LOG_LEVEL": "LOUD"}, "--log-level"),

@@ -167,6 +167,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="play a file or folder again from the start at its end (env CAMERA_LOOP=1)")
     g.add_argument("--size", type=_size, default=env("CAMERA_SIZE", ""), metavar="WxH",
                    help="resize every frame to WIDTHxHEIGHT px; the intrinsics scale (env CAMERA_SIZE; default the source's)")
+    g.add_argument("--crop-square", action="store_true", default=env("CAMERA_CROP_SQUARE", "") == "1",
+                   help="keep the centred square of each picture before --size: the experts were trained on square "
+                        "frames, and resizing 4:3 to square would squash the pad (env CAMERA_CROP_SQUARE=1)")
     g.add_argument("--calibration", default=env("CAMERA_CALIBRATION") or None,
                    help="OpenCV camera matrix + distortion (YAML/XML FileStorage or JSON): frames are undistorted and "
                         "carry its fx, fy, cx, cy (env CAMERA_CALIBRATION)")
@@ -195,7 +198,7 @@ def main(args: argparse.Namespace) -> int:
     if source is None:
         return 0  # stopped while waiting for a live source
     trial = args.trial or time.strftime("camera-%Y%m%dT%H%M%S")
-    core = CameraCore(trial, args.size, calibration, args.hfov_deg, args.encoding)
+    core = CameraCore(trial, args.size, calibration, args.hfov_deg, args.encoding, args.crop_square)
     with zs.open_session(conf, stop) as session:
         svc = CameraService(session, keys, core, args.source, source, args.rate, args.loop)
         log.info("camera up: %s %r at %s, trial %r, %s, publishing %s", source.kind, args.source,

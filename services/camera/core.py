@@ -5,8 +5,10 @@ Each picture goes through the same steps, in order:
 1. **undistort** (with a calibration): OpenCV's pinhole + distortion model,
    remapped onto the calibration's own camera matrix, so the undistorted
    picture keeps the calibrated focal lengths and principal point;
-2. **resize** to ``--size`` (optional): the intrinsics scale with it;
-3. **publish**: a :class:`common.messages.Frame` in RGB with the frame's
+2. **crop** (``--crop-square``, optional) to the centred square, since the
+   experts were trained on square frames: the principal point shifts;
+3. **resize** to ``--size`` (optional): the intrinsics scale with it;
+4. **publish**: a :class:`common.messages.Frame` in RGB with the frame's
    ``fx, fy, cx, cy`` (px), its ``seq`` (0, 1, 2, ... over the whole run,
    loops included) and ``t`` (s since the first frame).
 
@@ -133,16 +135,17 @@ class CameraCore:
     ``size``: output ``(width, height)`` px, or None to keep the source's.
     ``calibration``: undistort with it (None: take the picture as a pinhole of
     ``hfov_deg``). ``encoding``: the Frame's, ``rgb8`` or ``jpeg``.
+    ``crop_square``: keep the centred square of each picture (before resizing).
     """
 
     def __init__(self, trial: str, size: tuple[int, int] | None = None, calibration: Calibration | None = None,
-                 hfov_deg: float = 90.0, encoding: str = "rgb8"):
+                 hfov_deg: float = 90.0, encoding: str = "rgb8", crop_square: bool = False):
         if encoding not in Frame.ENCODINGS:
             raise ValueError(f"encoding {encoding!r}: expected one of {Frame.ENCODINGS}")
         if not 0 < hfov_deg < 180:
             raise ValueError(f"hfov_deg {hfov_deg}: must be in (0, 180)")
         self.trial, self.size, self.calibration = trial, size, calibration
-        self.hfov_deg, self.encoding = hfov_deg, encoding
+        self.hfov_deg, self.encoding, self.crop_square = hfov_deg, encoding, crop_square
         self.seq = 0
         self._maps: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, Calibration]] = {}
 
@@ -154,6 +157,10 @@ class CameraCore:
         if not (0 < w <= Frame.MAX_SIDE and 0 < h <= Frame.MAX_SIDE):
             raise ValueError(f"picture: {w}x{h} outside 1..{Frame.MAX_SIDE} px")
         img, (fx, fy, cx, cy) = self._undistort(bgr)
+        if self.crop_square and w != h:
+            side = min(w, h)
+            x0, y0 = (w - side) // 2, (h - side) // 2
+            img, cx, cy, w, h = img[y0:y0 + side, x0:x0 + side], cx - x0, cy - y0, side, side
         if self.size is not None and self.size != (w, h):
             ow, oh = self.size
             img = cv2.resize(img, (ow, oh), interpolation=cv2.INTER_AREA if ow < w else cv2.INTER_LINEAR)
