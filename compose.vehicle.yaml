@@ -120,7 +120,7 @@ services:
       <<: *session-env
       ZENOH_USER: mavlink_bridge
       ZENOH_PASSWORD: demo-mavlink_bridge-change-me
-      MAVLINK_ENDPOINT: /dev/ttyUSB0,921600   # or udpout:127.0.0.1:14540 (PX4 SITL), tcp:127.0.0.1:5762 (ArduPilot SITL)
+      MAVLINK_ENDPOINT: /dev/ttyUSB0,921600   # or udpin:0.0.0.0:14540 (PX4 SITL), udpin:0.0.0.0:14551 (ArduPilot SITL --out); docs/vehicle.md
       MAVLINK_AUTOPILOT: px4          # px4 | ardupilot: their LANDING_TARGET receivers read the angles differently
       MAVLINK_SYSTEM_ID: "1"          # the vehicle's system id
       MAVLINK_COMPONENT_ID: "191"     # MAV_COMP_ID_ONBOARD_COMPUTER

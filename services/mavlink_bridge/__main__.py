@@ -212,7 +212,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m services.mavlink_bridge", description=__doc__.splitlines()[0])
     g = p.add_argument_group("mavlink")
     g.add_argument("--mavlink", type=endpoint, default=env("MAVLINK_ENDPOINT"), required=env("MAVLINK_ENDPOINT") is None,
-                   help="udpout:127.0.0.1:14540 (PX4 SITL's offboard port), udpin:0.0.0.0:14550, tcp:HOST:PORT or "
+                   help="udpin:0.0.0.0:14540 (PX4 SITL sends its onboard link there), udpout:HOST:PORT, tcp:HOST:PORT or "
                         "/dev/ttyUSB0,921600 (env MAVLINK_ENDPOINT)")
     g.add_argument("--autopilot", type=one_of(AUTOPILOTS, "--autopilot (or env MAVLINK_AUTOPILOT)"),
                    default=env("MAVLINK_AUTOPILOT", "px4"), metavar="{" + ",".join(AUTOPILOTS) + "}",
