@@ -25,7 +25,7 @@ from common.keys import Keys  # noqa: E402
 from common.launch import free_port  # noqa: E402
 from common.messages import Event, Target, VehicleState, VelocityCommand  # noqa: E402
 from services.mavlink_bridge.core import (VELOCITY_TYPE_MASK, AutopilotState, BridgeConfig,  # noqa: E402
-                                          landing_target, ray_range, velocity_setpoint)
+                                          command_is_sane, landing_target, ray_range, velocity_setpoint)
 from tests.conftest import spawn, stop_process, wait_alive  # noqa: E402
 
 NAMESPACE = "test/mav"
@@ -286,3 +286,52 @@ def test_allow_arm_asks_once_for_offboard_mode_and_arming(bridge):
     m = mavutil.mavlink
     assert cmds == [(m.MAV_CMD_DO_SET_MODE, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6.0),  # PX4 OFFBOARD
                     (m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0)]
+
+
+@pytest.mark.bridge_args("--offboard")
+def test_the_bridge_survives_fuzz_on_every_key_it_reads_and_still_answers(bridge, client):
+    """Random and mutated Targets, states and commands (tests/test_fuzz_services.py's mutators): dropped and
+    counted as decoding (and the bridge's limit on commands) predicts; no crash; nothing it could not decode reaches the autopilot; a good Target still does."""
+    from tests.test_fuzz_services import (Draws, Mutator, command_bases, command_faults, decodes, state_bases,
+                                          state_faults, target_bases, target_faults)
+
+    ap, proc, log = bridge
+    draws, n = Draws(np.random.default_rng(16)), 2000
+    kinds = [(KEYS.target, Mutator(Target, target_bases(), target_faults)),
+             (KEYS.state, Mutator(VehicleState, state_bases(), state_faults)),
+             (KEYS.cmd, Mutator(VelocityCommand, command_bases(), command_faults))]
+    bad = 0
+    for key, mut in kinds:
+        pub = client.declare_publisher(key)
+        payloads = mut.payloads(n, draws)
+        msgs = [decodes(mut.cls, p) for p in payloads]
+        bad += sum(m is None or (mut.cls is VelocityCommand and not command_is_sane(m)) for m in msgs)
+        for k, p in enumerate(payloads):
+            pub.put(p)
+            if k % 200 == 199:
+                time.sleep(0.05)  # let the bridge's subscriber keep up: this is about content, not load
+        pub.undeclare()
+    time.sleep(1.0)
+    assert proc.poll() is None
+    m = len(ap.got["LANDING_TARGET"])
+    pub = client.declare_publisher(KEYS.target)
+    pub.put(_target(*BOXES[3], seq=10**6).encode())
+    assert _wait(lambda: len(ap.got["LANDING_TARGET"]) == m + 1, 10), "no answer after the fuzz"
+    pub.undeclare()
+    assert all(math.isfinite(x.angle_x) and math.isfinite(x.angle_y) and math.isfinite(x.distance)
+               for _, x in ap.got["LANDING_TARGET"])
+    assert all(math.isfinite(x.vx) for _, x in ap.got["SET_POSITION_TARGET_LOCAL_NED"])
+    stop_process(proc)
+    summary = [ln for ln in log.read_text().splitlines() if "mavlink bridge stopped" in ln][-1]
+    assert f"dropped_bad_zenoh={bad}" in summary, (bad, summary)
+
+
+def test_impossible_boxes_times_and_commands_never_reach_the_autopilot():
+    huge = _target(1e300, 1e300, 1e300, 1e300)
+    assert landing_target(huge, BridgeConfig(), None) is None  # cannot be in a 448 px frame
+    late = _target(224.0, 224.0)
+    late.t = 1e300
+    assert landing_target(late, BridgeConfig(), None)["time_usec"] == 2**63 - 1
+    assert ray_range(0.1, 0.1, 1e300, 0.0, 0.0) == 0.0
+    assert not command_is_sane(VelocityCommand(vx=1e30)) and not command_is_sane(VelocityCommand(yaw_rate=-50.0))
+    assert command_is_sane(VelocityCommand(vx=3.0, vy=-2.0, vz=-1.0, yaw_rate=0.5))

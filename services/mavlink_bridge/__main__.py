@@ -21,6 +21,7 @@ os.environ.setdefault("MAVLINK20", "1")  # LANDING_TARGET's position/type fields
 import argparse  # noqa: E402
 import logging  # noqa: E402
 import re  # noqa: E402
+import struct  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 
@@ -30,8 +31,8 @@ from common import session as zs  # noqa: E402
 from common.argtypes import number, one_of  # noqa: E402
 from common.messages import Target, VehicleState, VelocityCommand  # noqa: E402
 from common.service import Inbox, payload_bytes, stop_on_signals  # noqa: E402
-from services.mavlink_bridge.core import (AUTOPILOTS, AutopilotState, BridgeConfig, landing_target,  # noqa: E402
-                                          velocity_setpoint)
+from services.mavlink_bridge.core import (AUTOPILOTS, MAX_CMD_MPS, MAX_YAW_RATE, AutopilotState,  # noqa: E402
+                                          BridgeConfig, command_is_sane, landing_target, velocity_setpoint)
 
 log = logging.getLogger("mavlink_bridge")
 
@@ -84,9 +85,14 @@ class Bridge:
             self._sim_state = st
 
     def _on_cmd(self, sample) -> None:
-        cmd = self.inbox.decode(VelocityCommand, payload_bytes(sample), str(sample.key_expr))
-        if cmd is not None:
-            self._cmd = (cmd, time.monotonic())
+        key = str(sample.key_expr)
+        cmd = self.inbox.decode(VelocityCommand, payload_bytes(sample), key)
+        if cmd is None:
+            return
+        if not command_is_sane(cmd):
+            self.inbox.drop(key, f"VelocityCommand beyond {MAX_CMD_MPS:g} m/s or {MAX_YAW_RATE:g} rad/s")
+            return
+        self._cmd = (cmd, time.monotonic())
 
     def _range_state(self) -> VehicleState | None:
         """The autopilot's state while fresh, else the sim's (beside the simulator), else None."""
@@ -104,6 +110,8 @@ class Bridge:
             self.counts[what] += 1
         except OSError as e:  # nobody listening yet on a UDP port, a serial line unplugged
             log.debug("%s not sent: %s", what, e)
+        except (OverflowError, struct.error) as e:  # a value MAVLink cannot carry: a bug upstream, never a crash
+            self.inbox.drop(f"mavlink/{what}", f"not sent, a field does not fit MAVLink: {e}")
 
     def receive(self, stop: threading.Event) -> None:
         """The receive loop (its own thread): decode, update the autopilot's state, publish it."""

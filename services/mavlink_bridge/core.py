@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common.messages import Event, Target, VehicleState, VelocityCommand
+from common.messages import Event, Target, VehicleState, VelocityCommand, box_within_reach
 
 AUTOPILOTS = ("px4", "ardupilot")
 MAV_FRAME_BODY_FRD = 12
@@ -46,6 +46,10 @@ MAV_SENSOR_ROTATION_PITCH_270 = 25  # DISTANCE_SENSOR pointing down
 # Ignore position (1, 2, 4), acceleration (64, 128, 256) and yaw (1024): velocity and yaw rate only.
 VELOCITY_TYPE_MASK = 1 | 2 | 4 | 64 | 128 | 256 | 1024
 MIN_DOWN = 0.05  # a ray this close to the horizon gives no usable range (down-component of a unit-z ray)
+MAX_AGL_M = 10_000.0  # a height above this is no reading (a range from it would be meaningless), m
+MAX_CMD_MPS = 50.0  # a velocity command component beyond this is not a command a multirotor can follow, m/s
+MAX_YAW_RATE = 10.0  # likewise for the yaw rate, rad/s
+MAX_TIME_USEC = 2**63 - 1
 
 
 @dataclass(frozen=True)
@@ -87,14 +91,17 @@ def ray_range(tx: float, ty: float, agl: float, roll: float, pitch: float) -> fl
     """Range along the body ray ``(-ty, tx, 1)`` to a ground ``agl`` m below, given roll/pitch (rad); 0 if unusable."""
     # Down-component of the FRD ray in the level frame (yaw does not change it).
     down = math.sin(pitch) * ty + math.cos(pitch) * math.sin(roll) * tx + math.cos(pitch) * math.cos(roll)
-    if not (agl > 0 and down > MIN_DOWN):
+    if not (0 < agl <= MAX_AGL_M and down > MIN_DOWN):
         return 0.0
     return agl * math.sqrt(1.0 + tx * tx + ty * ty) / down
 
 
 def landing_target(target: Target, cfg: BridgeConfig, state: VehicleState | None) -> dict | None:
-    """LANDING_TARGET fields for a valid Target (None otherwise), as ``cfg.autopilot`` reads them."""
-    if not target.valid or len(target.raw_box) != 4:
+    """LANDING_TARGET fields for a valid Target (None otherwise: also a box that cannot be in its frame),
+    as ``cfg.autopilot`` reads them."""
+    if not target.valid or len(target.raw_box) != 4 or target.width < 1 or target.height < 1:
+        return None
+    if not box_within_reach(*target.raw_box, target.width, target.height):
         return None
     tx, ty, sx, sy = tangents(target, cfg.hfov_deg)
     if cfg.autopilot == "ardupilot":
@@ -103,9 +110,14 @@ def landing_target(target: Target, cfg: BridgeConfig, state: VehicleState | None
     else:
         ax, ay, size_x, size_y = tx, ty, sx, sy
     distance = ray_range(tx, ty, state.agl, state.roll, state.pitch) if state is not None else 0.0
-    return {"time_usec": max(0, int(round(target.t * 1e6))), "target_num": 0, "frame": MAV_FRAME_BODY_FRD,
+    return {"time_usec": min(max(0, int(round(target.t * 1e6))), MAX_TIME_USEC), "target_num": 0, "frame": MAV_FRAME_BODY_FRD,
             "angle_x": ax, "angle_y": ay, "distance": distance, "size_x": size_x, "size_y": size_y,
             "type": LANDING_TARGET_TYPE_VISION_OTHER, "position_valid": 0}
+
+
+def command_is_sane(cmd: VelocityCommand) -> bool:
+    """Whether a multirotor could follow ``cmd`` at all (the controller's own limits are far inside these)."""
+    return max(abs(cmd.vx), abs(cmd.vy), abs(cmd.vz)) <= MAX_CMD_MPS and abs(cmd.yaw_rate) <= MAX_YAW_RATE
 
 
 def velocity_setpoint(cmd: VelocityCommand | None, time_boot_ms: int) -> dict:
