@@ -31,25 +31,16 @@ from typing import Iterator
 from tqdm import tqdm
 
 from common.argtypes import number
-from common.keys import DEFAULT_NAMESPACE, Keys
+from common.keys import Keys
 from common.messages import Frame, Message, MessageError, Target
 from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
 from services.fusion.gates import GATES
 from services.recorder.core import message_types
-from services.recorder.mcap_file import read_messages
+from services.recorder.mcap_file import read_messages, recorded_namespace
 
 log = logging.getLogger("replay_mcap")
 
-FRAME_SUFFIX = Keys(DEFAULT_NAMESPACE).frame[len(DEFAULT_NAMESPACE):]  # "/sim/frame"
 COMPARED = ("valid", "expert", "raw_box", "box", "conf", "distances_px")  # the fields of a decision
-
-
-def namespace_of(path: Path) -> str:
-    """The namespace of the first sim frame channel of a recording."""
-    for _, channel, _ in read_messages(path):
-        if channel.topic.endswith(FRAME_SUFFIX) and channel.message_encoding == "msgpack":
-            return channel.topic[:-len(FRAME_SUFFIX)]
-    raise SystemExit(f"{path}: no raw frame channel (*{FRAME_SUFFIX}): not a services.recorder file?")
 
 
 def recorded(path: Path, keys: Keys) -> Iterator[tuple[str, Message]]:
@@ -172,7 +163,7 @@ def load_experts(mode: str, a: argparse.Namespace) -> dict:
 
 def main(a: argparse.Namespace) -> int:
     mode, gate = a.model
-    keys = Keys(a.namespace or namespace_of(a.file))
+    keys = Keys(a.namespace or recorded_namespace(a.file))
     kinds = {keys.frame: "frame", keys.event: "event", keys.target: "target"}
     replay = Replay(load_experts(mode, a), Fusion(FusionConfig(mode=mode, gate=gate, smoothing=a.smoothing,
                                                               window=a.window)))

@@ -253,3 +253,19 @@ def test_fuzz_on_every_key_is_dropped_and_counted_and_recording_goes_on(router, 
     frames = [m.data for _, _, m in by_topic(out)[keys.frame]]
     assert frames[-3:] == sent[keys.frame]
     print(f"\nrecorder fuzz: {sum(len(p) for _, p in loads.values())} payloads, {sum(expected.values())} dropped; {line}")
+
+
+def write_recording(path: Path, keys: Keys, n: int) -> Path:
+    """An MCAP of ``n`` frames of :func:`loop_messages`, written by the recorder's core (no processes)."""
+    from services.recorder.core import RecorderCore
+    from services.recorder.mcap_file import McapSink
+
+    core, sink = RecorderCore(keys), McapSink(path)
+    t0 = time.time_ns()
+    messages = [(keys.event, Event(kind="reset", trial="rec", source="sim"))]
+    messages += [m for k in range(n) for m in loop_messages(keys, k)]
+    for i, (key, msg) in enumerate(messages):
+        for w in core.record(key, msg.encode(), t0 + i * 10_000_000):  # 10 ms apart: 60 ms a frame
+            sink.write(w)
+    sink.close()
+    return path

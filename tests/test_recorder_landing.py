@@ -10,10 +10,16 @@ compose.yaml, lock-step) flies a short trial from (-70, 65, 40) over scene 3
   images = calibrations; each expert's annotations per frame = its
   detections per frame; poses monotonic in time;
 - ``python -m experiments.replay_mcap`` with the services' weights and gate
-  reproduces every recorded Target exactly (``differing=0``).
+  reproduces every recorded Target exactly (``differing=0``);
+- ``services.viewer``, live on the same stack, in real headless Chromium:
+  the page drew the frames, boxes and targets, its camera panel shows the
+  rendered city (not a blank panel), its console has no errors. The
+  screenshot is kept as an artefact: ``runs/test-artefacts/viewer_landing.png``.
 """
 from __future__ import annotations
 
+import contextlib
+import shutil
 import subprocess
 import sys
 import time
@@ -26,8 +32,9 @@ from common.messages import Detections, Frame, ResetRequest, Target, VehicleStat
 from experiments.runner import LandingRunner, ModelConfig
 from services.recorder.core import IMAGE, annotations_topic
 from services.recorder.mcap_file import read_messages
-from tests.conftest import ROOT
+from tests.conftest import ROOT, stop_process
 from tests.test_recorder import _annotations
+from tests.test_viewer import Browser, camera_shows_a_picture, start_viewer, stop_viewer
 
 NS = "test/recorded"
 START = (-70.0, 65.0, 40.0)
@@ -35,11 +42,13 @@ SCENE_SEED = 3
 TIME_LIMIT_S = 3.0  # simulated seconds: 30 frames, then the sim's timeout Event ends the trial
 TRIAL_WALL_S = 240.0
 REPLAY_WALL_S = 180.0
+ARTEFACTS = ROOT / "runs" / "test-artefacts"
+VIEWER_LOGIN = {"ZENOH_USER": "viewer", "ZENOH_PASSWORD": "demo-viewer-change-me"}  # zenoh/users.txt (demo)
 
 
 @pytest.fixture(scope="module")
 def landing(tmp_path_factory):
-    """(TrialResult, path of its MCAP, seconds the flight took)."""
+    """(TrialResult, path of its MCAP, what the viewer's page showed)."""
     d = tmp_path_factory.mktemp("recorded")
     out = d / "landing.mcap"
     req = ResetRequest(trial="recorded", x=START[0], y=START[1], z=START[2], scene_seed=SCENE_SEED,
@@ -48,11 +57,44 @@ def landing(tmp_path_factory):
     with LandingRunner(ModelConfig("dual"), compose=ROOT / "compose.yaml", namespace=NS,
                        log_path=d / "services.log") as runner:
         t1 = time.monotonic()
-        r = runner.fly(req, wall_timeout_s=TRIAL_WALL_S, record_mcap=out)
+        with watched(runner.stack.endpoint, d) as page:
+            r = runner.fly(req, wall_timeout_s=TRIAL_WALL_S, record_mcap=out)
+            page.update(look(page["browser"], d, r.frames))
     print(f"\nrecorded landing: {r.outcome} after {r.frames} frames, stack up {t1 - t0:.0f} s, "
-          f"flight {r.wall_time_s:.0f} s, {out.stat().st_size / 1e6:.1f} MB")
+          f"flight {r.wall_time_s:.0f} s, {out.stat().st_size / 1e6:.1f} MB; page {page['stats']}")
     assert r.outcome == "timeout", f"{r.outcome}: {r.reason}; see {d / 'services.log'}"
-    return r, out
+    return r, out, page
+
+
+@contextlib.contextmanager
+def watched(endpoint: str, d):
+    """The viewer, live on the stack, and a headless Chromium on its page."""
+    proc, url = start_viewer(["--connect", endpoint, "--namespace", NS, "--scene-seed", str(SCENE_SEED)],
+                             d / "viewer.log", env=VIEWER_LOGIN)
+    browser = None
+    try:
+        browser = Browser(d)
+        browser.open(url)
+        browser.wait_for("document.getElementById('status').textContent === 'live'", 30)
+        yield {"browser": browser}
+        browser.close()
+        browser = None
+        stop_viewer(proc, d / "viewer.log")
+    finally:
+        if browser is not None:
+            browser.close()
+        stop_process(proc)
+
+
+def look(browser, d, frames: int) -> dict:
+    """Screenshot the page once it has drawn the trial's last frames; what it shows."""
+    browser.wait_for(f"viewerStats.lastSeq >= {frames - 2} && viewerStats.targets > 0", 30)
+    time.sleep(0.5)  # the last boxes and plots
+    shot = browser.screenshot(d / "viewer_landing.png")
+    ARTEFACTS.mkdir(parents=True, exist_ok=True)
+    shutil.copy(d / "viewer_landing.png", ARTEFACTS / "viewer_landing.png")
+    return {"panel": camera_shows_a_picture(shot, browser.element_box("camera")), "errors": list(browser.errors),
+            "stats": browser.evaluate("JSON.stringify(viewerStats)")}
 
 
 def raw(path, topic, cls):
@@ -60,7 +102,7 @@ def raw(path, topic, cls):
 
 
 def test_the_recording_opens_with_schemas_and_counts_what_was_published(landing):
-    r, out = landing
+    r, out, _ = landing
     with open(out, "rb") as f:
         summary = make_reader(f).get_summary()
     for ch in summary.channels.values():
@@ -81,10 +123,16 @@ def test_the_recording_opens_with_schemas_and_counts_what_was_published(landing)
 
 
 def test_replaying_with_the_same_weights_and_gate_reproduces_every_target(landing):
-    r, out = landing
+    r, out, _ = landing
     targets = [t for t in raw(out, f"{NS}/fusion/target", Target) if t.trial == r.trial]
     assert len(targets) == r.frames and any(t.valid for t in targets)
     p = subprocess.run([sys.executable, "-m", "experiments.replay_mcap", str(out), "--model", "dual:paper"],
                        cwd=ROOT, capture_output=True, text=True, timeout=REPLAY_WALL_S)
     assert p.returncode == 0, p.stderr[-3000:]
     assert p.stdout.splitlines()[-1] == f"frames={len(targets)} differing=0", p.stdout[-3000:]
+
+
+def test_the_viewer_showed_the_landing_in_chromium_without_console_errors(landing):
+    _, _, page = landing
+    assert page["errors"] == [], page["errors"]
+    assert page["panel"]["std"] > 20 and page["panel"]["colours"] > 200, page["panel"]  # a blank panel: ~0 and 1

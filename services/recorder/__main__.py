@@ -100,6 +100,17 @@ def pad_of(args: argparse.Namespace) -> Pad | None:
     return Pad(p.x, p.y, p.z, p.size)
 
 
+def add_pad_args(group, env_prefix: str, use: str) -> None:
+    """``--scene-seed`` and ``--helipad``, the city whose pad :func:`pad_of` finds (env ``<PREFIX>_...``)."""
+    env = os.environ.get
+    group.add_argument("--scene-seed", type=number(f"--scene-seed (or env {env_prefix}_SCENE_SEED)", int, 0),
+                       default=env(f"{env_prefix}_SCENE_SEED") or None,
+                       help=f"the sim's city seed: {use} (env {env_prefix}_SCENE_SEED; default none: no pad)")
+    group.add_argument("--helipad", type=floats(2, f"--helipad (or env {env_prefix}_HELIPAD)"),
+                       default=env(f"{env_prefix}_HELIPAD", "-80,75"),
+                       help=f"pad centre X,Y of that city, m (env {env_prefix}_HELIPAD; default %(default)s)")
+
+
 def config_from(args: argparse.Namespace) -> RecorderConfig:
     return RecorderConfig(image=args.image, jpeg_quality=args.jpeg_quality)
 
@@ -137,12 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
                    default=env("RECORDER_QUEUE", "2000"),
                    help="messages waiting to be written, >= 1; more are dropped and counted (env RECORDER_QUEUE; "
                         "default %(default)s)")
-    g.add_argument("--scene-seed", type=number("--scene-seed (or env RECORDER_SCENE_SEED)", int, 0),
-                   default=env("RECORDER_SCENE_SEED") or None,
-                   help="the sim's city seed: write its helipad as a scene entity (env RECORDER_SCENE_SEED; "
-                        "default none: no pad)")
-    g.add_argument("--helipad", type=floats(2, "--helipad (or env RECORDER_HELIPAD)"),
-                   default=env("RECORDER_HELIPAD", "-80,75"), help="pad centre X,Y of that city, m (env RECORDER_HELIPAD)")
+    add_pad_args(g, "RECORDER", "write its helipad as a scene entity")
     add_args(p)
     return p
 

@@ -19,6 +19,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from common.keys import DEFAULT_NAMESPACE, Keys
 from services.recorder.core import Write
 from services.recorder.schemas import JsonSchema
 
@@ -26,6 +27,7 @@ COMPRESSIONS = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none"
 DEFAULT_CHUNK_BYTES = 1 << 20  # 1 MiB: one or two raw 448x448 frames per chunk
 PROFILE = ""  # no MCAP profile: a mix of protobuf, JSON and msgpack channels
 LIBRARY = "dual-expert-landing services.recorder"
+FRAME_SUFFIX = Keys(DEFAULT_NAMESPACE).frame[len(DEFAULT_NAMESPACE):]  # "/sim/frame"
 
 
 class McapSink:
@@ -96,3 +98,11 @@ def read_messages(path: str | os.PathLike) -> Iterator[tuple[Schema | None, Chan
                     yield schemas.get(channels[record.channel_id].schema_id), channels[record.channel_id], record
         except (McapError, EOFError):  # the tail of a file whose writer died
             return
+
+
+def recorded_namespace(path: str | os.PathLike) -> str:
+    """The namespace of a recording: that of its first raw sim frame channel."""
+    for _, channel, _ in read_messages(path):
+        if channel.topic.endswith(FRAME_SUFFIX) and channel.message_encoding == "msgpack":
+            return channel.topic[:-len(FRAME_SUFFIX)]
+    raise SystemExit(f"{path}: no raw frame channel (*{FRAME_SUFFIX}): not a services.recorder file?")

@@ -1,0 +1,1 @@
+"""Live viewer in the browser: camera with both experts' boxes, choice, phase, plots, path (see README.md)."""
