@@ -14,16 +14,16 @@ holds the liveliness token ``{ns}/alive/controller``. The logic is
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
-import os
 import re
 import threading
 from collections import Counter
+from dataclasses import dataclass
 
 import zenoh
 
-from common.argtypes import number, one_of
+from common import params
+from common.params import check, param
 from common.keys import STATE_SOURCES, Keys
 from common.messages import Event, Target, VehicleState
 from common.service import Inbox, payload_bytes, stop_on_signals
@@ -32,38 +32,29 @@ from services.controller.core import Controller, ControllerConfig
 
 log = logging.getLogger("controller")
 
-# option -> (ControllerConfig field, type, help); env variable is CONTROLLER_<FIELD in capitals>
-OPTIONS = {
-    "--a-ref-px2": ("a_ref_px2", float, "reference box area A_ref at which FINAL starts, px^2"),
-    "--kp-lat": ("kp_lat_mps", float, "lateral P gain, m/s per pad width of error"),
-    "--ki-lat": ("ki_lat_mps_s", float, "lateral I gain, m/s per pad width per s"),
-    "--kpx-max": ("kpx_max_mps_per_px", float, "cap on the effective lateral gain, (m/s)/px"),
-    "--max-lateral-mps": ("max_lateral_mps", float, "horizontal speed clip, m/s"),
-    "--max-descent-mps": ("max_descent_mps", float, "descent rate clip, m/s"),
-    "--final-descent-mps": ("final_descent_mps", float, "descent rate in FINAL, m/s"),
-    "--t-lost-s": ("t_lost_s", float, "no valid target this long -> LOST, s"),
-    "--max-retries": ("max_retries", int, "LOST entries allowed before ABORT"),
-}
+ENV_PREFIX = "CONTROLLER"
 
 
-def env_name(field_name: str) -> str:
-    return f"CONTROLLER_{field_name.upper()}"
+@dataclass(frozen=True)
+class ShellConfig:
+    """What the Zenoh shell is told besides the core's ControllerConfig."""
+
+    state_source: str = param("sim", "whose VehicleState feeds the safety limits: sim ({ns}/sim/state) or mavlink "
+                                     "({ns}/mavlink/state, a real autopilot through services.mavlink_bridge)",
+                              choices=STATE_SOURCES)
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+DECLARATIONS = [(ControllerConfig, ENV_PREFIX), (ShellConfig, ENV_PREFIX)]  # the README table is generated from these
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """Options; each default also comes from CONTROLLER_<FIELD> in the environment (the option wins)."""
-    d = ControllerConfig()
+    """Options of every declared field; each default also comes from CONTROLLER_<FIELD> (the option wins)."""
     p = argparse.ArgumentParser(prog="python -m services.controller", description=__doc__.splitlines()[0])
-    g = p.add_argument_group("controller")
-    for option, (name, typ, text) in OPTIONS.items():
-        env = env_name(name)
-        default = os.environ.get(env, str(getattr(d, name)))
-        g.add_argument(option, dest=name, type=number(f"{option} (or env {env})", typ, 0), default=default, metavar="N" if typ is int else "X",
-                       help=f"{text} (env {env}; default %(default)s)")
-    g.add_argument("--state-source", type=one_of(STATE_SOURCES, "--state-source (or env CONTROLLER_STATE_SOURCE)"),
-                   default=os.environ.get("CONTROLLER_STATE_SOURCE", "sim"), metavar="{" + ",".join(STATE_SOURCES) + "}",
-                   help="whose VehicleState feeds the safety limits: sim ({ns}/sim/state) or mavlink ({ns}/mavlink/state, "
-                        "a real autopilot through services.mavlink_bridge) (env CONTROLLER_STATE_SOURCE; default %(default)s)")
+    params.add_options(p, ControllerConfig, ENV_PREFIX, "controller")
+    params.add_options(p, ShellConfig, ENV_PREFIX, "controller service")
     add_args(p)
     return p
 
@@ -75,13 +66,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def config_from(args: argparse.Namespace) -> ControllerConfig:
     """The config of the options; a cross-field error names the options (not the fields) it is about."""
-    try:
-        return dataclasses.replace(ControllerConfig(), **{name: getattr(args, name) for name, _, _ in OPTIONS.values()})
-    except ValueError as e:
-        text = str(e)
-        for option, (name, _, _) in OPTIONS.items():
-            text = re.sub(rf"\b{name}\b", f"{option} (env {env_name(name)})", text)
-        raise ValueError(text) from None
+    return params.build(ControllerConfig, args, ENV_PREFIX)
 
 
 class ControllerService:

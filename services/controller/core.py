@@ -76,6 +76,7 @@ from collections import Counter, deque
 from dataclasses import dataclass
 
 from common.messages import Event, Target, VehicleState, VelocityCommand, box_within_reach
+from common.params import check, param
 
 log = logging.getLogger("controller")
 
@@ -93,42 +94,63 @@ class ControllerConfig:
     """
 
     # reference area: FINAL starts at A >= a_ref_px2
-    a_ref_px2: float = 40000.0         # A_ref, px^2: a 200x200 px box, 45 % of the 448 px frame width; 5000..150000
+    a_ref_px2: float = param(40000.0, "reference box area A_ref at which FINAL starts (a 200x200 px box, 45 % of the "
+                                      "448 px frame width; typically 5000..150000)", "px^2", above=0.0,
+                             option="--a-ref-px2")
     # lateral PI on the normalised error
-    kp_lat_mps: float = 2.0            # m/s per pad width of error; 0.3..3 (at 2.5 the Kalman smoother's lag already rings the body-fixed camera's tilt loop)
-    ki_lat_mps_s: float = 0.0          # m/s per pad width per second; 0..0.5 (0: the autopilot already holds ground velocity in wind)
-    int_lat_max_mps: float = 0.8       # clamp on each axis's integral term, m/s; 0..2
-    kpx_max_mps_per_px: float = 0.015  # cap on the effective gain, (m/s)/px, keeps the body-fixed camera's tilt loop stable high up; 0.005..0.02
-    max_lateral_mps: float = 3.0       # clip on the horizontal speed command (norm), m/s; 0.5..5
+    kp_lat_mps: float = param(2.0, "lateral P gain per pad width of error (typically 0.3..3; at 2.5 the Kalman "
+                                   "smoother's lag already rings the body-fixed camera's tilt loop)", "m/s", lo=0.0,
+                              option="--kp-lat")
+    ki_lat_mps_s: float = param(0.0, "lateral I gain per pad width per second (typically 0..0.5; 0: the autopilot "
+                                     "already holds ground velocity in wind)", "m/s^2", lo=0.0, option="--ki-lat")
+    int_lat_max_mps: float = param(0.8, "clamp on each axis's integral term (typically 0..2)", "m/s", lo=0.0)
+    kpx_max_mps_per_px: float = param(0.015, "cap on the effective lateral gain: keeps the body-fixed camera's tilt "
+                                             "loop stable high up (typically 0.005..0.02)", "(m/s)/px", above=0.0,
+                                      option="--kpx-max")
+    max_lateral_mps: float = param(3.0, "clip on the horizontal speed command, norm (typically 0.5..5)", "m/s",
+                                   above=0.0)
     # vertical
-    descent_min_mps: float = 0.8       # descent rate at A = A_ref while aligned, m/s; 0.2..1.5
-    descent_gain_mps: float = 0.7      # extra descent per unit of sqrt(A_ref/A) - 1 (= height/height_ref - 1), m/s; 0.1..2
-    max_descent_mps: float = 4.0       # clip on the descent rate, m/s; 1..6
-    final_descent_mps: float = 0.9     # constant descent in FINAL, m/s; 0.3..1.5 (touchdown above 3 m/s is a crash)
+    descent_min_mps: float = param(0.8, "descent rate at A = A_ref while aligned (typically 0.2..1.5)", "m/s", lo=0.0)
+    descent_gain_mps: float = param(0.7, "extra descent per unit of sqrt(A_ref/A) - 1 (= height/height_ref - 1) "
+                                         "(typically 0.1..2)", "m/s", lo=0.0)
+    max_descent_mps: float = param(4.0, "clip on the descent rate (typically 1..6)", "m/s", above=0.0)
+    final_descent_mps: float = param(0.9, "constant descent in FINAL (typically 0.3..1.5; touchdown above 3 m/s is "
+                                          "a crash); <= max_descent_mps", "m/s", above=0.0)
     # alignment
-    align_tol: float = 0.25            # aligned when the normalised error is below this, pad widths; 0.05..1
-    align_frames: int = 5              # consecutive aligned frames ALIGN needs before DESCEND, frames; >= 1
-    realign_tol: float = 0.6           # DESCEND -> ALIGN above this error (descent fades out before it), pad widths; > align_tol
-    align_floor_frac: float = 0.25     # errors are measured in units of max(box side, this * frame width): a small,
-                                       # far pad may be a few pad widths off and still descend (a cone: the same metres
-                                       # grow in pixels as it sinks, so the descent waits for the lateral loop); 0..1
-    final_stop_tol: float = 1.0        # FINAL holds height while the error is above this, pad widths; > 0
+    align_tol: float = param(0.25, "aligned when the normalised error is below this (typically 0.05..1)",
+                             "pad widths", above=0.0)
+    align_frames: int = param(5, "consecutive aligned frames ALIGN needs before DESCEND", "frames", lo=1)
+    realign_tol: float = param(0.6, "DESCEND -> ALIGN above this error (descent fades out before it); > align_tol",
+                               "pad widths", above=0.0)
+    # Errors are measured in units of max(box side, this * frame width): a small, far pad may be a few pad widths
+    # off and still descend (a cone: the same metres grow in pixels as it sinks, so the descent waits for the
+    # lateral loop).
+    align_floor_frac: float = param(0.25, "errors are measured in units of max(box side, this * frame width)",
+                                    "frame widths", lo=0.0, hi=1.0)
+    final_stop_tol: float = param(1.0, "FINAL holds height while the error is above this", "pad widths", above=0.0)
     # target loss
-    acquire_frames: int = 3            # consecutive valid targets that end ACQUIRE or LOST, frames; >= 1
-    acquire_timeout_s: float = 10.0    # ACQUIRE without any valid target this long -> LOST, s; > 0
-    t_lost_s: float = 3.0              # no valid target this long -> LOST, s; 0.5..10
-    gap_hold_tau_s: float = 0.5        # during a short gap the last lateral command decays with this time constant, s
-    final_hold_tau_s: float = 1.5      # in FINAL without target the last lateral command decays with this, s
-    final_blind_frac: float = 0.7      # FINAL keeps descending blind if the last box side was >= this fraction of the frame width; 0..1
-    final_trust_frac: float = 0.55     # in FINAL, boxes this large (side / frame width) are no longer trusted: descend blind, 0..1
-    lost_hover_s: float = 2.0          # LOST hovers this long before climbing, s; >= 0
-    lost_climb_mps: float = 0.5        # LOST climb rate, m/s; 0..2
-    lost_timeout_s: float = 20.0       # a LOST episode longer than this -> ABORT, s; > lost_hover_s
-    max_retries: int = 3               # LOST entries allowed per trial; the next one -> ABORT; >= 0
+    acquire_frames: int = param(3, "consecutive valid targets that end ACQUIRE or LOST", "frames", lo=1)
+    acquire_timeout_s: float = param(10.0, "ACQUIRE without any valid target this long -> LOST", "s", above=0.0)
+    t_lost_s: float = param(3.0, "no valid target this long -> LOST (typically 0.5..10)", "s", above=0.0,
+                            option="--t-lost-s")
+    gap_hold_tau_s: float = param(0.5, "during a short gap the last lateral command decays with this time constant",
+                                  "s", above=0.0)
+    final_hold_tau_s: float = param(1.5, "in FINAL without target the last lateral command decays with this", "s",
+                                    above=0.0)
+    final_blind_frac: float = param(0.7, "FINAL keeps descending blind if the last box side was >= this fraction of "
+                                         "the frame width", "frame widths", lo=0.0, hi=1.0)
+    final_trust_frac: float = param(0.55, "in FINAL, boxes this large (side / frame width) are no longer trusted: "
+                                          "descend blind", "frame widths", lo=0.0, hi=1.0)
+    lost_hover_s: float = param(2.0, "LOST hovers this long before climbing", "s", lo=0.0)
+    lost_climb_mps: float = param(0.5, "LOST climb rate (typically 0..2)", "m/s", lo=0.0)
+    lost_timeout_s: float = param(20.0, "a LOST episode longer than this -> ABORT; > lost_hover_s", "s", above=0.0)
+    max_retries: int = param(3, "LOST entries allowed per trial; the next one -> ABORT", "entries", lo=0)
     # safety limits from VehicleState
-    agl_descent_gain: float = 0.3      # descent capped at this * agl, 1/s (never below final_descent_mps); 0.1..1
-    max_tilt_descend_deg: float = 20.0  # no descent while tilted more than this, deg; 5..40
-    max_dt_s: float = 0.5              # longer steps are clamped to this for the integrator and decays, s
+    agl_descent_gain: float = param(0.3, "descent capped at this * agl (never below final_descent_mps) (typically "
+                                         "0.1..1)", "1/s", above=0.0)
+    max_tilt_descend_deg: float = param(20.0, "no descent while tilted more than this (typically 5..40)", "deg",
+                                        above=0.0, hi=90.0)
+    max_dt_s: float = param(0.5, "longer steps are clamped to this for the integrator and decays", "s", above=0.0)
 
     def __post_init__(self) -> None:
         checks = [
@@ -143,6 +165,7 @@ class ControllerConfig:
             (self.lost_timeout_s > self.lost_hover_s >= 0, "need lost_timeout_s > lost_hover_s >= 0"),
             (self.max_retries >= 0, "max_retries must be >= 0"),
         ]
+        check(self)
         for ok, why in checks:
             if not ok:
                 raise ValueError(f"ControllerConfig: {why}")

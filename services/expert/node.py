@@ -21,6 +21,7 @@ import os
 import threading
 import time
 from collections import Counter
+from dataclasses import dataclass
 
 from common.messages import Detections, Frame, MessageError
 
@@ -33,7 +34,8 @@ os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(Frame.MAX_SIDE ** 2))
 import numpy as np  # noqa: E402
 
 from common import session as zs  # noqa: E402
-from common.argtypes import number, one_of  # noqa: E402
+from common import params  # noqa: E402
+from common.params import check, param  # noqa: E402
 from common.keys import FRAME_SOURCES, Keys  # noqa: E402
 from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
 
@@ -156,7 +158,7 @@ def claim_cpu(nice: int, cpus: set[int] | None, policy: str = "other") -> None:
 def main(expert: str, args: argparse.Namespace) -> None:
     keys = zs.keys_from_args(args)
     conf = zs.config_from_args(args)  # a bad login/TLS combination exits here, before torch loads
-    claim_cpu(args.nice, args.cpus, args.policy)
+    claim_cpu(args.nice, cpu_set(args.cpus), args.policy)
     detector = load_detector(expert, args)
     stop = stop_on_signals()
     with zs.open_session(conf, stop) as session:
@@ -171,49 +173,61 @@ def main(expert: str, args: argparse.Namespace) -> None:
                  node.processed, node.slot.overwritten, node.inbox.dropped, skipped)
 
 
-def parse_args(expert: str, argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog=f"python -m services.{expert}_expert",
-                                description=f"The {expert}-range helipad expert: frames in, detections out.")
-    env = os.environ.get
-    p.add_argument("--weights", default=env("EXPERT_WEIGHTS", DEFAULT_WEIGHTS[expert]),
-                   help="weights file (env EXPERT_WEIGHTS; default %(default)s); its input size is the expert's")
-    p.add_argument("--conf", type=number("--conf (or env EXPERT_CONF)", float, 0.0, 1.0),
-                   default=env("EXPERT_CONF", "0.5"),
-                   help="confidence threshold 0..1, chosen on validation scenes (env EXPERT_CONF)")
-    p.add_argument("--nms-iou", type=number("--nms-iou (or env EXPERT_NMS_IOU)", float, 0.0, 1.0),
-                   default=env("EXPERT_NMS_IOU", "0.5"), help="NMS IoU 0..1 (env EXPERT_NMS_IOU)")
-    p.add_argument("--threads", type=number("--threads (or env EXPERT_THREADS)", int, 1, 64),
-                   default=env("EXPERT_THREADS", "1"), help="torch threads 1..64 (env EXPERT_THREADS)")
-    p.add_argument("--nice", type=number("--nice (or env EXPERT_NICE)", int, 0, 19), default=env("EXPERT_NICE", "10"),
-                   help="niceness added at start, 0..19: the experts yield the CPU to the light services "
-                        "(env EXPERT_NICE; default %(default)s)")
-    p.add_argument("--policy", type=one_of(tuple(POLICIES), "--policy (or env EXPERT_POLICY)"),
-                   default=env("EXPERT_POLICY", "other"),
-                   help="Linux scheduling policy: other, batch or idle (SCHED_IDLE: any light service that wakes "
-                        "preempts the expert) (env EXPERT_POLICY; default %(default)s)")
-    p.add_argument("--frame-source", type=one_of(FRAME_SOURCES, "--frame-source (or env EXPERT_FRAME_SOURCE)"),
-                   default=env("EXPERT_FRAME_SOURCE", "sim"), metavar="{" + ",".join(FRAME_SOURCES) + "}",
-                   help="whose frames to read: sim ({ns}/sim/frame) or camera ({ns}/camera/frame, services.camera) "
-                        "(env EXPERT_FRAME_SOURCE; default %(default)s)")
-    p.add_argument("--cpus", type=_cpus, default=env("EXPERT_CPUS", ""),
-                   help="CPU numbers to run on, comma-separated, e.g. 1 (env EXPERT_CPUS; default any)")
-    zs.add_args(p)
-    return p.parse_args(argv)
-
-
-def _cpus(text: str) -> set[int] | None:
-    """``"0,1"`` -> {0, 1}; empty -> None (any CPU). Only CPUs this process may use."""
+def cpu_set(text: str) -> set[int] | None:
+    """``"0,1"`` -> {0, 1}; empty -> None (any CPU). ValueError unless they are CPUs this process may use."""
     if not text.strip():
         return None
     allowed = os.sched_getaffinity(0)
     try:
         cpus = {int(c) for c in text.split(",") if c.strip()}
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--cpus (or env EXPERT_CPUS): {text!r} is not comma-separated CPU numbers") from None
+        raise ValueError(f"{text!r} is not comma-separated CPU numbers") from None
     if not cpus or not cpus <= allowed:
-        raise argparse.ArgumentTypeError(f"--cpus (or env EXPERT_CPUS): {text!r} not among this machine's CPUs "
-                                         f"{sorted(allowed)}")
+        raise ValueError(f"{text!r} not among this machine's CPUs {sorted(allowed)}")
     return cpus
+
+
+def _cpu_problem(text: str) -> str | None:
+    try:
+        cpu_set(text)
+    except ValueError as e:
+        return str(e)
+    return None
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Everything an expert service is told (both experts take the same options)."""
+
+    weights: str = param("", "weights file, its input size is the expert's (empty: weights/<far|near>.pt)")
+    conf: float = param(0.5, "confidence threshold, chosen on validation scenes (weights/MODEL_CARD.md)", lo=0.0,
+                        hi=1.0)
+    nms_iou: float = param(0.5, "NMS IoU threshold", lo=0.0, hi=1.0)
+    threads: int = param(1, "torch intra-op threads (two experts share two cores)", "threads", lo=1, hi=64)
+    nice: int = param(10, "niceness added at start: the experts yield the CPU to the light services", lo=0, hi=19)
+    policy: str = param("other", "Linux scheduling policy: other, batch or idle (SCHED_IDLE: any light service "
+                                 "that wakes preempts the expert)", choices=tuple(POLICIES))
+    frame_source: str = param("sim", "whose frames to read: sim ({ns}/sim/frame) or camera ({ns}/camera/frame, "
+                                     "services.camera)", choices=FRAME_SOURCES)
+    cpus: str = param("", "CPU numbers to run on, comma-separated, e.g. 1 (empty: any)", validate=_cpu_problem,
+                      range_note="this machine's CPUs")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+ENV_PREFIX = "EXPERT"
+DECLARATIONS = [(ExpertConfig, ENV_PREFIX)]  # the README table is generated from these
+
+
+def parse_args(expert: str, argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog=f"python -m services.{expert}_expert",
+                                description=f"The {expert}-range helipad expert: frames in, detections out.")
+    params.add_options(p, ExpertConfig, ENV_PREFIX, "expert")
+    zs.add_args(p)
+    args = p.parse_args(argv)
+    args.weights = args.weights or DEFAULT_WEIGHTS[expert]
+    return args
 
 
 def entry(expert: str) -> None:

@@ -1,7 +1,7 @@
 """Fusion service: both experts' detections in, one Target per frame out.
 
-    python -m services.fusion [--mode dual|near|far] [--gate paper|confidence|tracked]
-                              [--smoothing ma5|kalman|none] [--window N] [--deadline-s S]
+    python -m services.fusion [--fusion-mode dual|near|far] [--gate paper|confidence|tracked]
+                              [--smoothing ma5|kalman|none] [--window N] [--deadline-s S] [options]
                               [--connect ...] [--namespace ...]
 
 Subscribes ``{ns}/expert/{far,near}/detections`` and ``{ns}/sim/event``,
@@ -14,19 +14,17 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import threading
 import time
 
 import zenoh
 
-from common.argtypes import number, one_of
+from common import params
 from common.keys import EXPERTS, Keys
 from common.messages import MAX_BOX_FRAMES, Detections, Event, Target, box_within_reach
 from common.service import Inbox, payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
-from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
-from services.fusion.gates import GATES
+from services.fusion.core import Fusion, FusionConfig
 
 log = logging.getLogger("fusion")
 
@@ -44,31 +42,14 @@ def impossible_box(det: Detections, width: int, height: int) -> str | None:
 # -- command line -----------------------------------------------------------------
 
 
+ENV_PREFIX = "FUSION"
+DECLARATIONS = [(FusionConfig, ENV_PREFIX)]  # every option; the README table is generated from these
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """Options; every default also comes from an environment variable (the option wins)."""
-    env = os.environ.get
-    d = FusionConfig()
+    """Options of every FusionConfig field; each default also comes from FUSION_<FIELD> (the option wins)."""
     p = argparse.ArgumentParser(prog="python -m services.fusion", description=__doc__.splitlines()[0])
-    g = p.add_argument_group("fusion")
-    g.add_argument("--fusion-mode", "--expert-mode", dest="fusion_mode", type=one_of(MODES, "--fusion-mode (or env FUSION_MODE)"),
-                   metavar="{" + ",".join(MODES) + "}",
-                   default=env("FUSION_MODE", d.mode),
-                   help="dual: gate between both experts; near/far: that expert alone (env FUSION_MODE; default %(default)s)")
-    g.add_argument("--gate", type=one_of(GATES, "--gate (or env FUSION_GATE)"), metavar="{" + ",".join(GATES) + "}",
-                   default=env("FUSION_GATE", d.gate),
-                   help="paper: argmin L1 distance to the centre; confidence; tracked: Kalman track with "
-                        "chi-square gate (env FUSION_GATE; default %(default)s)")
-    g.add_argument("--smoothing", type=one_of(SMOOTHINGS, "--smoothing (or env FUSION_SMOOTHING)"), metavar="{" + ",".join(SMOOTHINGS) + "}",
-                   default=env("FUSION_SMOOTHING", d.smoothing),
-                   help="ma5: moving average over --window frames; kalman; none (env FUSION_SMOOTHING; default %(default)s)")
-    g.add_argument("--window", type=number("--window (or env FUSION_WINDOW)", int, 1), default=env("FUSION_WINDOW", str(d.window)),
-                   help="moving-average length N, frames, >= 1 (env FUSION_WINDOW; default %(default)s)")
-    g.add_argument("--deadline-s", type=number("--deadline-s (or env FUSION_DEADLINE_S)", above=0), default=env("FUSION_DEADLINE_S", str(d.deadline_s)),
-                   help="wall time a frame waits for the slower expert, s, > 0 (env FUSION_DEADLINE_S; default %(default)s)")
-    g.add_argument("--frame-width", type=number("--frame-width (or env FUSION_FRAME_WIDTH)", int, 1), default=env("FUSION_FRAME_WIDTH", str(d.width)),
-                   help="camera frame width, px; c_x = width/2 (env FUSION_FRAME_WIDTH; default %(default)s)")
-    g.add_argument("--frame-height", type=number("--frame-height (or env FUSION_FRAME_HEIGHT)", int, 1), default=env("FUSION_FRAME_HEIGHT", str(d.height)),
-                   help="camera frame height, px; c_y = height/2 (env FUSION_FRAME_HEIGHT; default %(default)s)")
+    params.add_options(p, FusionConfig, ENV_PREFIX, "fusion")
     add_args(p)
     return p
 
@@ -79,8 +60,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def config_from(args: argparse.Namespace) -> FusionConfig:
-    return FusionConfig(mode=args.fusion_mode, gate=args.gate, smoothing=args.smoothing, window=args.window,
-                        deadline_s=args.deadline_s, width=args.frame_width, height=args.frame_height)
+    return params.build(FusionConfig, args, ENV_PREFIX)
 
 
 # -- the shell -----------------------------------------------------------------------

@@ -33,6 +33,7 @@ import numpy as np
 
 from common.keys import EXPERTS
 from common.messages import Detections, Event, Target
+from common.params import check, nested, param
 from services.fusion.gates import (GATES, Candidate, TrackedGate, TrackParams, confidence_gate,
                                    l1_distance, paper_gate)
 
@@ -56,40 +57,35 @@ class FusionConfig:
     keeps the paper's N = 5 but ``window`` sets N), ``kalman`` or ``none``.
     """
 
-    mode: str = "dual"
-    gate: str = "paper"
-    smoothing: str = "ma5"
-    window: int = 5                   # moving-average length N, frames; >= 1 (paper: 5)
-    deadline_s: float = 1.0           # wall time to wait for the slower expert after the first detections of a frame, s; > 0.
-                                      # Lock-step wants patience (a loaded far expert may take 250 ms, and deciding
-                                      # without it would make runs depend on machine speed); in real time use about
-                                      # one frame period (0.08 s at 10 Hz). A dead expert (no liveliness) is never waited for.
-    width: int = 448                  # camera frame width, px (image centre c_x = width / 2)
-    height: int = 448                 # camera frame height, px (c_y = height / 2)
-    reset_after_misses: int = 10      # consecutive frames without a box that clear the smoother, frames; >= 1
-    nominal_dt_s: float = 0.1         # frame interval used when frame times do not advance, s (10 Hz camera)
-    max_dt_s: float = 1.0             # longer frame gaps are treated as nominal_dt_s (a pause, not motion), s
+    mode: str = param("dual", "dual: gate between both experts; near/far: that expert alone (the paper's baselines)",
+                      choices=MODES, option="--fusion-mode", aliases=("--expert-mode",))
+    gate: str = param("paper", "paper: argmin L1 distance to the centre; confidence; tracked: Kalman track with a "
+                               "chi-square gate", choices=GATES)
+    smoothing: str = param("ma5", "ma5: moving average over --window frames; kalman; none", choices=SMOOTHINGS)
+    window: int = param(5, "moving-average length N (paper: 5)", "frames", lo=1)
+    # Lock-step wants patience (a loaded far expert may take 250 ms, and deciding without it would make runs
+    # depend on machine speed); in real time use about one frame period (0.08 s at 10 Hz). A dead expert (no
+    # liveliness) is never waited for.
+    deadline_s: float = param(1.0, "wall time a frame waits for the slower expert after the first detections of "
+                                   "it (lock-step: patient; real time: about one frame period)", "s", above=0.0)
+    width: int = param(448, "camera frame width; the gate's image centre c_x = width / 2", "px", lo=1,
+                       option="--frame-width", env="FUSION_FRAME_WIDTH")
+    height: int = param(448, "camera frame height; c_y = height / 2", "px", lo=1, option="--frame-height",
+                        env="FUSION_FRAME_HEIGHT")
+    reset_after_misses: int = param(10, "consecutive frames without a box that clear the smoother", "frames", lo=1)
+    nominal_dt_s: float = param(0.1, "frame interval used when frame times do not advance (10 Hz camera)", "s",
+                                above=0.0)
+    max_dt_s: float = param(1.0, "longer frame gaps are treated as nominal_dt_s (a pause, not motion)", "s", above=0.0)
     # Kalman smoother (smoothing = "kalman"): constant velocity on u, v, w, h independently.
-    kalman_meas_std_px: float = 4.0       # measurement noise of each box coordinate, px; 1..20
-    kalman_accel_std_px_s2: float = 80.0  # white-noise acceleration of each coordinate, px/s^2; 10..500
+    kalman_meas_std_px: float = param(4.0, "Kalman smoother: noise of each box coordinate (typically 1..20)", "px",
+                                      above=0.0)
+    kalman_accel_std_px_s2: float = param(80.0, "Kalman smoother: white-noise acceleration of each coordinate "
+                                                "(typically 10..500)", "px/s^2", above=0.0)
     # Tracked gate (gate = "tracked"): noise model, chi-square gate and timeout.
-    track: TrackParams = field(default_factory=TrackParams)
+    track: TrackParams = nested(TrackParams, "track")
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"mode {self.mode!r}: expected one of {MODES}")
-        if self.gate not in GATES:
-            raise ValueError(f"gate {self.gate!r}: expected one of {GATES}")
-        if self.smoothing not in SMOOTHINGS:
-            raise ValueError(f"smoothing {self.smoothing!r}: expected one of {SMOOTHINGS}")
-        if self.window < 1:
-            raise ValueError(f"window {self.window}: must be >= 1 frame")
-        if not self.deadline_s > 0:
-            raise ValueError(f"deadline_s {self.deadline_s}: must be > 0 s")
-        if self.width < 1 or self.height < 1:
-            raise ValueError(f"frame size {self.width}x{self.height}: must be positive")
-        if self.reset_after_misses < 1:
-            raise ValueError(f"reset_after_misses {self.reset_after_misses}: must be >= 1")
+        check(self)
 
     @property
     def experts(self) -> tuple[str, ...]:

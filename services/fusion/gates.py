@@ -22,10 +22,11 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from common.params import check, param
+
 GATES = ("paper", "confidence", "tracked")
 
 # Chi-square quantiles of the innovation gate, 4 degrees of freedom (u, v, w/h, h).
-CHI2_4DOF_95 = 9.488
 CHI2_4DOF_99 = 13.277
 
 
@@ -89,18 +90,24 @@ class TrackParams:
     altitude.
     """
 
-    gate_chi2: float = CHI2_4DOF_99      # innovation gate, squared Mahalanobis distance (4 dof); 99 % = 13.28
-    pos_std_px: float = 3.0              # centre measurement noise floor, px; 1..10
-    pos_std_frac: float = 0.05           # centre noise growth, px per px of box height; 0..0.2
-    aspect_std: float = 0.1              # aspect-ratio (w/h) measurement noise, dimensionless; 0.02..0.5
-    size_std_px: float = 3.0             # box-height measurement noise floor, px; 1..10
-    size_std_frac: float = 0.08          # box-height noise growth, px per px of height; 0..0.3
-    accel_std_px_s2: float = 150.0       # centre acceleration (white-noise model), px/s^2; tilting moves the image fast
-    aspect_accel_std_s2: float = 0.5     # aspect-ratio acceleration, 1/s^2
-    size_accel_std_px_s2: float = 60.0   # box-height acceleration, px/s^2
-    init_vel_std_px_s: float = 60.0      # initial uncertainty of the centre and height rates, px/s
-    init_aspect_rate_std_s: float = 0.5  # initial uncertainty of the aspect rate, 1/s
-    timeout_s: float = 1.0               # coasting (no accepted box) longer than this drops the track, s; 0.2..5
+    gate_chi2: float = param(CHI2_4DOF_99, "innovation gate: squared Mahalanobis distance, 4 dof (99 % = 13.28)",
+                             above=0.0)
+    pos_std_px: float = param(3.0, "centre measurement noise floor (typically 1..10)", "px", above=0.0)
+    pos_std_frac: float = param(0.05, "centre noise growth per px of box height (typically 0..0.2)", "px/px", lo=0.0)
+    aspect_std: float = param(0.1, "aspect-ratio (w/h) measurement noise (typically 0.02..0.5)", above=0.0)
+    size_std_px: float = param(3.0, "box-height measurement noise floor (typically 1..10)", "px", above=0.0)
+    size_std_frac: float = param(0.08, "box-height noise growth per px of height (typically 0..0.3)", "px/px", lo=0.0)
+    accel_std_px_s2: float = param(150.0, "centre acceleration, white-noise model (tilting moves the image fast)",
+                                   "px/s^2", above=0.0)
+    aspect_accel_std_s2: float = param(0.5, "aspect-ratio acceleration", "1/s^2", above=0.0)
+    size_accel_std_px_s2: float = param(60.0, "box-height acceleration", "px/s^2", above=0.0)
+    init_vel_std_px_s: float = param(60.0, "initial uncertainty of the centre and height rates", "px/s", above=0.0)
+    init_aspect_rate_std_s: float = param(0.5, "initial uncertainty of the aspect rate", "1/s", above=0.0)
+    timeout_s: float = param(1.0, "coasting (no accepted box) longer than this drops the track (typically 0.2..5)",
+                             "s", above=0.0)
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 class BoxTrack:

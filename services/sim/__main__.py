@@ -16,16 +16,17 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import queue
+from dataclasses import dataclass
 import time
 
 import zenoh
 
 from common import session as zs
-from common.argtypes import number, one_of
+from common import params
+from common.params import check, param
 from common.keys import Keys
-from common.messages import Event, Frame, MessageError, ResetReply, ResetRequest, VelocityCommand
+from common.messages import Event, MessageError, ResetReply, ResetRequest, VelocityCommand
 from common.service import Inbox, payload_bytes, stop_on_signals
 from services.sim.core import SimConfig, SimCore
 
@@ -178,8 +179,7 @@ class SimNode:
 
 def main(args: argparse.Namespace) -> None:
     keys = zs.keys_from_args(args)
-    cfg = SimConfig(physics_hz=args.physics_hz, width=args.width, height=args.height, fov_deg=args.fov_deg,
-                    encoding=args.encoding)
+    cfg = params.build(SimConfig, args, ENV_PREFIX)
     stop = stop_on_signals()
     with zs.open_session(zs.config_from_args(args), stop) as session:
         node = SimNode(session, keys, SimCore(cfg), args.cmd_timeout_s)
@@ -191,24 +191,30 @@ def main(args: argparse.Namespace) -> None:
                  node.inbox.dropped, by_key, node.stale, node.drained)
 
 
+ENV_PREFIX = "SIM"
+
+
+@dataclass(frozen=True)
+class ShellConfig:
+    """What the Zenoh shell is told besides the core's SimConfig."""
+
+    cmd_timeout_s: float = param(5.0, "lock-step: wait this long for command k, then hover for the step and send a "
+                                      "cmd_timeout Event", "s", lo=0.05, hi=600.0)
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+DECLARATIONS = [(SimConfig, ENV_PREFIX), (ShellConfig, ENV_PREFIX)]  # the README table is generated from these
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__.splitlines()[0])
-    env = os.environ.get
-    p.add_argument("--physics-hz", type=number("--physics-hz (or env SIM_PHYSICS_HZ)", float, 250, 2000),
-                   default=env("SIM_PHYSICS_HZ", "300"), help="JSBSim rate, Hz (250..2000; env SIM_PHYSICS_HZ)")
-    p.add_argument("--cmd-timeout-s", type=number("--cmd-timeout-s (or env SIM_CMD_TIMEOUT_S)", float, 0.05, 600),
-                   default=env("SIM_CMD_TIMEOUT_S", "5"), help="lock-step wait for a command, s (env SIM_CMD_TIMEOUT_S)")
-    p.add_argument("--encoding", type=one_of(Frame.ENCODINGS, "--encoding (or env SIM_ENCODING)"),
-                   metavar="{" + ",".join(Frame.ENCODINGS) + "}", default=env("SIM_ENCODING", "rgb8"),
-                   help="frame encoding (env SIM_ENCODING)")
-    p.add_argument("--width", type=number("--width (or env SIM_WIDTH)", int, 32, 4096), default=env("SIM_WIDTH", "448"),
-                   help="frame width, px (env SIM_WIDTH)")
-    p.add_argument("--height", type=number("--height (or env SIM_HEIGHT)", int, 32, 4096),
-                   default=env("SIM_HEIGHT", "448"), help="frame height, px (env SIM_HEIGHT)")
-    p.add_argument("--fov-deg", type=number("--fov-deg (or env SIM_FOV_DEG)", float, 10, 150),
-                   default=env("SIM_FOV_DEG", "90"), help="horizontal field of view, deg (env SIM_FOV_DEG)")
+    params.add_options(p, SimConfig, ENV_PREFIX, "sim")
+    params.add_options(p, ShellConfig, ENV_PREFIX, "sim service")
     zs.add_args(p)
-    return p.parse_args(argv)
+    return zs.parse_checked(p, lambda a: (params.build(SimConfig, a, ENV_PREFIX), params.build(ShellConfig, a, ENV_PREFIX)),
+                            argv)
 
 
 if __name__ == "__main__":

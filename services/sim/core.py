@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.messages import Event, Frame, MessageError, ResetRequest, VehicleState, VelocityCommand
+from common.params import check, param
 from services.sim.camera import WEATHER_PRESETS, CameraModel, Renderer
 from services.sim.dynamics import Dynamics, DynamicsConfig
 from services.sim.scene import make_scene
@@ -44,12 +45,16 @@ def check_wind(req: ResetRequest, key: str) -> None:
 class SimConfig:
     """Simulator parameters."""
 
-    physics_hz: float = 300.0  # JSBSim integration rate, Hz (>= 250)
-    width: int = 448  # camera frame width, px
-    height: int = 448  # camera frame height, px
-    fov_deg: float = 90.0  # horizontal field of view, deg (10..150)
-    encoding: str = "rgb8"  # frame encoding: rgb8 (raw) or jpeg (links between machines)
-    scene_cache: int = 4  # scenes kept built (a scene takes ~0.2 s to build)
+    physics_hz: float = param(300.0, "JSBSim and rate-loop integration rate", "Hz", lo=250.0, hi=2000.0)
+    width: int = param(448, "camera frame width", "px", lo=32, hi=4096)
+    height: int = param(448, "camera frame height", "px", lo=32, hi=4096)
+    fov_deg: float = param(90.0, "camera horizontal field of view", "deg", lo=10.0, hi=150.0)
+    encoding: str = param("rgb8", "frame encoding: rgb8 (raw) or jpeg (links between machines)",
+                          choices=Frame.ENCODINGS)
+    scene_cache: int = param(4, "cities kept built (one takes ~0.2 s to build)", "scenes", lo=1)
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 class SimCore:
