@@ -22,7 +22,7 @@ import torch
 
 from detector.expert import EXPERT_INPUT_SIZE, FRAME_SIZE, Expert, default_config
 from detector.model import count_parameters
-from experiments.cli import positive_int
+from common.argtypes import positive_int
 
 log = logging.getLogger("bench.detector")
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from common.keys import EXPERTS
 from common.messages import Detections, Frame, MessageError, ResetRequest, Target, VehicleState, VelocityCommand
-from experiments.cli import floats, join_negative_values, positive_float, positive_int
+from common.argtypes import floats, join_negative_values, positive_float, positive_int
 from experiments.runner import LandingRunner, ModelConfig
 
 log = logging.getLogger("bench.latency")

@@ -26,7 +26,7 @@ import zenoh
 from common.launch import free_port
 from common.router import router_config
 from common.session import make_config
-from experiments.cli import positive_float, positive_int
+from common.argtypes import positive_float, positive_int
 
 FRAME_BYTES = 448 * 448 * 3
 WARM_UP = 20  # frames left out of the statistics

@@ -22,8 +22,8 @@ import time
 
 import zenoh
 
-from common.argtypes import number
-from common.keys import Keys, validate_namespace
+from common.argtypes import key_chunk, number
+from common.keys import Keys
 from common.session import add_args, config_from_args, open_failure, open_session
 
 log = logging.getLogger("health")
@@ -55,20 +55,9 @@ def check(conf: zenoh.Config, key: str, timeout_s: float = DEFAULT_TIMEOUT_S) ->
         return False, f"{key}: no liveliness token"
 
 
-def _service(text: str) -> str:
-    # A service name is one key chunk: the same rule as a namespace chunk.
-    try:
-        validate_namespace(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    if "/" in text:
-        raise argparse.ArgumentTypeError(f"service {text!r}: must be a single name, e.g. fusion")
-    return text
-
-
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m common.health", description=__doc__.splitlines()[0])
-    p.add_argument("service", type=_service, help="service name, e.g. sim, far_expert, fusion")
+    p.add_argument("service", type=key_chunk("service"), help="service name, e.g. sim, far_expert, fusion")
     p.add_argument("--timeout", type=number("--timeout", above=0), default=DEFAULT_TIMEOUT_S,
                    help="seconds to wait for the router and the token (default %(default)s)")
     add_args(p)

@@ -22,7 +22,8 @@ from pathlib import Path, PurePosixPath
 
 import zenoh
 
-from common.session import endpoints, open_session, setup_logging
+from common.argtypes import endpoints
+from common.session import open_session, setup_logging
 
 log = logging.getLogger("router")
 

@@ -34,15 +34,14 @@ import time
 
 import zenoh
 
-from common.argtypes import one_of
-from common.keys import DEFAULT_NAMESPACE, Keys, validate_namespace
+from common.argtypes import endpoints, existing_file, namespace, one_of
+from common.keys import DEFAULT_NAMESPACE, Keys
 
 log = logging.getLogger("session")
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 MODES = ("client", "peer")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
-_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/\S+$")
 
 # The trials harness and the tests that only observe (subscribe everywhere,
 # query the sim's reset, liveliness) log in as this user. Demo credentials,
@@ -51,31 +50,6 @@ _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/\S+$")
 HARNESS_USER = "harness"
 DEMO_HARNESS_PASSWORD = "demo-harness-change-me"
 PROBE_TIMEOUT_S = 0.5  # TCP probe of a router that did not open a session, s
-
-
-def endpoints(text: str, option: str) -> list[str]:
-    """Split a comma-separated endpoint list, rejecting malformed ones."""
-    out = [e.strip() for e in text.split(",") if e.strip()]
-    for e in out:
-        if not _ENDPOINT.match(e):
-            raise argparse.ArgumentTypeError(f"{option}: {e!r} is not an endpoint like tcp/127.0.0.1:7447")
-    return out
-
-
-def _namespace(text: str) -> str:
-    try:
-        return validate_namespace(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def _pem_file(option: str):
-    """An argparse type: a path that must name an existing file (a PEM certificate or key)."""
-    def check(text: str) -> str:
-        if not os.path.isfile(text):
-            raise argparse.ArgumentTypeError(f"{option}: no such file {text!r}")
-        return text
-    return check
 
 
 def add_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -91,7 +65,7 @@ def add_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    default=env("ZENOH_LISTEN", ""), help="endpoint(s) to listen on (env ZENOH_LISTEN; default none)")
     g.add_argument("--mode", type=one_of(MODES, "--mode (env ZENOH_MODE)"), default=env("ZENOH_MODE", "client"),
                    metavar="{" + ",".join(MODES) + "}", help="zenoh mode (env ZENOH_MODE; default %(default)s)")
-    g.add_argument("--namespace", type=_namespace, default=env("AAV_NAMESPACE", DEFAULT_NAMESPACE),
+    g.add_argument("--namespace", type=namespace("--namespace (env AAV_NAMESPACE)"), default=env("AAV_NAMESPACE", DEFAULT_NAMESPACE),
                    help="key prefix of this vehicle (env AAV_NAMESPACE; default %(default)s)")
     parser.add_argument("--log-level", type=one_of(LOG_LEVELS, "--log-level (env LOG_LEVEL)"),
                         default=env("LOG_LEVEL", "INFO"), metavar="{" + ",".join(LOG_LEVELS) + "}",
@@ -109,13 +83,13 @@ def _add_security_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--password", default=env("ZENOH_PASSWORD") or None,
                    help="password of --user (env ZENOH_PASSWORD, preferred: a command line is visible to local users)")
     # A string default goes through `type` too, so a bad path from the environment is caught here.
-    g.add_argument("--tls-root-ca", type=_pem_file("--tls-root-ca (env ZENOH_TLS_ROOT_CA)"),
+    g.add_argument("--tls-root-ca", type=existing_file("--tls-root-ca (env ZENOH_TLS_ROOT_CA)"),
                    default=env("ZENOH_TLS_ROOT_CA") or None,
                    help="CA certificate (PEM) that signed the router's, for tls/ endpoints (env ZENOH_TLS_ROOT_CA)")
-    g.add_argument("--tls-cert", type=_pem_file("--tls-cert (env ZENOH_TLS_CERT)"),
+    g.add_argument("--tls-cert", type=existing_file("--tls-cert (env ZENOH_TLS_CERT)"),
                    default=env("ZENOH_TLS_CERT") or None,
                    help="this process's certificate (PEM) for mutual TLS (env ZENOH_TLS_CERT)")
-    g.add_argument("--tls-key", type=_pem_file("--tls-key (env ZENOH_TLS_KEY)"),
+    g.add_argument("--tls-key", type=existing_file("--tls-key (env ZENOH_TLS_KEY)"),
                    default=env("ZENOH_TLS_KEY") or None,
                    help="private key (PEM) of --tls-cert (env ZENOH_TLS_KEY)")
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from experiments.cli import non_negative_int, positive_int
+from common.argtypes import non_negative_int, positive_int
 from experiments.coco import coco_map, iou
 from experiments.make_dataset import SPLIT_SEEDS, SampleSource
 

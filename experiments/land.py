@@ -24,7 +24,7 @@ from pathlib import Path
 from common.health import token_alive
 from common.launch import Stack
 from common.messages import WEATHERS, ResetRequest
-from experiments.cli import check_start, finite, floats, join_negative_values, non_negative, positive_float
+from common.argtypes import check_start, finite, floats, join_negative_values, non_negative, positive_float
 from experiments.runner import MODELS, LandingRunner, ModelConfig
 from services.mavlink_bridge.__main__ import endpoint as mavlink_endpoint
 from services.mavlink_bridge.core import AUTOPILOTS

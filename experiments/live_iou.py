@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from experiments.cli import floats, non_negative, positive_int
+from common.argtypes import floats, non_negative, positive_int
 from experiments.make_dataset import split_range
 from services.sim.camera import Weather, pad_box
 

@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from experiments.cli import interval, non_negative_int, positive_int, unit_interval
+from common.argtypes import interval, non_negative_int, positive_int, unit_interval
 from services.sim.camera import CameraModel, Renderer, Weather, pad_box
 from services.sim.scene import make_scene
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 from tqdm import tqdm
 
-from experiments.cli import unit_interval
+from common.argtypes import unit_interval
 
 log = logging.getLogger("mine_negatives")
 

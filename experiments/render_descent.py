@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from experiments.cli import finite, non_negative, positive_float, positive_int
+from common.argtypes import finite, non_negative, positive_float, positive_int
 from services.sim.camera import CameraModel, Renderer, Weather, pad_box
 from services.sim.scene import make_scene
 

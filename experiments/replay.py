@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.messages import ResetRequest
-from experiments.cli import check_start, floats, join_negative_values, non_negative
+from common.argtypes import check_start, floats, join_negative_values, non_negative
 from services.controller.core import Controller, ControllerConfig
 from services.expert.node import ExpertCore
 from services.fusion.core import Fusion, FusionConfig

@@ -30,7 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from experiments import stats
-from experiments.cli import non_negative_int, positive_int
+from common.argtypes import non_negative_int, positive_int
 from experiments.stats import PAPER, altitude_key, is_success, paper_wilcoxon, stat_error
 
 log = logging.getLogger("report")

@@ -45,7 +45,7 @@ from common.launch import Stack, compose_env, free_port, load_compose
 from common.keys import EXPERTS
 from common.messages import WEATHERS, ResetRequest
 from experiments import stats
-from experiments.cli import (floats, interval, join_negative_values, namespace, non_negative, non_negative_int,
+from common.argtypes import (floats, interval, join_negative_values, namespace, non_negative, non_negative_int,
                              positive_int)
 from experiments.make_dataset import TRIAL_SEEDS_END
 from experiments.runner import MODELS, LandingRunner, ModelConfig, result_dict

@@ -27,7 +27,7 @@ from common.argtypes import number, one_of
 from common.keys import Keys
 from common.service import payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
-from experiments.cli import floats, join_negative_values
+from common.argtypes import floats, join_negative_values
 from services.recorder.core import IMAGE_FORMATS, Pad, RecorderConfig, RecorderCore
 from services.recorder.mcap_file import COMPRESSIONS, McapSink
 

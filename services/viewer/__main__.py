@@ -25,7 +25,7 @@ from common.argtypes import number
 from common.keys import Keys
 from common.service import Inbox, payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
-from experiments.cli import join_negative_values
+from common.argtypes import join_negative_values
 from services.recorder.__main__ import add_pad_args, pad_of
 from services.recorder.core import message_types
 from services.recorder.mcap_file import read_messages, recorded_namespace
