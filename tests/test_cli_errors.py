@@ -33,6 +33,8 @@ MODULES = {
     "live_iou": "experiments.live_iou", "bench_transport": "bench.transport",
     "camera": "services.camera.__main__", "mavlink_bridge": "services.mavlink_bridge.__main__",
     "render_descent": "experiments.render_descent",
+    "recorder": "services.recorder.__main__", "viewer": "services.viewer.__main__",
+    "replay_mcap": "experiments.replay_mcap",
 }
 # Options every case of a command line needs besides the bad one.
 REQUIRED = {
@@ -43,6 +45,7 @@ REQUIRED = {
     "report": ["runs/none"],
     "live_iou": ["--expert", "far", "--weights", "weights/far.pt"],
     "camera": ["--source", "video.mp4"], "mavlink_bridge": ["--mavlink", "udpout:127.0.0.1:14540"],
+    "recorder": ["--out", "out.mcap"], "replay_mcap": [str(ROOT / "README.md")],
     "render_descent": ["--out", "descent.avi"],
 }
 
@@ -166,8 +169,21 @@ BAD_OPTIONS = [
     case("bench_latency", ["--time-limit-s", "-1"]), case("bench_latency", ["--scene-seed", "x"]),
     case("bench_latency", ["--paper-starts", "0"]), case("bench_latency", ["--expert-policy", "fifo"]),
     case("bench_latency", ["--pin-experts", "bogus"]),
+    case("bench_latency", ["--record", str(ROOT / "README.md")], "--record"),  # a file, not a directory
     case("bench_transport", ["--frames", "0"]), case("bench_transport", ["--hz", "nan"]),
     case("bench_transport", ["--link", "udp"]), case("bench_transport", ["--zenoh", "fast"]),
+    # recording, replay, viewing (issue 15)
+    case("recorder", ["--jpeg-quality", "0"]), case("recorder", ["--image", "png"]),
+    case("recorder", ["--compression", "gzip"]), case("recorder", ["--chunk-kb", "1"]),
+    case("recorder", ["--flush-s", "0"]), case("recorder", ["--flush-s", "nan"]), case("recorder", ["--queue", "0"]),
+    case("recorder", ["--scene-seed", "-1"]), case("recorder", ["--helipad", "1,nan"]),
+    case("recorder", ["--out", "."], "--out", "directory"), case("recorder", ["--namespace", "a//b"]),
+    case("viewer", ["--port", "70000"]), case("viewer", ["--max-fps", "0"]), case("viewer", ["--history", "0"]),
+    case("viewer", ["--jpeg-quality", "101"]), case("viewer", ["--speed", "0"]),
+    case("viewer", ["--recording", "/nonexistent.mcap"]), case("viewer", ["--helipad", "x"]),
+    case("replay_mcap", ["--model", "both"]), case("replay_mcap", ["--model", "dual:best"]),
+    case("replay_mcap", ["--conf", "nan"]), case("replay_mcap", ["--window", "0"]),
+    case("land", ["--record", "."], "--record", "directory"),
 ]
 
 
@@ -223,6 +239,10 @@ BAD_ENVIRONMENT = [
     env_case("controller", {"ZENOH_MODE": "router"}, "--mode"),
     env_case("fusion", {"ZENOH_CONNECT": "bogus"}, "--connect"),
     env_case("launch", {"LOG_LEVEL": "LOUD"}, "--log-level"),
+    env_case("recorder", {"RECORDER_FLUSH_S": "0"}, "--flush-s", "RECORDER_FLUSH_S"),
+    env_case("recorder", {"RECORDER_IMAGE": "png"}, "--image", "RECORDER_IMAGE"),
+    env_case("viewer", {"VIEWER_PORT": "abc"}, "--port", "VIEWER_PORT"),
+    env_case("viewer", {"VIEWER_MAX_FPS": "-1"}, "--max-fps", "VIEWER_MAX_FPS"),
 ]
 
 
@@ -250,7 +270,8 @@ def test_good_values_still_parse(monkeypatch):
 
 LIGHT = {name: MODULES[name] for name in ("sim", "fusion", "controller", "router", "launch", "health", "trials",
                                           "land", "replay", "make_dataset", "eval_detector", "bench_sim",
-                                          "bench_latency", "live_iou", "bench_transport")}
+                                          "bench_latency", "live_iou", "bench_transport", "recorder", "viewer",
+                                          "replay_mcap")}
 
 
 def test_light_command_lines_reject_before_importing_torch():
