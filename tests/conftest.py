@@ -10,20 +10,21 @@ period.
 
 ``spawn`` is the helper every live test uses to run a service as a child
 process the same way (own process group, output to a log file, killed at
-teardown by :func:`stop_process`).
+teardown by :func:`stop_process`). These are thin wrappers over
+:mod:`common.supervisor`, which the launcher uses too; a child started here
+also gets SIGTERM if pytest itself is killed.
 """
 from __future__ import annotations
 
-import os
-import signal
-import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
 
+from common import supervisor
 from common.launch import free_port
 from common.session import make_config, open_session
 
@@ -37,50 +38,35 @@ def spawn(argv: list[str], log_path: Path, env: dict[str, str] | None = None) ->
 
     stdout and stderr go to ``log_path`` (a file, never a pipe that could fill up).
     """
-    log = open(log_path, "wb")
-    try:
-        return subprocess.Popen([sys.executable, *argv], cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log,
-                                stderr=subprocess.STDOUT, start_new_session=True,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
-    finally:
-        log.close()  # the child holds its own descriptor
+    return supervisor.start_child([sys.executable, *argv], cwd=ROOT, env=env, log_path=log_path).popen
 
 
 def stop_process(proc: subprocess.Popen, grace_s: float = GRACE_S) -> None:
     """SIGTERM the child's process group, SIGKILL it after ``grace_s``, reap the child."""
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
-        try:
-            proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            pass
-    # The child is not reaped before this point while running, so its pid
-    # (= the group id) cannot have been reused: the group is still ours.
-    if proc.returncode is None:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        proc.wait()
+    supervisor.Child(proc, _name(proc)).stop(grace_s)
 
 
 def wait_for_tcp(port: int, proc: subprocess.Popen, timeout_s: float, log_path: Path) -> None:
-    """Block until 127.0.0.1:port accepts a connection; fail if ``proc`` exits first."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if proc.poll() is not None:
-            raise RuntimeError(f"router exited with {proc.returncode} before listening on {port}:\n"
-                               f"{log_path.read_text(errors='replace')[-2000:]}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                return
-        except OSError:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"router did not listen on port {port} within {timeout_s:.0f} s")
-            time.sleep(0.05)
+    """Block until 127.0.0.1:port accepts a connection; fail if ``proc`` exits first, with its log."""
+    supervisor.wait_for_tcp(port, supervisor.Child(proc, _name(proc)), timeout_s, detail=lambda: _tail(log_path),
+                            period_s=0.05)
+
+
+def wait_alive(session, key: str, timeout_s: float, proc: subprocess.Popen | None = None,
+               log_path: Path | None = None) -> None:
+    """Block until a liveliness token matches ``key``; fail early if ``proc`` exits, naming its log."""
+    child = supervisor.Child(proc, _name(proc)) if proc is not None else None
+    supervisor.wait_alive(session, key, timeout_s, child, detail=lambda: _tail(log_path))
+
+
+def _name(proc: subprocess.Popen) -> str:
+    """What a child runs, for errors: the module of ``python -m MODULE``."""
+    args = [str(a) for a in proc.args]
+    return args[args.index("-m") + 1] if "-m" in args[:-1] else Path(args[-1]).name
+
+
+def _tail(log_path: Path | None) -> str:
+    return log_path.read_text(errors="replace")[-2000:] if log_path is not None and log_path.exists() else ""
 
 
 @pytest.fixture(scope="module")
@@ -107,13 +93,27 @@ def client(router):
         session.close()
 
 
-def wait_alive(session, key: str, timeout_s: float, proc: subprocess.Popen | None = None,
-               log_path: Path | None = None) -> None:
-    """Block until a liveliness token matches ``key``; fail early if ``proc`` exits, naming its log."""
-    deadline = time.monotonic() + timeout_s
-    while not any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)):
-        if proc is not None and proc.poll() is not None:
-            tail = log_path.read_text(errors="replace")[-2000:] if log_path else ""
-            raise RuntimeError(f"{key}: its process exited with {proc.returncode} before it was alive\n{tail}")
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{key}: not alive within {timeout_s:.0f} s")
+class Lines:
+    """A log sink (``sink(name, line)``) that keeps every line, for the assertions."""
+
+    def __init__(self):
+        self.lines: list[tuple[str, str]] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, name: str, line: str) -> None:
+        with self._lock:
+            self.lines.append((name, line))
+
+    def of(self, name: str) -> list[str]:
+        with self._lock:
+            return [line for n, line in self.lines if n == name]
+
+    def wait_for(self, line: str, timeout_s: float = 15.0) -> None:
+        """Block until some process said exactly ``line``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if any(text == line for _, text in self.lines):
+                    return
+            time.sleep(0.02)
+        raise AssertionError(f"{line!r} not seen; got {self.lines}")

@@ -32,11 +32,12 @@ from common.keys import SERVICES, Keys
 from common.launch import (ComposeError, RestartPolicy, Stack, build_specs, free_port, load_compose,
                            make_sink, rewrite_router_endpoint, router_ports)
 from common.session import DEMO_HARNESS_PASSWORD, HARNESS_USER, harness_login, make_config, open_session
+from tests.conftest import Lines
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "compose.yaml"
-# Light services the live tests may run: no torch, no JSBSim.
-LIGHT = ("fusion", "controller")
+# The light service the live tests run: no torch, no JSBSim.
+LIGHT = "fusion"
 # Services whose shell imports quickly (no torch), so their parser can be run in-process.
 QUICK_IMPORT = ("sim", "fusion", "controller")
 TOKEN_WAIT_S = 20.0  # start-up of a service on 2 shared cores, with margin
@@ -134,22 +135,6 @@ def live_processes_in_groups(pgids: set[int]) -> list[str]:
     return left
 
 
-class Lines:
-    """A log sink that keeps every prefixed line, for the assertions."""
-
-    def __init__(self):
-        self.lines: list[tuple[str, str]] = []
-        self._lock = threading.Lock()
-
-    def __call__(self, name: str, line: str) -> None:
-        with self._lock:
-            self.lines.append((name, line))
-
-    def of(self, name: str) -> list[str]:
-        with self._lock:
-            return [line for n, line in self.lines if n == name]
-
-
 # ----------------------------------------------------------------- compose.yaml
 
 
@@ -175,8 +160,6 @@ def test_command_module_exists(compose, name):
 def test_compose_env_names_are_read_by_the_service(compose, name):
     svc = compose["services"][name]
     module = svc["command"][2]
-    if not runnable(module):
-        pytest.skip(f"{module} not written yet (test_command_module_exists fails for it)")
     text = "\n".join(p.read_text(encoding="utf-8")
                      for p in project_sources(module)
                      | {ROOT / "common" / "session.py"})
@@ -195,8 +178,6 @@ def test_compose_env_values_parse(compose, name, monkeypatch):
 
     Not the experts: importing their shell imports torch.
     """
-    if not runnable(f"services.{name}"):
-        pytest.skip(f"services.{name} not written yet")
     main = importlib.import_module(f"services.{name}.__main__")
     for key, value in (compose["services"][name].get("environment") or {}).items():
         monkeypatch.setenv(key, str(value))
@@ -255,7 +236,7 @@ def test_restart_policy():
     on_failure = RestartPolicy.parse("on-failure:2")
     assert on_failure.wants_restart(-9, 1) and not on_failure.wants_restart(-9, 2)
     assert not on_failure.wants_restart(0, 0)
-    with pytest.raises(ComposeError):
+    with pytest.raises(ValueError):  # the compose reader turns it into a ComposeError naming file and service
         RestartPolicy.parse("sometimes")
 
 
@@ -300,15 +281,8 @@ def test_launch_cli_rejects_bad_arguments():
 # ----------------------------------------------------------------- launcher, live
 
 
-def light_service() -> str:
-    for name in LIGHT:
-        if (ROOT / "services" / name / "__main__.py").is_file():
-            return name
-    pytest.fail("neither services.fusion nor services.controller exists to run under the launcher")
-
-
 def test_stack_runs_a_real_service_restarts_it_and_leaves_nothing_behind():
-    name = light_service()
+    name = LIGHT
     ns = f"test/launch-{uuid.uuid4().hex[:8]}"
     key = Keys(ns).alive(name)
     lines = Lines()
@@ -364,7 +338,7 @@ STUBBORN = ("import signal, subprocess, sys, time; signal.signal(signal.SIGTERM,
 
 def test_restart_policies_and_cap(tmp_path, caplog, monkeypatch):
     """on-failure:2 restarts twice then leaves it down; no never restarts; stop kills the stubborn."""
-    monkeypatch.setattr("common.launch.GRACE_S", 0.5)
+    monkeypatch.setattr("common.supervisor.GRACE_S", 0.5)
     (tmp_path / "compose.yaml").write_text(ROUTER_ONLY + f"""
   crash:
     command: ["python", "-c", "print('boom', flush=True); raise SystemExit(3)"]
@@ -396,10 +370,12 @@ def test_restart_policies_and_cap(tmp_path, caplog, monkeypatch):
     assert live_processes_in_groups(pgids) == []
 
 
-def test_launch_cli_stops_everything_on_sigterm(tmp_path):
-    (tmp_path / "compose.yaml").write_text(ROUTER_ONLY + """
+def run_cli_until_ready(tmp_path: Path, sleeper: str, stop) -> tuple[subprocess.Popen, str, set[int]]:
+    """``python -m common.launch`` on the router and a ``sleeper`` service; ``stop(cli)`` once the
+    sleeper said ready. Returns the launcher, its output and the process groups it started."""
+    (tmp_path / "compose.yaml").write_text(ROUTER_ONLY + f"""
   sleeper:
-    command: ["python", "-c", "import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)']); print('ready', flush=True); time.sleep(60)"]
+    command: ["python", "-c", "{sleeper}"]
     restart: always
 """)
     cli = subprocess.Popen([sys.executable, "-m", "common.launch", str(tmp_path / "compose.yaml"),
@@ -413,14 +389,40 @@ def test_launch_cli_stops_everything_on_sigterm(tmp_path):
             output.append(line)
             if line.startswith("[sleeper] ready"):
                 break
-        cli.send_signal(signal.SIGTERM)
-        rest, _ = cli.communicate(timeout=20)
+        output.append(stop(cli))
     finally:
         watchdog.cancel()
         cli.kill()
-    output.append(rest)
     text = "".join(output)
-    assert cli.returncode == 0, text
     pgids = {int(pid) for pid in re.findall(r"started \w+ \(pid (\d+)\)", text)}
     assert len(pgids) == 2, text
+    return cli, text, pgids
+
+
+def test_launch_cli_stops_everything_on_sigterm(tmp_path):
+    def sigterm(cli):
+        cli.send_signal(signal.SIGTERM)
+        return cli.communicate(timeout=20)[0]
+
+    sleeper = ("import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)']); "
+               "print('ready', flush=True); time.sleep(60)")
+    cli, text, pgids = run_cli_until_ready(tmp_path, sleeper, sigterm)
+    assert cli.returncode == 0, text
     assert live_processes_in_groups(pgids) == []
+
+
+def test_kill_9_of_the_launcher_leaves_no_service(tmp_path):
+    """Each child gets SIGTERM when the launcher dies (the parent-death signal), even by SIGKILL.
+
+    (A grandchild outside the parent-death signal would outlive it: only children get it.)
+    """
+    def sigkill(cli):
+        cli.kill()
+        cli.wait()
+        return ""
+
+    _, _, pgids = run_cli_until_ready(tmp_path, "import time; print('ready', flush=True); time.sleep(60)", sigkill)
+    deadline = time.monotonic() + 10
+    while live_processes_in_groups(pgids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert live_processes_in_groups(pgids) == [], "services outlived a kill -9 of the launcher"
