@@ -359,3 +359,16 @@ def test_ended_trials_are_recognised():
     assert c.is_ended_trial("A") and not c.is_ended_trial("B") and not c.is_ended_trial("C")
     c.on_event(Event(kind="reset", trial="A"))
     assert c.trial == "A" and c.is_ended_trial("B") and not c.is_ended_trial("A")
+
+
+def test_states_are_an_enum_with_an_explicit_transition_table():
+    from services.controller.core import TRANSITIONS, Phase
+    assert set(TRANSITIONS) == set(Phase) and TRANSITIONS[ABORT] == frozenset()
+    c = Controller()
+    assert set(c._runs) == set(Phase)  # one run method per state
+    c.state_entry_t = c._t = 0.0
+    c._events, c._state_now = [], None
+    with pytest.raises(RuntimeError, match="no transition acquire -> final"):
+        c._switch_to(FINAL, "a bug")
+    c._switch_to(ALIGN, "valid")
+    assert c.state is ALIGN and c.transitions == [(0.0, "acquire", "align")]

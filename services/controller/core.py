@@ -45,7 +45,8 @@ descent rate is ``descent_min + descent_gain * (sqrt(A_ref/A) - 1)``, clipped
 to ``max_descent``: fast high up, slow near ``A_ref``, and scaled down to 0
 as the lateral error grows from ``align_tol`` to ``realign_tol``.
 
-**States** (PX4 precland style: one ``_run_<state>``, one ``_switch_to``):
+**States** (PX4 precland style: one ``_run_<state>`` per :class:`Phase`, one
+``_switch_to`` checked against :data:`TRANSITIONS`):
 
 | state     | command                                   | leaves to                                  |
 |-----------|-------------------------------------------|--------------------------------------------|
@@ -72,17 +73,38 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import Counter, deque
+from enum import StrEnum
 from dataclasses import dataclass
 
 from common.messages import Event, Target, VehicleState, VelocityCommand, box_within_reach
 from common.params import check, param
+from common.trial_gate import TrialGate
 
 log = logging.getLogger("controller")
 
-ACQUIRE, ALIGN, DESCEND, FINAL, LOST, ABORT = "acquire", "align", "descend", "final", "lost", "abort"
-STATES = (ACQUIRE, ALIGN, DESCEND, FINAL, LOST, ABORT)
-ENDED_TRIALS = 32  # trial ids remembered as ended
+class Phase(StrEnum):
+    """The controller's states; the value is the ``phase`` of every command."""
+
+    ACQUIRE = "acquire"
+    ALIGN = "align"
+    DESCEND = "descend"
+    FINAL = "final"
+    LOST = "lost"
+    ABORT = "abort"
+
+
+ACQUIRE, ALIGN, DESCEND, FINAL, LOST, ABORT = Phase
+STATES = tuple(Phase)
+# Every transition the controller may make; any other is a bug (RuntimeError). A state that may go to
+# LOST may also go to ABORT: a LOST entry beyond max_retries is an ABORT.
+TRANSITIONS: dict[Phase, frozenset[Phase]] = {
+    ACQUIRE: frozenset({ALIGN, LOST, ABORT}),
+    ALIGN: frozenset({DESCEND, LOST, ABORT}),
+    DESCEND: frozenset({ALIGN, FINAL, LOST, ABORT}),
+    FINAL: frozenset({LOST, ABORT}),
+    LOST: frozenset({ALIGN, ABORT}),
+    ABORT: frozenset(),
+}
 
 
 @dataclass(frozen=True)
@@ -237,32 +259,34 @@ class Controller:
 
     def __init__(self, cfg: ControllerConfig = ControllerConfig()):
         self.cfg = cfg
-        self.trial = ""
-        self._ended: deque[str] = deque(maxlen=ENDED_TRIALS)  # trials left behind, newest last
-        self.counts: Counter[str] = Counter()  # Targets not answered, by kind (whole run, not per trial)
-        self._warned: set[str] = set()
+        self._runs = {ACQUIRE: self._run_acquire, ALIGN: self._run_align, DESCEND: self._run_descend,
+                      FINAL: self._run_final, LOST: self._run_lost, ABORT: self._run_abort}
+        # The trial, the trials left behind, the last seq answered; Targets not answered, by kind (whole run).
+        self.gate = TrialGate(log)
+        self.counts = self.gate.counts
         self.reset()
+
+    @property
+    def trial(self) -> str:
+        return self.gate.trial
 
     def reset(self, trial: str = "") -> None:
         """Start ``trial`` in ACQUIRE with no memory of the previous one."""
-        if trial != self.trial and self.trial not in self._ended:
-            self._ended.append(self.trial)
-        if trial in self._ended:
-            self._ended.remove(trial)  # an explicit reset may start an old trial id again
-        self.trial = trial
-        self._reset_by = "call"  # "target" or "event": what started the current trial
+        self.gate.start(trial)
+        self._clear_trial()
+
+    def _clear_trial(self) -> None:
         self.state = ACQUIRE
         self.state_entry_t: float | None = None  # set by the first update
         self.retries = 0
         self.transitions: list[tuple[float, str, str]] = []  # (t, from, to)
         self._t_prev: float | None = None
-        self._last_seq: int | None = None  # seq of the last Target answered in this trial
         self._events: list[Event] = []
         self._clear_loop()
 
     def is_ended_trial(self, trial: str) -> bool:
         """True for a trial this controller has left behind (its late Targets must not restart it)."""
-        return trial != self.trial and trial in self._ended
+        return self.gate.is_ended(trial)
 
     def admit(self, target: Target) -> bool:
         """Whether to answer ``target``: not if its trial has ended, nor if its seq
@@ -270,31 +294,23 @@ class Controller:
         out-of-order Target would command an old frame a second time; in lock-step
         the sim would see a duplicate command). A Target of a new trial is admitted:
         its trial starts with no seq answered."""
-        if self.is_ended_trial(target.trial):
-            self._ignore("ended_trial", f"Target seq {target.seq} of the ended trial {target.trial!r} ignored")
+        if self.gate.is_ended(target.trial):
+            self.gate.ignore("ended_trial", f"Target seq {target.seq} of the ended trial {target.trial!r} ignored")
             return False
-        if target.trial == self.trial and self._last_seq is not None and target.seq <= self._last_seq:
-            kind = "duplicate" if target.seq == self._last_seq else "out_of_order"
-            self._ignore(kind, f"Target seq {target.seq} of trial {target.trial!r} ignored: not newer than the "
-                               f"last answered seq {self._last_seq}")
+        kind = self.gate.seq_fault(target.trial, target.seq)
+        if kind is not None:
+            self.gate.ignore(kind, f"Target seq {target.seq} of trial {target.trial!r} ignored: not newer than the "
+                                   f"last answered seq {self.gate.last_seq}")
             return False
         return True
-
-    def _ignore(self, kind: str, msg: str) -> None:
-        """Count a Target not answered; log the first of each kind at WARNING, later ones at DEBUG."""
-        self.counts[kind] += 1
-        level = logging.DEBUG if kind in self._warned else logging.WARNING
-        self._warned.add(kind)
-        log.log(level, "%s (%s so far: %d)", msg, kind, self.counts[kind])
 
     def on_event(self, ev: Event) -> None:
         """A sim Event: ``reset`` starts its trial (once: not again if its Targets came first)."""
         if ev.kind != "reset":
             return
-        if not (ev.trial == self.trial and self._reset_by == "target"):
+        if self.gate.on_reset_event(ev.trial):
             log.info("reset event: trial %r", ev.trial)
-            self.reset(ev.trial)
-        self._reset_by = "event"
+            self._clear_trial()
 
     def _clear_loop(self) -> None:
         """Forget the lateral loop's memory (integrators, held command, counters)."""
@@ -314,12 +330,11 @@ class Controller:
         A Target of another trial than the current one first resets the controller.
         ``update`` answers whatever it is given: ask :meth:`admit` first.
         """
-        if target is not None and target.trial != self.trial:
+        if target is not None and self.gate.follow(target.trial):
             log.info("target of a new trial %r: reset", target.trial)
-            self.reset(target.trial)
-            self._reset_by = "target"
+            self._clear_trial()
         if target is not None:
-            self._last_seq = target.seq
+            self.gate.accept(target.seq)
         if self.state_entry_t is None:
             self.state_entry_t = t
             self._last_valid_t = t
@@ -329,10 +344,9 @@ class Controller:
         self._state_now, self._t, self._dt = state, t, dt
         m = measure(target)
         self._note(m)
-        run = getattr(self, f"_run_{self.state}")
-        vx, vy, vz = run(m)
+        vx, vy, vz = self._runs[self.state](m)
         vz = self._limit_descent(vz, state)
-        cmd = VelocityCommand(vx=vx, vy=vy, vz=vz, yaw_rate=0.0, phase=self.state)
+        cmd = VelocityCommand(vx=vx, vy=vy, vz=vz, yaw_rate=0.0, phase=self.state.value)
         cmd.t = t
         if target is not None:
             cmd.seq, cmd.trial, cmd.t = target.seq, target.trial, target.t
@@ -358,12 +372,14 @@ class Controller:
 
     # -- transitions -----------------------------------------------------------
 
-    def _switch_to(self, new: str, why: str) -> None:
+    def _switch_to(self, new: Phase, why: str) -> None:
         old = self.state
         if new == LOST:
             self.retries += 1
             if self.retries > self.cfg.max_retries:
                 new, why = ABORT, f"{why}; lost {self.retries} times, max_retries={self.cfg.max_retries}"
+        if new not in TRANSITIONS[old]:
+            raise RuntimeError(f"controller: no transition {old} -> {new} ({why})")
         log.info("%s -> %s at t=%.2f s after %.2f s (%s)", old, new, self._t, self._in_state_for(), why)
         self.transitions.append((self._t, old, new))
         self.state, self.state_entry_t = new, self._t

@@ -20,7 +20,6 @@ import logging
 import os
 import threading
 import time
-from collections import Counter
 from dataclasses import dataclass
 
 from common.messages import Detections, Frame, MessageError
@@ -38,6 +37,7 @@ from common import params  # noqa: E402
 from common.params import check, param  # noqa: E402
 from common.keys import FRAME_SOURCES, Keys  # noqa: E402
 from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
+from common.trial_gate import TrialGate  # noqa: E402
 
 log = logging.getLogger("expert")
 
@@ -56,19 +56,17 @@ class ExpertCore:
 
     def __init__(self, name: str, detector):
         self.name, self.detector = name, detector
-        self.counts: Counter[str] = Counter()
-        self._warned: set[str] = set()
-        self._last: tuple[str, int] | None = None  # (trial, seq) of the last frame processed
+        # The trial and seq of the last frame processed; an expert keeps nothing per trial worth
+        # protecting, so a late frame of an old trial is simply processed (no ended trials).
+        self.gate = TrialGate(log, remember_ended=False)
+        self.counts = self.gate.counts
 
     def admit(self, frame: Frame) -> bool:
-        if self._last is None or frame.trial != self._last[0] or frame.seq > self._last[1]:
+        kind = self.gate.seq_fault(frame.trial, frame.seq)
+        if kind is None:
             return True
-        kind = "duplicate" if frame.seq == self._last[1] else "out_of_order"
-        self.counts[kind] += 1
-        level = logging.DEBUG if kind in self._warned else logging.WARNING
-        self._warned.add(kind)
-        log.log(level, "frame seq %d of trial %r skipped: not newer than the last processed, seq %d (%s so far: %d)",
-                frame.seq, frame.trial, self._last[1], kind, self.counts[kind])
+        self.gate.ignore(kind, f"frame seq {frame.seq} of trial {frame.trial!r} skipped: not newer than the last "
+                               f"processed, seq {self.gate.last_seq}")
         return False
 
     def update(self, frame: Frame, key: str = "frame", received_ns: int = 0) -> Detections:
@@ -81,7 +79,8 @@ class ExpertCore:
         ms = (time.perf_counter() - t0) * 1000.0
         rows = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
         rows[:, 4] = np.clip(rows[:, 4], 0.0, 1.0)
-        self._last = (frame.trial, frame.seq)
+        self.gate.follow(frame.trial)
+        self.gate.accept(frame.seq)
         return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows.tolist(),
                           inference_ms=ms, input_size=int(self.detector.input_size),
                           frame_stamp_ns=frame.stamp_ns, received_ns=received_ns,

@@ -34,6 +34,7 @@ import numpy as np
 from common.keys import EXPERTS
 from common.messages import Detections, Event, Target
 from common.params import check, nested, param
+from common.trial_gate import TrialGate
 from services.fusion.gates import (GATES, Candidate, TrackedGate, TrackParams, confidence_gate,
                                    l1_distance, paper_gate)
 
@@ -41,7 +42,6 @@ log = logging.getLogger("fusion")
 
 MODES = ("dual", "near", "far")
 SMOOTHINGS = ("ma5", "kalman", "none")
-ENDED_TRIALS = 32  # trial ids remembered as ended, so their late detections cannot restart them
 
 
 @dataclass(frozen=True)
@@ -197,19 +197,20 @@ class Fusion:
         self.cy = cfg.height / 2.0
         self.counts: Counter[str] = Counter()
         self._alive: set[str] = set(EXPERTS)  # optimistic until told otherwise
-        self._warned: set[str] = set()
-        self.trial = ""
-        self._reset_by = ""  # "detections" or "event": what started the current trial
-        self._ended: deque[str] = deque(maxlen=ENDED_TRIALS)  # trials left behind, newest last
+        # The trial, the trials left behind and the last decided seq (seqs start at 0: -1 is never newer).
+        self.gate = TrialGate(log, self.counts, ended_kind="old_trial", seq_floor=-1)
         self._smoother = make_smoother(cfg)
         self._tracked = TrackedGate(cfg.track) if cfg.gate == "tracked" else None
         self._clear()
 
     # -- trial state -----------------------------------------------------------
 
+    @property
+    def trial(self) -> str:
+        return self.gate.trial
+
     def _clear(self) -> None:
         self._pending: dict[int, _Pending] = {}
-        self._last_seq = -1            # last decided seq; seqs start at 0
         self._last_t: float | None = None  # frame time of the last decided seq, s
         self._last_expert = "none"
         self._misses = 0
@@ -219,13 +220,11 @@ class Fusion:
 
     def reset(self, trial: str = "") -> None:
         """Forget everything of the previous trial and start ``trial``."""
+        self.gate.start(trial)
+        self._started(trial)
+
+    def _started(self, trial: str) -> None:
         self._clear()
-        if trial != self.trial and self.trial not in self._ended:
-            self._ended.append(self.trial)
-        if trial in self._ended:
-            self._ended.remove(trial)  # an explicit reset may start an old trial id again
-        self.trial = trial
-        self._reset_by = "call"
         self.counts["resets"] += 1
         log.info("reset for trial %r", trial)
 
@@ -235,13 +234,8 @@ class Fusion:
         A reset Event for the trial the core already switched to (its
         detections came first) does not clear that trial a second time.
         """
-        if ev.kind != "reset":
-            return
-        if ev.trial == self.trial and self._reset_by == "detections":
-            self._reset_by = "event"
-            return
-        self.reset(ev.trial)
-        self._reset_by = "event"
+        if ev.kind == "reset" and self.gate.on_reset_event(ev.trial):
+            self._started(ev.trial)
 
     def set_expected(self, experts: Iterable[str]) -> None:
         """The experts alive now; frames do not wait for the others."""
@@ -262,16 +256,15 @@ class Fusion:
         if det.expert not in EXPERTS:
             self._count_once("unknown_expert", f"detections from unknown expert {det.expert!r} ignored")
             return []
-        if det.trial != self.trial:
-            if det.trial in self._ended:
-                self._count_once("old_trial", f"detections of {det.expert} for seq {det.seq} of the ended "
-                                              f"trial {det.trial!r} ignored")
-                return []
-            self.reset(det.trial)
-            self._reset_by = "detections"
-        if det.seq <= self._last_seq:
+        if self.gate.is_ended(det.trial):
+            self._count_once("old_trial", f"detections of {det.expert} for seq {det.seq} of the ended "
+                                          f"trial {det.trial!r} ignored")
+            return []
+        if self.gate.follow(det.trial):
+            self._started(det.trial)
+        if self.gate.seq_fault(det.trial, det.seq) is not None:
             self._count_once("stale", f"detections of {det.expert} for seq {det.seq} <= last decided "
-                                      f"seq {self._last_seq} ignored (late or stale)")
+                                      f"seq {self.gate.last_seq} ignored (late or stale)")
             return []
         p = self._pending.get(det.seq)
         if p is None:
@@ -292,10 +285,7 @@ class Fusion:
 
     def _count_once(self, kind: str, msg: str) -> None:
         """Count an ignored input; log the first of each kind at WARNING."""
-        self.counts[kind] += 1
-        level = logging.DEBUG if kind in self._warned else logging.WARNING
-        self._warned.add(kind)
-        log.log(level, "%s (%s so far: %d)", msg, kind, self.counts[kind])
+        self.gate.ignore(kind, msg)
 
     # -- deciding ----------------------------------------------------------------
 
@@ -342,7 +332,8 @@ class Fusion:
         dt = self._frame_dt(p.t)
         best, every = self._candidates(p)
         chosen = self._gate(best, every, dt, p.t)
-        self._last_seq, self._last_t = p.seq, p.t
+        self.gate.accept(p.seq)
+        self._last_t = p.t
         target = Target(seq=p.seq, t=p.t, trial=self.trial, mode=self.cfg.mode,
                         distances_px={e: l1_distance(c, self.cx, self.cy) for e, c in best.items()},
                         width=self.cfg.width, height=self.cfg.height, **_intrinsics(p))
