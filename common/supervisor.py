@@ -376,7 +376,7 @@ def wait_alive(session, key: str, timeout_s: float, child: Child | None = None,
             raise RuntimeError(f"{key}: its process {describe_exit(child.returncode)} before it was alive"
                                + _tail(detail))
         if time.monotonic() > deadline:
-            raise TimeoutError(f"{key}: not alive within {timeout_s:.0f} s")
+            raise TimeoutError(f"{key}: not alive within {timeout_s:.0f} s" + _tail(detail))
 
 
 # ----------------------------------------------------------------- a supervised set

@@ -19,7 +19,7 @@ import numpy as np
 import zenoh
 
 from common.keys import Keys
-from common.launch import Stack, free_port
+from common.launch import Stack, free_port, make_sink
 from common.keys import EXPERTS
 from common.messages import (Detections, Event, Frame, MessageError, ResetReply, ResetRequest, Target, VehicleState,
                              VelocityCommand)
@@ -177,10 +177,9 @@ class LandingRunner:
         self.keys = Keys(self.namespace)
         env = {**model.env(), **(extra_env or {})}
         self._log_file = open(log_path, "a") if log_path else None
-        self._log_lock = threading.Lock()  # one reader thread per child writes here
         # Runners sharing a router (and a log file, appended line by line) name their namespace.
-        self._prefix = f"{self.namespace} " if router_port is not None else ""
-        sink = self._write_log if self._log_file else (lambda name, line: None)
+        prefix = f"{self.namespace} " if router_port is not None else ""
+        sink = self._sink = make_sink(self._log_file, prefix) if self._log_file else (lambda name, line: None)
         self.stack = Stack(compose, port=free_port() if router_port is None else router_port, env=env,
                            only=SERVICES[model.mode], namespace=self.namespace, log_sink=sink,
                            router=router_port is None, service_env=service_env)
@@ -192,11 +191,6 @@ class LandingRunner:
         except BaseException:
             self.stack.stop()
             raise
-
-    def _write_log(self, name: str, line: str) -> None:
-        with self._log_lock:
-            self._log_file.write(f"[{self._prefix}{name}] {line}\n")
-            self._log_file.flush()
 
     def _subscribe(self) -> None:
         self.rec: _Recorder | None = None
@@ -301,7 +295,7 @@ class LandingRunner:
     def _recorder(self, req: ResetRequest, out: Path):
         from services.recorder.process import RecorderProcess
 
-        sink = (lambda line: self._write_log("recorder", line)) if self._log_file else None
+        sink = (lambda line: self._sink("recorder", line)) if self._log_file else None
         return RecorderProcess(out, self.namespace, self.stack.endpoint, scene_seed=req.scene_seed,
                                helipad=(req.helipad_x, req.helipad_y), log_sink=sink)
 

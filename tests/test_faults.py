@@ -23,7 +23,6 @@ next test starts.
 from __future__ import annotations
 
 import math
-import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -32,6 +31,7 @@ import pytest
 
 from common.keys import SERVICES
 from common.messages import Detections, ResetRequest, VehicleState
+from common.supervisor import wait_for_tcp
 from experiments.runner import LandingRunner, ModelConfig
 from services.sim.scene import make_scene
 
@@ -242,24 +242,13 @@ def test_controller_then_fusion_killed_realtime_sim_hovers_and_landing_resumes(r
     assert_landed(r, 1.0)
 
 
-def _wait_listening(port: int, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            assert time.monotonic() < deadline, f"the router did not come back on port {port}"
-            time.sleep(0.02)
-
-
 def test_router_restart_mid_trial_services_reconnect_without_restarting(lockstep):
     def fault(watch):
         watch.wait_agl_below(14.0)
         pids = {s: lockstep.stack.pids()[s] for s in SERVICES}
         lockstep.stack.kill(lockstep.stack.router)
         t_kill = time.monotonic()
-        _wait_listening(lockstep.stack.port, 30.0)
+        wait_for_tcp(lockstep.stack.port, None, 30.0, what="the router", period_s=0.02)
         t_up = time.monotonic()
         wait_alive(lockstep, SERVICES, 30.0)
         return pids, t_up - t_kill, time.monotonic() - t_up

@@ -47,6 +47,7 @@ from services.controller.core import Controller
 from services.fusion.__main__ import impossible_box
 from services.sim.__main__ import impossible_command
 from services.sim.core import MAX_WIND_MPS, check_wind
+from tests import conftest
 from tests.conftest import ROOT, spawn, stop_process
 
 N_FUZZ = 100_000  # messages per subscription
@@ -425,12 +426,7 @@ def services(router, client, tmp_path_factory):
 
 
 def wait_alive(client, svc: Service) -> None:
-    key = Keys(NAMESPACE_OF[svc.name]).alive(svc.name)
-    deadline = time.monotonic() + READY_S
-    while not any(r.ok is not None for r in client.liveliness().get(key, timeout=1.0)):
-        svc.alive()
-        assert time.monotonic() < deadline, f"{svc.name} not alive after {READY_S} s:\n{svc.log()[-3000:]}"
-        time.sleep(0.2)
+    conftest.wait_alive(client, Keys(NAMESPACE_OF[svc.name]).alive(svc.name), READY_S, svc.proc, svc.log_path)
 
 
 def publishers(client, keys: list[str], svc: Service) -> list:
