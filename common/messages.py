@@ -4,16 +4,22 @@ Each message is a msgpack map. Every message carries a header:
 
 | field      | type  | meaning                                              |
 |------------|-------|------------------------------------------------------|
-| ``v``      | int   | schema version (:data:`SCHEMA_VERSION`)              |
+| ``v``      | int   | schema version: which optional fields it may carry   |
 | ``seq``    | int   | frame sequence number the message belongs to         |
 | ``t``      | float | simulation time, s                                   |
 | ``stamp_ns`` | int | wall clock (``time.time_ns()``) when published       |
 | ``trial``  | str   | id of the trial the message belongs to               |
 
 Units are SI (m, s, rad, m/s) unless the field name says otherwise
-(``_px`` pixels, ``_deg`` degrees, ``_ms`` milliseconds). A schema only ever
-gains fields: decoding ignores unknown fields, and a message with a newer
-``v`` than this code knows is rejected.
+(``_px`` pixels, ``_deg`` degrees, ``_ms`` milliseconds).
+
+Versions (:data:`SCHEMA_HISTORY`): a schema only ever gains optional fields,
+and ``v`` says which a payload may carry. ``encode`` writes the *lowest*
+version that holds the fields the message sets (a Detections without
+intrinsics is still version 1), so code that knows only older versions keeps
+reading every message it can; a payload with a newer ``v`` than this code
+knows is rejected, naming both versions, and so is a payload carrying a field
+newer than its own ``v``. Decoding ignores unknown fields.
 
 World frame: x east, y north, z up, metres (the frame of the paper's numbers;
 helipad at (-80, 75) by default).
@@ -32,7 +38,13 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+SCHEMA_HISTORY = {
+    1: "the header and every field not listed under a later version (Detections gained frame_stamp_ns and "
+       "received_ns within version 1: optional there)",
+    2: "Detections and Target: the frame's intrinsics fx, fy, cx, cy; Event kinds source_end, source_lost, "
+       "source_back (services.camera), link_lost, link_back (services.mavlink_bridge)",
+}
 MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
 
 
@@ -54,15 +66,28 @@ class Message:
     t: float = 0.0
     trial: str = ""
     stamp_ns: int = 0
-    v: int = SCHEMA_VERSION
+    # Of a decoded message: the payload's schema version (encode writes the lowest one that fits). Not part of
+    # equality: the same message is the same whichever version carried it.
+    v: int = field(default=1, compare=False)
 
     KIND: ClassVar[str] = "message"
 
     def encode(self) -> bytes:
         d = dataclasses.asdict(self)
-        d["v"] = SCHEMA_VERSION
+        v = d["v"] = self.schema_version()
+        for name, since in _SINCE.get(type(self), {}).items():
+            if since > v:
+                del d[name]  # at its default: older decoders need not see it
         d["stamp_ns"] = self.stamp_ns or time.time_ns()
         return msgpack.packb(d, use_bin_type=True)
+
+    def schema_version(self) -> int:
+        """The lowest schema version holding every field this message sets (not at its default)."""
+        v = 1
+        for name, since in _SINCE.get(type(self), {}).items():
+            if since > v and getattr(self, name) != _DEFAULTS[type(self)][name]:
+                v = since
+        return v
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview, key: str = "?"):
@@ -84,6 +109,9 @@ class Message:
                     raise MessageError(key, f"{cls.KIND}: missing field {f.name!r}")
                 continue
             kwargs[f.name] = _check(key, cls.KIND, f.name, _hints(cls)[f.name], d[f.name])
+        for name, since in _SINCE.get(cls, {}).items():
+            if since > v and name in d:
+                raise MessageError(key, f"{cls.KIND}.{name}: a field of schema version {since} in a version {v} payload")
         msg = cls(**kwargs)
         msg.validate(key)
         return msg
@@ -352,6 +380,12 @@ class Event(Message):
     def validate(self, key: str) -> None:
         if self.kind not in EVENT_KINDS:
             raise MessageError(key, f"Event.kind: {self.kind!r} not one of {EVENT_KINDS}")
+        if _KIND_SINCE.get(self.kind, 1) > self.v:
+            raise MessageError(key, f"Event.kind: {self.kind!r} is of schema version {_KIND_SINCE[self.kind]}, "
+                                    f"the payload says {self.v}")
+
+    def schema_version(self) -> int:
+        return _KIND_SINCE.get(self.kind, 1)
 
 
 MODES = ("lockstep", "realtime")
@@ -406,3 +440,7 @@ _OPTIONAL[ResetRequest] = tuple(f.name for f in dataclasses.fields(ResetRequest)
 _INTRINSICS = ("fx", "fy", "cx", "cy")
 _OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS)  # schema 1 gained them later
 _OPTIONAL[Target] = _INTRINSICS
+# The schema version that introduced each later field (SCHEMA_HISTORY), and each later Event kind.
+_SINCE: dict[type, dict[str, int]] = {Detections: {k: 2 for k in _INTRINSICS}, Target: {k: 2 for k in _INTRINSICS}}
+_KIND_SINCE = {k: 2 for k in ("source_end", "source_lost", "source_back", "link_lost", "link_back")}
+_DEFAULTS = {cls: {f.name: f.default for f in dataclasses.fields(cls)} for cls in _SINCE}

@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from common.keys import Keys
-from common.messages import (_OPTIONAL, MAX_BOXES, SCHEMA_VERSION, Detections, Event, Frame, Message,
+from common.messages import (_OPTIONAL, MAX_BOXES, SCHEMA_HISTORY, SCHEMA_VERSION, Detections, Event, Frame, Message,
                              MessageError, ResetReply, ResetRequest, Target, VehicleState, VelocityCommand)
 
 EXAMPLES = 400  # per property: enough to hit every field and mutation many times
@@ -103,8 +103,36 @@ def test_every_message_round_trips_exactly(cls):
 
 def test_encode_fills_version_and_wall_clock_stamp():
     d = _wire(VelocityCommand(seq=3, trial="a"))
-    assert d["v"] == SCHEMA_VERSION and d["stamp_ns"] > 1_600_000_000 * 10**9
+    assert d["v"] == 1 and d["stamp_ns"] > 1_600_000_000 * 10**9  # nothing newer than version 1 in it
     assert set(d) == set(_fields(VelocityCommand))
+
+
+def test_the_version_says_which_optional_fields_a_payload_carries():
+    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 2
+    old = _wire(Detections(seq=1, expert="far", frame_stamp_ns=5))
+    assert old["v"] == 1 and "fx" not in old and old["frame_stamp_ns"] == 5  # readable by version-1 code
+    new = _wire(Detections(seq=1, expert="far", fx=224.0, fy=224.0, cx=224.0, cy=224.0))
+    assert new["v"] == 2 and new["fx"] == 224.0
+    assert _wire(Target(seq=1, fx=300.0))["v"] == 2 and _wire(Target(seq=1))["v"] == 1
+    assert _wire(Event(kind="link_lost"))["v"] == 2 and _wire(Event(kind="touchdown"))["v"] == 1
+
+
+def test_old_and_new_payloads_decode_both_ways():
+    """A version-1 payload (as version-1 code wrote it) decodes here; what this code writes without
+    version-2 fields is exactly a version-1 payload; a version-2 payload is refused by version-1 rules."""
+    v1 = {"v": 1, "seq": 2, "t": 0.2, "trial": "a", "stamp_ns": 1, "expert": "near", "boxes": [[1, 2, 3, 4, 0.5]],
+          "inference_ms": 3.0, "input_size": 512, "frame_stamp_ns": 7, "received_ns": 8}
+    det = Detections.decode(_pack(v1), "k")
+    assert det.v == 1 and det.fx == 0.0 and det.frame_stamp_ns == 7
+    assert set(_wire(det)) == set(v1)  # re-encoded: the same fields, the same version
+    t2 = Target.decode(Target(seq=4, fx=100.0, fy=100.0, cx=50.0, cy=50.0).encode(), "k")
+    assert t2.v == 2 and t2.fx == 100.0
+    with pytest.raises(MessageError, match="schema version 3 not supported"):
+        Target.decode(_pack({**_wire(Target(seq=1)), "v": 3}), "k")
+    with pytest.raises(MessageError, match="Target.fx: a field of schema version 2 in a version 1 payload"):
+        Target.decode(_pack({**_wire(Target(seq=1)), "fx": 1.0}), "k")
+    with pytest.raises(MessageError, match="'link_back' is of schema version 2"):
+        Event.decode(_pack({**_wire(Event(kind="touchdown")), "kind": "link_back"}), "k")
 
 
 def test_rgb8_frame_round_trips_the_pixels():
