@@ -58,6 +58,7 @@ class Spec:
     aliases: tuple[str, ...] = ()
     validate: Callable[[Any], str | None] | None = None  # a further check: the reason a value is bad, or None
     range_note: str = ""  # the allowed values in words, when ``validate`` decides them
+    dest: str | None = None  # the argparse dest, where the field name is another option's (fusion's mode: Zenoh's --mode)
 
     def range_text(self) -> str:
         if self.range_note:
@@ -115,7 +116,7 @@ def options(cls, env_prefix: str, _path: tuple[str, ...] = (), _names: tuple[str
         if spec is None:
             continue
         name = "_".join(_names + (f.name,))
-        out.append(Option(_path + (f.name,), name, spec.option or "--" + name.replace("_", "-"),
+        out.append(Option(_path + (f.name,), spec.dest or name, spec.option or "--" + name.replace("_", "-"),
                           spec.env or f"{env_prefix}_{name.upper()}", hints[f.name], f.default, spec))
     return out
 

@@ -1,7 +1,7 @@
 """services.camera: calibration files, intrinsics, sources, and a rendered flight video through the experts.
 
 The live test plays a descent that the project's own renderer wrote as a
-Motion-JPEG video (experiments.render_descent, a city never used in
+Motion-JPEG video (experiments.landing.render_descent, a city never used in
 training) through ``camera -> far/near experts -> fusion`` on a real router,
 every service a real process, and compares fusion's chosen box with the
 sim's true pad box frame by frame.
@@ -21,8 +21,8 @@ import pytest
 
 from common.keys import Keys
 from common.messages import Event, Frame, Target
-from experiments.coco import iou
-from experiments.render_descent import render
+from experiments.training.coco import iou
+from experiments.landing.render_descent import render
 from services.camera.__main__ import CameraService
 from services.camera.core import CalibrationError, Calibration, CameraCore, load_calibration, pinhole
 from services.camera.sources import FolderSource, SourceError, kind_of, open_source

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from experiments.make_dataset import (REGIMES, SPLIT_SEEDS, TRIAL_SEEDS_END, SampleSource, parse_args,
+from experiments.training.make_dataset import (REGIMES, SPLIT_SEEDS, TRIAL_SEEDS_END, SampleSource, parse_args,
                                       write_dataset)
 from services.sim.camera import CameraModel, Renderer, Weather, pad_box
 

@@ -15,6 +15,7 @@ from detector.model import (
     STRIDES, DetectorConfig, build_model, decode_outputs, fuse_for_inference, fused_copy, make_anchors,
 )
 from detector.postprocess import postprocess
+from experiments.coco import iou
 
 torch.set_num_threads(1)
 
@@ -234,16 +235,10 @@ def test_overfit_tiny_set_loss_falls_tenfold_and_expert_finds_boxes():
         frame = cv2.resize(img, (2 * size, 2 * size), interpolation=cv2.INTER_LINEAR)
         det = expert.detect(frame)
         gt = row[2:6].numpy() * 2 * size
-        if len(det) and _iou_uvwh(det[0, :4], gt) > 0.5:
+        if len(det) and iou(det[0, :4], gt) > 0.5:
             hits += 1
     assert hits >= 5
     assert len(expert.detect(cv2.resize(images[-1], (2 * size, 2 * size)))) == 0  # the empty image
-
-
-def _iou_uvwh(a: np.ndarray, b: np.ndarray) -> float:
-    ta = torch.tensor(np.r_[a[:2] - a[2:] / 2, a[:2] + a[2:] / 2])
-    tb = torch.tensor(np.r_[b[:2] - b[2:] / 2, b[:2] + b[2:] / 2])
-    return float(box_iou(ta, tb))
 
 
 # --------------------------------------------------------------------------- post-processing and Expert
@@ -365,7 +360,7 @@ def test_weights_errors_are_one_line(tmp_path, tiny_model):
 
 
 def test_band_maps_score_each_band_on_its_frames_and_charge_decoys_only_with_negatives():
-    from experiments.eval_detector import BANDS, band_maps
+    from experiments.training.eval_detector import BANDS, band_maps
 
     gt = [100.0, 120.0, 40.0, 40.0]
     items = [{"band": b, "gt": [gt]} for b in BANDS for _ in range(3)] + [{"band": "negative", "gt": []}] * 4

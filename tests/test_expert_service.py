@@ -28,6 +28,7 @@ from common.messages import Detections, Frame
 from services.sim.camera import CameraModel, Renderer, Weather, pad_box
 from services.sim.scene import make_scene
 from tests.conftest import ROOT, spawn, stop_process
+from experiments.coco import iou
 
 NAMESPACE = "test/exp"
 KEYS = Keys(NAMESPACE)
@@ -66,13 +67,6 @@ def raw_frame(seq: int, width: int, height: int, data: bytes, encoding: str = "r
     return msgpack.packb({"v": 1, "seq": seq, "t": seq * 0.1, "trial": "x", "stamp_ns": time.time_ns(),
                           "width": width, "height": height, "encoding": encoding, "data": data,
                           "fx": CAM.fx, "fy": CAM.fy, "cx": CAM.cx, "cy": CAM.cy}, use_bin_type=True)
-
-
-def iou(a, b) -> float:
-    ax0, ay0, ax1, ay1 = a[0] - a[2] / 2, a[1] - a[3] / 2, a[0] + a[2] / 2, a[1] + a[3] / 2
-    bx0, by0, bx1, by1 = b[0] - b[2] / 2, b[1] - b[3] / 2, b[0] + b[2] / 2, b[1] + b[3] / 2
-    inter = max(0.0, min(ax1, bx1) - max(ax0, bx0)) * max(0.0, min(ay1, by1) - max(ay0, by0))
-    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
 
 
 class Link:

@@ -1,6 +1,6 @@
 """Faults survived, on real stacks (router and services as separate processes).
 
-Each test flies one landing through :class:`experiments.runner.LandingRunner`
+Each test flies one landing through :class:`experiments.landing.runner.LandingRunner`
 and, when the vehicle reaches a chosen height, SIGKILLs a process of the
 stack with :meth:`common.launch.Stack.kill` (a crash); compose's restart
 policy (``unless-stopped``) then brings it back, after ``hold_s`` where a
@@ -32,7 +32,7 @@ import pytest
 from common.keys import SERVICES
 from common.messages import Detections, ResetRequest, VehicleState
 from common.supervisor import wait_for_tcp
-from experiments.runner import LandingRunner, ModelConfig
+from experiments.landing.runner import LandingRunner, ModelConfig
 from services.sim.scene import make_scene
 
 PAD = (-80.0, 75.0)

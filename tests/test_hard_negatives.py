@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import yaml
 
-from experiments.make_dataset import SPLIT_SEEDS, SampleSource, decoy_boxes, parse_args, write_dataset
-from experiments.train_expert import Augment, load_splits
+from experiments.training.make_dataset import SPLIT_SEEDS, SampleSource, decoy_boxes, parse_args, write_dataset
+from experiments.training.train_expert import Augment, load_splits
 from services.sim.camera import CameraModel
 from services.sim.scene import make_scene
 from tests.conftest import ROOT
@@ -104,7 +104,7 @@ def test_cli_rejects_bad_hard_negative_options(argv, option, capsys):
 
 def test_mining_keeps_exactly_the_frames_the_expert_fires_on(hard, tmp_path):
     from detector.expert import Expert
-    from experiments.mine_negatives import mine
+    from experiments.training.mine_negatives import mine
 
     out, rows = hard
     weights = ROOT / "weights" / "near.pt"
@@ -122,7 +122,7 @@ def test_mining_keeps_exactly_the_frames_the_expert_fires_on(hard, tmp_path):
 
 
 def test_mining_cli_rejects_a_pool_without_manifest(tmp_path, capsys):
-    from experiments.mine_negatives import parse_args as mine_args
+    from experiments.training.mine_negatives import parse_args as mine_args
 
     with pytest.raises(SystemExit) as e:
         mine_args(["--weights", str(ROOT / "weights" / "near.pt"), "--pool", str(tmp_path), "--out", "x"])

@@ -1,14 +1,14 @@
 """Whole landings: the real stack in lock-step, and the in-process loop with the real detectors.
 
 - dual, through a router and every service as its own process
-  (:class:`experiments.runner.LandingRunner`, wired by compose.yaml), from
+  (:class:`experiments.landing.runner.LandingRunner`, wired by compose.yaml), from
   (-70, 65, 40) over scene 3: touches down within 1.5 m of the pad at (-80, 75);
 - near only from 110 m above the pad: whatever it does, the trial ends with a
   clear outcome (a touchdown or a failure Event) within a wall-time bound; the
   outcome is printed and recorded, not judged (the paper's near expert lost
   every 110 m start);
 - moving the pad moves the touchdown point: the in-process loop
-  (:func:`experiments.replay.fly`, the same cores, the trained detectors, no
+  (:func:`experiments.landing.replay.fly`, the same cores, the trained detectors, no
   oracle) flown from the same start relative to the pad with the pad at
   (-80, 75) and at (-60, 95) lands next to each pad.
 
@@ -29,8 +29,8 @@ import numpy as np
 import pytest
 
 from common.messages import FAILURE_KINDS, ResetRequest
-from experiments.replay import fly, load_experts
-from experiments.runner import TERMINAL, LandingRunner, ModelConfig, result_dict
+from experiments.landing.replay import fly, load_experts
+from experiments.landing.runner import TERMINAL, LandingRunner, ModelConfig, result_dict
 from services.fusion.core import FusionConfig
 from tests.conftest import ROOT
 

@@ -26,9 +26,10 @@ import uuid
 from pathlib import Path
 
 import pytest
+import yaml
 import zenoh
 
-from common.keys import SERVICES, Keys
+from common.keys import OBSERVERS, SERVICES, VEHICLE_SERVICES, Keys
 from common.launch import (ComposeError, RestartPolicy, Stack, build_specs, free_port, load_compose,
                            make_sink, rewrite_router_endpoint, router_ports)
 from common.session import DEMO_HARNESS_PASSWORD, HARNESS_USER, harness_login, make_config, open_session
@@ -139,10 +140,15 @@ def live_processes_in_groups(pgids: set[int]) -> list[str]:
 
 
 def test_every_service_package_is_in_compose(compose):
-    services = compose["services"]
+    """Each service runs from compose.yaml, or on a vehicle from compose.vehicle.yaml (camera, MAVLink
+    bridge); the observers (recorder, viewer) are started on demand by a user or the harness."""
+    vehicle = yaml.safe_load((ROOT / "compose.vehicle.yaml").read_text())["services"]
     for name in service_packages():
-        assert name in services, f"services/{name} has no service in compose.yaml"
-        assert services[name]["command"] == ["python", "-m", f"services.{name}"], name
+        if name in OBSERVERS:
+            continue
+        where = compose["services"] if name not in VEHICLE_SERVICES else vehicle
+        assert name in where, f"services/{name} has no service in its compose file"
+        assert where[name]["command"] == ["python", "-m", f"services.{name}"], name
 
 
 def test_compose_runs_every_designed_service(compose):

@@ -5,7 +5,7 @@ import json
 
 from detector.expert import default_config, save_weights
 from detector.model import build_model
-from experiments.model_card import main, parse_args
+from experiments.training.model_card import main, parse_args
 
 
 def test_card_lists_each_file_its_parents_and_the_metrics(tmp_path):

@@ -107,3 +107,18 @@ def test_a_readme_that_differs_is_caught_and_rewritten(tmp_path):
     assert now != want
     fixed = params.write_block(readme, [(Demo, "DEMO")])
     assert params.readme_block(fixed, [(Demo, "DEMO")])[0] == want and fixed.endswith("\n\nafter\n")
+
+
+def _service_parsers():
+    from services.controller.__main__ import build_parser as controller
+    from services.expert.node import build_parser as expert
+    from services.fusion.__main__ import build_parser as fusion
+    from services.sim.__main__ import build_parser as sim
+    return {"controller": controller(), "fusion": fusion(), "expert": expert("far"), "sim": sim()}
+
+
+@pytest.mark.parametrize("name", ["controller", "fusion", "expert", "sim"])
+def test_no_two_options_of_a_service_share_a_destination(name):
+    """A declared field named like a Zenoh option (fusion's mode vs --mode) must not overwrite it."""
+    dests = [a.dest for a in _service_parsers()[name]._actions if a.dest != "help"]
+    assert len(dests) == len(set(dests)), sorted(d for d in dests if dests.count(d) > 1)

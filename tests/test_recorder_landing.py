@@ -3,7 +3,7 @@
 The dual stack (router and every service as its own process, wired by
 compose.yaml, lock-step) flies a short trial from (-70, 65, 40) over scene 3
 (the start of test_landing_e2e), ended by the sim's time limit, while
-``experiments.runner`` records it with ``services.recorder``. Then:
+``experiments.landing.runner`` records it with ``services.recorder``. Then:
 
 - the MCAP opens with the mcap reader (summary and footer): every channel
   has its schema; frames recorded = frames the sim published (its states) =
@@ -29,7 +29,7 @@ from mcap.reader import make_reader
 
 from common.keys import EXPERTS
 from common.messages import Detections, Frame, ResetRequest, Target, VehicleState
-from experiments.runner import LandingRunner, ModelConfig
+from experiments.landing.runner import LandingRunner, ModelConfig
 from services.recorder.core import IMAGE, annotations_topic
 from services.recorder.mcap_file import read_messages
 from tests.conftest import ROOT, stop_process

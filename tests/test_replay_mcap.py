@@ -1,4 +1,4 @@
-"""experiments.replay_mcap on a recording made here (no processes, stand-in detectors).
+"""experiments.landing.replay_mcap on a recording made here (no processes, stand-in detectors).
 
 A recording of what fusion decided with the paper's gate, written by the
 recorder's core, replays to ``differing=0`` with that gate and reports the
@@ -14,7 +14,7 @@ import pytest
 
 from common.keys import Keys
 from common.messages import Event, Frame
-from experiments.replay_mcap import Replay, differences, parse_args, recorded
+from experiments.landing.replay_mcap import Replay, differences, parse_args, recorded
 from services.expert.node import ExpertCore
 from services.fusion.core import Fusion, FusionConfig
 from services.recorder.core import RecorderCore

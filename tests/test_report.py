@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from experiments import figures, report, stats
-from experiments.report import TABLE1_HEADER, write_report
-from experiments.stats import PAPER, summarize
-from experiments.video import FOOTER_PX, HEADER_PX, PANEL_PX, SMOOTH_BGR, RunPanel, write_video
+from experiments.analysis import figures, report, stats
+from experiments.analysis.report import TABLE1_HEADER, write_report
+from experiments.analysis.stats import PAPER, summarize
+from experiments.analysis.video import FOOTER_PX, HEADER_PX, PANEL_PX, SMOOTH_BGR, RunPanel, write_video
 
 MODELS = ["dual", "near", "far"]
 PAD = (-80.0, 75.0)

@@ -8,7 +8,7 @@ a race: two runs of the same trial could record different end points).
 from __future__ import annotations
 
 from common.messages import Event, VehicleState
-from experiments.runner import _Recorder
+from experiments.landing.runner import _Recorder
 
 
 def state(seq: int, z: float) -> VehicleState:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from experiments.stats import (FAILURE_PENALTY_M, PAPER, bootstrap_ci_mean, paper_wilcoxon, stat_error,
+from experiments.analysis.stats import (FAILURE_PENALTY_M, PAPER, bootstrap_ci_mean, paper_wilcoxon, stat_error,
                                summarize, wilcoxon_p)
 
 Z0 = [70, 80, 90, 110, 70, 80, 90, 110, 80, 90]

@@ -1,4 +1,4 @@
-"""A tiny training smoke run of ``experiments.train_expert``: files, resume, fine-tuning lineage.
+"""A tiny training smoke run of ``experiments.training.train_expert``: files, resume, fine-tuning lineage.
 
 Eight rendered frames, 128 px crops, batch 4: seconds on one thread. What is
 checked is the plumbing a long run depends on, not accuracy (the shipped
@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from detector.expert import load_weights
-from experiments.make_dataset import SPLIT_SEEDS, write_dataset
-from experiments.train_expert import parse_args, train
+from experiments.training.make_dataset import SPLIT_SEEDS, write_dataset
+from experiments.training.train_expert import parse_args, train
 
 FIRST = SPLIT_SEEDS["train"] + 90_000  # a scene no shipped set uses
 

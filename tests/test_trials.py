@@ -2,7 +2,7 @@
 
 - one trial of each model (dual, near, far) from a low start over the pad:
   trials.jsonl (3 rows), results.json and report.md parse and agree (the
-  per-model statistics equal :func:`experiments.stats.summarize` of the rows,
+  per-model statistics equal :func:`experiments.analysis.stats.summarize` of the rows,
   and report.md shows the numbers);
 - ``--resume`` after a ``kill -9`` mid-run finishes the run without flying a
   finished trial again, with the same results as the run flown uninterrupted
@@ -28,8 +28,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments import stats
-from experiments.report import fmt
+from experiments.analysis import stats
+from experiments.analysis.report import fmt
 from tests.conftest import ROOT
 
 TAG = "AAV_TEST_TRIALS_TAG"  # environment marker inherited by the harness's whole process tree
@@ -240,7 +240,7 @@ def _compose_with(tmp_path: Path, far_weights: bytes, conf: str = "0.5") -> Path
 def test_resume_refuses_a_run_flown_with_other_weights_or_settings(tmp_path):
     """run.json pins what a run's trials depend on: resuming with another weights file,
     threshold or setting would mix two experiments in one trials.jsonl."""
-    from experiments.trials import check_run_record, parse_args, run_record
+    from experiments.landing.trials import check_run_record, parse_args, run_record
 
     out = tmp_path / "run"
     out.mkdir()

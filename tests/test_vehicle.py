@@ -1,6 +1,6 @@
 """Off the simulator: compose.vehicle.yaml is right, and a simulated landing can be watched over MAVLink.
 
-``experiments.land --mavlink udpout:...`` runs the bridge of
+``experiments.landing.land --mavlink udpout:...`` runs the bridge of
 compose.vehicle.yaml beside the lock-step stack; a pymavlink listener in the
 test receives a LANDING_TARGET per fused target, stamped with sim time.
 """

@@ -22,10 +22,10 @@ import pytest
 import torch
 
 from detector.expert import EXPERT_INPUT_SIZE, Expert, WeightsError, load_weights
-from experiments.coco import iou
-from experiments.live_iou import main as live_iou_main
-from experiments.live_iou import top_box
-from experiments.make_dataset import TRIAL_SEEDS_END
+from experiments.training.coco import iou
+from experiments.training.live_iou import main as live_iou_main
+from experiments.training.live_iou import top_box
+from experiments.training.make_dataset import TRIAL_SEEDS_END
 from services.sim.camera import CameraModel, Renderer
 from services.sim.scene import make_scene
 
@@ -137,7 +137,7 @@ def test_bad_weight_files_raise_one_line_weights_error(kind, tmp_path):
 
 
 def test_live_iou_measures_the_protocol_over_validation_cities(tmp_path):
-    """experiments.live_iou, which chose the far file on validation cities: the same
+    """experiments.training.live_iou, which chose the far file on validation cities: the same
     protocol, its numbers written out; the far expert boxes the pad at 80 m there too."""
     out = tmp_path / "live.json"
     res = live_iou_main(["--expert", "far", "--weights", str(WEIGHTS["far"]), "--cities", "2", "--heights", "80",

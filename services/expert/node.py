@@ -219,12 +219,16 @@ ENV_PREFIX = "EXPERT"
 DECLARATIONS = [(ExpertConfig, ENV_PREFIX)]  # the README table is generated from these
 
 
-def parse_args(expert: str, argv=None) -> argparse.Namespace:
+def build_parser(expert: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m services.{expert}_expert",
                                 description=f"The {expert}-range helipad expert: frames in, detections out.")
     params.add_options(p, ExpertConfig, ENV_PREFIX, "expert")
     zs.add_args(p)
-    args = p.parse_args(argv)
+    return p
+
+
+def parse_args(expert: str, argv=None) -> argparse.Namespace:
+    args = build_parser(expert).parse_args(argv)
     args.weights = args.weights or DEFAULT_WEIGHTS[expert]
     return args
 

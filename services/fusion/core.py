@@ -58,7 +58,7 @@ class FusionConfig:
     """
 
     mode: str = param("dual", "dual: gate between both experts; near/far: that expert alone (the paper's baselines)",
-                      choices=MODES, option="--fusion-mode", aliases=("--expert-mode",))
+                      choices=MODES, option="--fusion-mode", aliases=("--expert-mode",), dest="fusion_mode")
     gate: str = param("paper", "paper: argmin L1 distance to the centre; confidence; tracked: Kalman track with a "
                                "chi-square gate", choices=GATES)
     smoothing: str = param("ma5", "ma5: moving average over --window frames; kalman; none", choices=SMOOTHINGS)

@@ -4,7 +4,7 @@ Every message that decodes as its key's type is written twice or more:
 
 - raw, on a channel whose topic is the key itself (``message_encoding``
   ``msgpack``, schema: the type's JSON Schema), byte for byte as it went over
-  Zenoh, so nothing is lost and :mod:`experiments.replay_mcap` can feed it
+  Zenoh, so nothing is lost and :mod:`experiments.landing.replay_mcap` can feed it
   back to the services' cores;
 - as Foxglove's well-known schemas and as JSON (table below).
 

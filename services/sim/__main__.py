@@ -208,12 +208,16 @@ class ShellConfig:
 DECLARATIONS = [(SimConfig, ENV_PREFIX), (ShellConfig, ENV_PREFIX)]  # the README table is generated from these
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__.splitlines()[0])
     params.add_options(p, SimConfig, ENV_PREFIX, "sim")
     params.add_options(p, ShellConfig, ENV_PREFIX, "sim service")
     zs.add_args(p)
-    return zs.parse_checked(p, lambda a: (params.build(SimConfig, a, ENV_PREFIX), params.build(ShellConfig, a, ENV_PREFIX)),
+    return p
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    return zs.parse_checked(build_parser(), lambda a: (params.build(SimConfig, a, ENV_PREFIX), params.build(ShellConfig, a, ENV_PREFIX)),
                             argv)
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from common.argtypes import floats, non_negative, positive_int
-from experiments.make_dataset import split_range
+from experiments.training.make_dataset import split_range
 from services.sim.camera import Weather, pad_box
 
 log = logging.getLogger("live_iou")
@@ -40,7 +40,7 @@ def top_box(det, renderer, pose, cam, seed: int):
 def measure(expert: str, weights: Path, heights: list[float], seeds: range, offset_m: float, threads: int = 1) -> dict:
     """Per height: IoU statistics of the top box over ``seeds`` (two frames per city)."""
     from detector.expert import Expert  # torch is imported only here
-    from experiments.coco import iou
+    from experiments.training.coco import iou
     from services.sim.camera import CameraModel, Renderer
     from services.sim.scene import make_scene
 

@@ -4,7 +4,7 @@
 
 Reads each expert's weights file (architecture, training history kept in its
 ``meta``) and the ``metrics.json`` files written by
-``experiments.eval_detector`` (``<metrics-dir>/<expert>/metrics.json``), counts
+``experiments.training.eval_detector`` (``<metrics-dir>/<expert>/metrics.json``), counts
 parameters and FLOPs at the expert's input size, and writes the card.
 """
 from __future__ import annotations

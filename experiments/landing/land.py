@@ -25,13 +25,15 @@ from common.health import token_alive
 from common.launch import Stack
 from common.messages import WEATHERS, ResetRequest
 from common.argtypes import check_start, finite, floats, join_negative_values, non_negative, positive_float
-from experiments.runner import MODELS, LandingRunner, ModelConfig
+from experiments.landing.runner import MODELS, LandingRunner, ModelConfig
 from services.mavlink_bridge.__main__ import endpoint as mavlink_endpoint
 from services.mavlink_bridge.core import AUTOPILOTS
+from services.fusion.core import SMOOTHINGS
+from services.fusion.gates import GATES
 
 log = logging.getLogger("land")
 
-VEHICLE_COMPOSE = Path(__file__).resolve().parents[1] / "compose.vehicle.yaml"
+VEHICLE_COMPOSE = Path(__file__).resolve().parents[2] / "compose.vehicle.yaml"
 BRIDGE_READY_S = 30.0  # the bridge's start-up: Python, pymavlink and a Zenoh session, s
 
 
@@ -45,8 +47,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--wind", type=non_negative("--wind"), default=0.0, help="steady wind, m/s")
     p.add_argument("--gust", type=non_negative("--gust"), default=0.0, help="turbulence intensity, m/s")
     p.add_argument("--weather", choices=WEATHERS, default="clear")
-    p.add_argument("--gate", choices=("paper", "confidence", "tracked"), default="paper")
-    p.add_argument("--smoothing", choices=("ma5", "kalman", "none"), default="ma5")
+    p.add_argument("--gate", choices=GATES, default="paper")
+    p.add_argument("--smoothing", choices=SMOOTHINGS, default="ma5")
     p.add_argument("--time-limit-s", type=positive_float("--time-limit-s"), default=300.0)
     p.add_argument("--record", type=Path, default=None, metavar="FILE",
                    help="record the landing with services.recorder into this MCAP file (opens in Foxglove)")

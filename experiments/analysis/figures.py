@@ -27,7 +27,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from experiments.stats import is_success, stat_error
+from experiments.analysis.stats import is_success, stat_error
 
 log = logging.getLogger("figures")
 
@@ -209,7 +209,7 @@ def fig_touchdowns(rows: Sequence[dict], models: Sequence[str], helipad: Sequenc
 
     Touchdown panels share limits centred on the pad, so spreads compare by
     eye. Failures are drawn where the flight ended (x); their errors in the
-    titles' means are the penalised ones of :func:`experiments.stats.stat_error`.
+    titles' means are the penalised ones of :func:`experiments.analysis.stats.stat_error`.
     ``helipad`` None takes the rows' pad.
     """
     rows = list(rows)

@@ -31,6 +31,7 @@ import json
 import logging
 import math
 from pathlib import Path
+from services.fusion.core import MODES
 
 import cv2
 import numpy as np
@@ -40,7 +41,7 @@ log = logging.getLogger("video")
 PANEL_PX = 448  # side of one camera panel, px (the camera's frame size)
 HEADER_PX = 28  # title bar above each panel, px
 FOOTER_PX = 56  # text bar below each panel, px
-ORDER = ("dual", "near", "far")  # panel order, as in the paper's comparison
+ORDER = MODES  # panel order, as in the paper's comparison
 # BGR colours of the overlays (see the module docstring's table).
 NEAR_BGR = (0, 200, 0)
 FAR_BGR = (0, 140, 255)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import sys
 
-from experiments import trials
+from experiments.landing import trials
 
 DEFAULTS = ["--models", "dual,near,far", "--trials", "10", "--seed", "0", "--out", "runs/paper", "--resume",
             "--video", "0", "--time-limit-s", "90", "--parallel", "2"]

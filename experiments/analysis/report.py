@@ -1,6 +1,6 @@
 """``report.md`` of a landing-trials run: our numbers beside the paper's.
 
-:func:`write_report` writes, from :func:`experiments.stats.summarize`'s
+:func:`write_report` writes, from :func:`experiments.analysis.stats.summarize`'s
 result (plus the harness's ``wall_time_s`` and ``config``) and the rows:
 
 - the paper's Table 1 (Model | Mean Error (m) | Std Dev (m)) with the
@@ -29,17 +29,18 @@ from typing import Sequence
 
 import numpy as np
 
-from experiments import stats
+from experiments.analysis import stats
 from common.argtypes import non_negative_int, positive_int
-from experiments.stats import PAPER, altitude_key, is_success, paper_wilcoxon, stat_error
+from experiments.analysis.stats import PAPER, altitude_key, is_success, paper_wilcoxon, stat_error
+from services.fusion.core import MODES
 
 log = logging.getLogger("report")
 
-ALPHA_STRONG = 0.01  # the paper's threshold for dual vs far ("p = 0.0019 < 0.01")
-ALPHA = 0.05  # the paper's threshold for dual vs near ("p = 0.5566 > 0.05")
+ALPHA_STRONG = PAPER["alpha_strong"]
+ALPHA = PAPER["alpha"]
 NOMINAL_MAX_Z0_M = 90.0  # the paper's "nominal altitudes" are starts of 70-90 m
 HIGH_Z0_M = 110.0  # the paper's long-range start altitude
-PAPER_N = 10  # trials in the paper
+PAPER_N = PAPER["n"]
 NAMES = {"dual": "Dual-Expert", "near": "Near-range Expert", "far": "Far-range Expert"}
 TABLE1_HEADER = ("| Model | Mean Error (m) | Std Dev (m) | Paper Mean (m) | Paper Std (m) | Success | "
                  "Median (m) | Max (m) | Mean, successes only (m) | 95% CI of mean (m) | n |")
@@ -135,6 +136,11 @@ def failure_table(rows: Sequence[dict], models: Sequence[str]) -> list[str]:
     return lines
 
 
+def _paper(stat: str) -> str:
+    """The paper's ``stat`` of each model, as the report quotes it: ``dual 2.53, near 5.53, far 5.60``."""
+    return ", ".join(f"{m} {PAPER[m][stat]:.2f}" for m in MODES)
+
+
 def _verdict(agrees: bool) -> str:
     return "**Agrees** with the paper" if agrees else "**Disagrees** with the paper"
 
@@ -153,9 +159,9 @@ def _ranking_findings(results: dict) -> list[str]:
     means = ", ".join(f"{m} {fmt(s['mean_error_m'])} m" for m, s in ms.items())
     stds = ", ".join(f"{m} {fmt(s['std_error_m'])} m" for m, s in ms.items())
     return [f"{_verdict(best_mean == 'dual')} that the dual model has the lowest mean error: "
-            f"lowest is {best_mean} ({means}; paper: dual 2.53, near 5.53, far 5.60 m).",
+            f"lowest is {best_mean} ({means}; paper: {_paper('mean')} m).",
             f"{_verdict(best_std == 'dual')} that the dual model has the smallest spread: "
-            f"smallest std is {best_std} ({stds}; paper: dual 1.03, near 5.57, far 3.82 m)."]
+            f"smallest std is {best_std} ({stds}; paper: {_paper('std')} m)."]
 
 
 def _failure_findings(results: dict, rows: Sequence[dict]) -> list[str]:
@@ -173,11 +179,11 @@ def _failure_findings(results: dict, rows: Sequence[dict]) -> list[str]:
         else:
             landed = round(high["success_rate"] * high["n"])
             out.append(f"{_verdict(landed == 0)} that the near expert fails every {HIGH_Z0_M:g} m start "
-                       f"(paper: 4 of 4 lost): it landed {landed} of {high['n']}.")
+                       f"(paper: {PAPER['near_high_lost'][0]} of {PAPER['near_high_lost'][1]} lost): it landed {landed} of {high['n']}.")
     far = results["models"].get("far")
     if far and far.get("n"):
         failed = sum(far.get("failures", {}).values())
-        out.append(f"Far expert failures: {failed} of {far['n']} trials (paper: 1 of {PAPER_N}, a second "
+        out.append(f"Far expert failures: {failed} of {far['n']} trials (paper: {PAPER['far_failures']} of {PAPER_N}, a second "
                    f"helipad-like rooftop at {HIGH_Z0_M:g} m).")
     if near and dual and near.get("n") and dual.get("n"):
         nominal = lambda z: z is not None and z <= NOMINAL_MAX_Z0_M  # noqa: E731
@@ -250,7 +256,7 @@ def wall_time_line(results: dict) -> str:
 def write_report(out_dir: str | Path, results: dict, rows: Sequence[dict], figures: dict) -> Path:
     """Write ``<out_dir>/report.md`` and return its path.
 
-    ``results`` is :func:`experiments.stats.summarize`'s dict, optionally with
+    ``results`` is :func:`experiments.analysis.stats.summarize`'s dict, optionally with
     ``wall_time_s`` (s) and ``config`` (any JSON) added by the harness;
     ``figures`` maps a caption to a file (or a list of files, e.g. the
     per-trial tracks), linked relative to ``out_dir``.
@@ -289,7 +295,7 @@ def pick_video_trial(out_dir: Path, rows: Sequence[dict]) -> tuple[str, dict[str
     for r in sorted(rows, key=lambda r: (r.get("index", 0), str(r.get("trial")))):
         trial = str(r.get("trial"))
         if (out_dir / "frames" / "dual" / trial).is_dir():
-            runs = {m: out_dir / "frames" / m / trial for m in ("dual", "near", "far")}
+            runs = {m: out_dir / "frames" / m / trial for m in MODES}
             return trial, {m: p for m, p in runs.items() if p.is_dir()}
     return None
 
@@ -297,8 +303,8 @@ def pick_video_trial(out_dir: Path, rows: Sequence[dict]) -> tuple[str, dict[str
 def build(out_dir: str | Path, rows: Sequence[dict], models: Sequence[str], *, config=None,
           wall_time_s: float | None = None, n_boot: int = 10000, seed: int = 0) -> Path:
     """Statistics, every figure, a video (if frames were recorded) and ``report.md`` of one run."""
-    from experiments import figures as figs
-    from experiments.video import write_video
+    from experiments.analysis import figures as figs
+    from experiments.analysis.video import write_video
 
     out_dir = Path(out_dir)
     rows = list(rows)

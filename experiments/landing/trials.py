@@ -23,7 +23,7 @@ flight; ``--resume`` skips what is there, and refuses a run whose
 ``run.json`` names other settings, experts' weights or thresholds), ``tracks/``, ``results.json``,
 ``report.md``, ``figures/`` and, with ``--record``, ``recordings/`` (one MCAP
 per trial and model). Failures enter the statistics as large
-errors (see :mod:`experiments.stats`).
+errors (see :mod:`experiments.analysis.stats`).
 """
 from __future__ import annotations
 
@@ -44,17 +44,17 @@ from tqdm import tqdm
 from common.launch import Stack, compose_env, free_port, load_compose
 from common.keys import EXPERTS
 from common.messages import WEATHERS, ResetRequest
-from experiments import stats
+from experiments.analysis import stats
 from common.argtypes import (floats, interval, join_negative_values, namespace, non_negative, non_negative_int,
                              positive_int)
-from experiments.make_dataset import TRIAL_SEEDS_END
-from experiments.runner import MODELS, LandingRunner, ModelConfig, result_dict
+from experiments.training.make_dataset import TRIAL_SEEDS_END
+from experiments.landing.runner import MODELS, LandingRunner, ModelConfig, result_dict
+from services.fusion.core import SMOOTHINGS
+from services.fusion.gates import GATES
 
 log = logging.getLogger("trials")
 
-COMPOSE = Path(__file__).resolve().parents[1] / "compose.yaml"
-GATES = ("paper", "confidence", "tracked")
-SMOOTHINGS = ("ma5", "kalman", "none")
+COMPOSE = Path(__file__).resolve().parents[2] / "compose.yaml"
 
 
 def parse_models(text: str, gate: str, smoothing: str) -> list[ModelConfig]:
@@ -205,7 +205,7 @@ def check_run_record(out: Path, record: dict) -> None:
 
 def finish(a, models, out: Path, wall_s: float) -> dict:
     """results.json, figures and report.md from what trials.jsonl holds."""
-    from experiments.report import build
+    from experiments.analysis.report import build
 
     rows = stats.load_rows(out / "trials.jsonl")
     names = [m.name for m in models]

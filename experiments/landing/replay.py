@@ -22,8 +22,9 @@ from common.messages import ResetRequest
 from common.argtypes import check_start, floats, join_negative_values, non_negative
 from services.controller.core import Controller, ControllerConfig
 from services.expert.node import ExpertCore
-from services.fusion.core import Fusion, FusionConfig
+from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
 from services.sim.core import SimConfig, SimCore
+from services.fusion.gates import GATES
 
 log = logging.getLogger("replay")
 
@@ -115,13 +116,13 @@ def fly(req: ResetRequest, experts: dict[str, ExpertCore], fusion_cfg: FusionCon
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.replay", description=__doc__.splitlines()[0])
-    p.add_argument("--model", choices=("dual", "near", "far"), default="dual")
+    p.add_argument("--model", choices=MODES, default="dual")
     p.add_argument("--start", type=floats(3, "--start"), required=True, help="X,Y,Z, m")
     p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0])
     p.add_argument("--scene-seed", type=int, default=0)
     p.add_argument("--wind", type=non_negative("--wind"), default=0.0, help="steady wind, m/s")
-    p.add_argument("--gate", default="paper", choices=("paper", "confidence", "tracked"))
-    p.add_argument("--smoothing", default="ma5", choices=("ma5", "kalman", "none"))
+    p.add_argument("--gate", default="paper", choices=GATES)
+    p.add_argument("--smoothing", default="ma5", choices=SMOOTHINGS)
     p.add_argument("--out", type=Path, default=None, help="write every step as JSON here")
     p.add_argument("--oracle", action="store_true", help="true pad boxes instead of the detectors (loop testing only)")
     a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))

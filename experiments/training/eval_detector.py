@@ -27,8 +27,8 @@ import numpy as np
 from tqdm import tqdm
 
 from common.argtypes import non_negative_int, positive_int
-from experiments.coco import coco_map, iou
-from experiments.make_dataset import SPLIT_SEEDS, SampleSource
+from experiments.training.coco import coco_map, iou
+from experiments.training.make_dataset import SPLIT_SEEDS, SampleSource
 
 log = logging.getLogger("eval_detector")
 

@@ -34,7 +34,7 @@ from detector.expert import EXPERT_INPUT_SIZE, Expert, default_config, save_weig
 from detector.loss import DetectionLoss
 from detector.model import build_model, count_parameters
 from common.argtypes import non_negative, non_negative_int, positive_float, positive_int, unit_interval
-from experiments.coco import coco_map
+from experiments.training.coco import coco_map
 
 log = logging.getLogger("train_expert")
 

@@ -24,10 +24,11 @@ from common.keys import EXPERTS
 from common.messages import (Detections, Event, Frame, MessageError, ResetReply, ResetRequest, Target, VehicleState,
                              VelocityCommand)
 from common.session import harness_login, make_config, open_session
+from services.fusion.core import MODES
 
 log = logging.getLogger("runner")
 
-MODELS = ("dual", "near", "far")
+MODELS = MODES  # fusion's modes are the models a trial compares
 TERMINAL = ("touchdown", "crash", "timeout", "abort")
 RECORD_LINGER_S = 0.5  # after a recorded trial's end, so that its last messages reach the recorder too, s
 SERVICES = {"dual": ["sim", "far_expert", "near_expert", "fusion", "controller"],

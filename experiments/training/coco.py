@@ -62,10 +62,10 @@ def _pr_curve(ev: COCOeval) -> dict:
 
 
 def iou(a, b) -> float:
-    """IoU of two (u, v, w, h) boxes."""
-    ax0, ay0, ax1, ay1 = a[0] - a[2] / 2, a[1] - a[3] / 2, a[0] + a[2] / 2, a[1] + a[3] / 2
-    bx0, by0, bx1, by1 = b[0] - b[2] / 2, b[1] - b[3] / 2, b[0] + b[2] / 2, b[1] + b[3] / 2
-    iw, ih = max(0.0, min(ax1, bx1) - max(ax0, bx0)), max(0.0, min(ay1, by1) - max(ay0, by0))
-    inter = iw * ih
-    union = a[2] * a[3] + b[2] * b[3] - inter
-    return inter / union if union > 0 else 0.0
+    """IoU of two (u, v, w, h) boxes (px): detector.loss.box_iou, the one IoU of the project."""
+    import torch  # here, not at import: command lines that only parse must not load torch
+
+    from detector.loss import box_iou
+    xyxy = [torch.tensor([u - w / 2, v - h / 2, u + w / 2, v + h / 2], dtype=torch.float64) for u, v, w, h in
+            (a[:4], b[:4])]
+    return float(box_iou(*xyxy))

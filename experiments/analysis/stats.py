@@ -48,6 +48,11 @@ PAPER = {
     "near": {"mean": 5.53, "std": 5.57},
     "far": {"mean": 5.60, "std": 3.82},
     "wilcoxon": {"dual_vs_far": 0.0019, "dual_vs_near": 0.5566},
+    "n": 10,  # trials per model
+    "alpha": 0.05,  # its threshold for dual vs near ("p = 0.5566 > 0.05")
+    "alpha_strong": 0.01,  # its threshold for dual vs far ("p = 0.0019 < 0.01")
+    "far_failures": 1,  # far-expert failures in its 10 trials (a second helipad-like rooftop)
+    "near_high_lost": (4, 4),  # near-expert losses of the highest starts: lost, of
 }
 
 

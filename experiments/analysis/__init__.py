@@ -1,0 +1,1 @@
+"""What the trials mean: statistics, the report beside the paper's numbers, figures, video."""

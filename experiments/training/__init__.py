@@ -1,0 +1,1 @@
+"""Training, evaluating and documenting the experts: datasets, training, COCO metrics, live IoU, the model card."""
