@@ -1,0 +1,161 @@
+"""The service shells in-process: each wired to a Zenoh peer session on loopback, no router, no processes.
+
+Two peer sessions in this process (one listens on a free 127.0.0.1 port, the
+other connects to it) stand in for the network: the test publishes a
+service's inputs on one and reads its outputs on the other, while the shell
+under test (FusionService, ControllerService, ExpertNode, SimNode) runs on
+the first. The same shells run as processes in the live tests; here a shell
+bug shows in a second.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.keys import Keys
+from common.launch import free_port
+from common.messages import (Detections, Event, Frame, ResetReply, ResetRequest, Target, VehicleState,
+                             VelocityCommand)
+from common.session import make_config, open_session
+from services.controller.__main__ import ControllerService
+from services.controller.core import ControllerConfig
+from services.expert.node import ExpertCore, ExpertNode
+from services.fusion.__main__ import FusionService
+from services.fusion.core import FusionConfig
+from services.sim.__main__ import SimNode
+from services.sim.core import SimConfig, SimCore
+
+KEYS = Keys("unit/shell")
+WAIT_S = 10.0
+
+
+@pytest.fixture(scope="module")
+def peers():
+    """(the shells' session, the test's session): two peers on loopback."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    a = open_session(make_config("peer", listen=[endpoint]), max_wait_s=10)
+    b = open_session(make_config("peer", connect=[endpoint]), max_wait_s=10)
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+class Inbox:
+    """Decoded messages of one key, as they arrive."""
+
+    def __init__(self, session, key: str, cls):
+        self.items: list = []
+        self.sub = session.declare_subscriber(key, lambda s: self.items.append(cls.decode(s.payload.to_bytes())))
+
+    def wait(self, n: int, tick=None) -> list:
+        deadline = time.monotonic() + WAIT_S
+        while len(self.items) < n and time.monotonic() < deadline:
+            if tick is not None:
+                tick()
+            time.sleep(0.01)
+        return self.items
+
+
+def _put_when_matched(session, key: str, payloads: list[bytes]) -> None:
+    pub = session.declare_publisher(key)
+    deadline = time.monotonic() + WAIT_S
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for p in payloads:
+        pub.put(p)
+    pub.undeclare()
+
+
+def test_fusion_shell_pairs_both_experts_into_one_target_and_drops_a_mislabelled_one(peers):
+    a, b = peers
+    svc = FusionService(a, KEYS, FusionConfig())
+    targets = Inbox(b, KEYS.target, Target)
+    try:
+        far = Detections(seq=0, t=0.0, trial="s", expert="far", boxes=[[230.0, 224.0, 20.0, 20.0, 0.9]])
+        near = Detections(seq=0, t=0.0, trial="s", expert="near", boxes=[[300.0, 224.0, 40.0, 40.0, 0.8]])
+        liar = Detections(seq=1, t=0.1, trial="s", expert="near", boxes=[])
+        _put_when_matched(b, KEYS.detections("far"), [far.encode(), liar.encode()])  # near's boxes on far's key
+        _put_when_matched(b, KEYS.detections("near"), [near.encode()])
+        got = targets.wait(1, tick=svc.poll)
+        assert len(got) == 1 and got[0].seq == 0 and got[0].expert == "far" and got[0].raw_box[0] == 230.0
+        assert svc.inbox.by_key[KEYS.detections("far")] == 1  # the mislabelled one
+    finally:
+        targets.sub.undeclare()
+        svc.close()
+
+
+def test_controller_shell_answers_a_target_with_a_command_of_its_seq(peers):
+    a, b = peers
+    svc = ControllerService(a, KEYS, ControllerConfig())
+    cmds = Inbox(b, KEYS.cmd, VelocityCommand)
+    try:
+        _put_when_matched(b, KEYS.state, [VehicleState(seq=4, trial="c", z=30.0, agl=30.0).encode()])
+        target = Target(seq=4, t=0.4, trial="c", expert="near", raw_box=[200.0, 224.0, 30.0, 30.0],
+                        box=[200.0, 224.0, 30.0, 30.0], conf=0.9, valid=True)
+        _put_when_matched(b, KEYS.target, [target.encode(), target.encode()])  # the repeat is not answered
+        got = cmds.wait(1)
+        time.sleep(0.2)
+        assert [(c.seq, c.trial, c.phase) for c in got] == [(4, "c", "acquire")]
+        assert svc.core.counts["duplicate"] == 1
+    finally:
+        cmds.sub.undeclare()
+        svc.close()
+
+
+class _Detector:
+    """A detector that boxes the brightest pixel (the shell is under test, not the network)."""
+
+    input_size = 64
+
+    def detect(self, img: np.ndarray) -> np.ndarray:
+        v, u = np.unravel_index(np.argmax(img[..., 0]), img.shape[:2])
+        return np.array([[u, v, 4.0, 4.0, 0.9]])
+
+
+def test_expert_shell_answers_the_newest_frame_with_its_seq_and_drops_a_bad_one(peers):
+    a, b = peers
+    node = ExpertNode(a, KEYS, ExpertCore("near", _Detector()), "camera")
+    stop = threading.Event()
+    worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    worker.start()
+    dets = Inbox(b, KEYS.detections("near"), Detections)
+    try:
+        img = np.zeros((48, 64, 3), np.uint8)
+        img[30, 10] = 255
+        good = Frame.from_image(img, seq=3, t=0.3, trial="e", fx=32.0, fy=32.0, cx=32.0, cy=24.0)
+        _put_when_matched(b, KEYS.camera_frame, [b"not msgpack", good.encode()])
+        got = dets.wait(1)
+        assert len(got) == 1 and got[0].seq == 3 and got[0].boxes[0][:2] == [10.0, 30.0] and got[0].fx == 32.0
+        assert node.inbox.dropped == 1
+    finally:
+        stop.set()
+        worker.join(2)
+        dets.sub.undeclare()
+
+
+def test_sim_shell_answers_a_reset_and_steps_in_lock_step(peers):
+    a, b = peers
+    node = SimNode(a, KEYS, SimCore(SimConfig(width=64, height=64)), cmd_timeout_s=2.0)
+    stop = threading.Event()
+    worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    worker.start()
+    frames, events = Inbox(b, KEYS.frame, Frame), Inbox(b, KEYS.event, Event)
+    try:
+        req = ResetRequest(trial="r", x=-80.0, y=75.0, z=60.0, scene_seed=3)
+        replies = list(b.get(KEYS.reset, payload=req.encode(), timeout=WAIT_S))
+        assert ResetReply.decode(replies[0].ok.payload.to_bytes()).ok
+        first = frames.wait(1)[0]
+        assert (first.seq, first.trial, first.width) == (0, "r", 64)
+        _put_when_matched(b, KEYS.cmd, [VelocityCommand(seq=0, trial="r").encode()])
+        assert [f.seq for f in frames.wait(2)][:2] == [0, 1]  # the next frame only after command 0
+        assert events.wait(1)[0].kind == "reset"
+    finally:
+        stop.set()
+        worker.join(5)
+        frames.sub.undeclare()
+        events.sub.undeclare()
