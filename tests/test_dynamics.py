@@ -6,6 +6,7 @@ import random
 
 import pytest
 
+from common.geometry import tilt_rad
 from services.sim.autopilot import Autopilot, AutopilotGains, VehicleParams
 from services.sim.dynamics import GEAR_HEIGHT_M, Dynamics, DynamicsConfig, bench_physics
 
@@ -39,7 +40,7 @@ def heading_velocity(s: dict) -> tuple[float, float]:
 
 
 def tilt_deg(s: dict) -> float:
-    return math.degrees(math.acos(math.cos(s["roll"]) * math.cos(s["pitch"])))
+    return math.degrees(tilt_rad(s["roll"], s["pitch"]))
 
 
 def land(dyn: Dynamics, vz: float, limit_s: float = 60.0) -> str | None:

@@ -76,6 +76,7 @@ import math
 from enum import StrEnum
 from dataclasses import dataclass
 
+from common.geometry import tilt_rad
 from common.messages import Event, Target, VehicleState, VelocityCommand, box_within_reach
 from common.params import check, param
 from common.trial_gate import TrialGate
@@ -239,8 +240,7 @@ def clip(x: float, lo: float, hi: float) -> float:
 
 def tilt_deg(state: VehicleState) -> float:
     """Angle between the body z axis and the vertical, deg."""
-    c = math.cos(state.roll) * math.cos(state.pitch)
-    return math.degrees(math.acos(clip(c, -1.0, 1.0)))
+    return math.degrees(tilt_rad(state.roll, state.pitch))
 
 
 class Controller:

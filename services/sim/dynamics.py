@@ -76,6 +76,7 @@ from typing import Callable
 
 import jsbsim
 
+from common.geometry import tilt_rad
 from services.sim.autopilot import Autopilot, AutopilotGains, VehicleParams, wrap_pi
 
 log = logging.getLogger("sim.dynamics")
@@ -400,8 +401,7 @@ class Dynamics:
         """Classify the first contact, freeze the simulation and report it."""
         n = self._n
         self.touchdown_vz = -n.vd.get_double_value() * FT_M
-        tilt = math.acos(max(-1.0, min(1.0, math.cos(n.phi.get_double_value())
-                                       * math.cos(n.theta.get_double_value()))))
+        tilt = tilt_rad(n.phi.get_double_value(), n.theta.get_double_value())
         crashed = (abs(self.touchdown_vz) > self.cfg.crash_speed_mps
                    or tilt > math.radians(self.cfg.crash_tilt_deg)
                    or penetration_m > self.cfg.edge_strike_m)
