@@ -6,7 +6,7 @@ spiralling in from 18 m off the pad with a small wobbling tilt (up to 3 deg)
 and a slow yaw, in the trial's weather (camera noise included). Reports the
 median frames/s over ``--repeats`` runs, a table of render time per altitude
 band, and the physics + autopilot real-time factor
-(:func:`services.sim.dynamics.bench_physics`).
+(:func:`bench.physics.bench_physics`).
 
 Both are measured by the wall clock and by this process's CPU time. On an
 idle core they agree; on a shared machine the wall clock counts the time
@@ -38,8 +38,8 @@ import numpy as np  # noqa: E402
 
 from common.messages import WEATHERS  # noqa: E402
 from common.argtypes import non_negative_int, positive_float, positive_int  # noqa: E402
+from bench.physics import bench_physics  # noqa: E402
 from services.sim.camera import WEATHER_PRESETS, CameraModel, Renderer  # noqa: E402
-from services.sim.dynamics import bench_physics  # noqa: E402
 from services.sim.scene import make_scene  # noqa: E402
 
 log = logging.getLogger("bench.sim")

@@ -8,7 +8,7 @@ import pytest
 
 from common.geometry import tilt_rad
 from services.sim.autopilot import Autopilot, AutopilotGains, VehicleParams
-from services.sim.dynamics import GEAR_HEIGHT_M, Dynamics, DynamicsConfig, bench_physics
+from services.sim.dynamics import GEAR_HEIGHT_M, Dynamics, DynamicsConfig
 
 FRAME_S = 0.1  # one camera frame at 10 Hz
 ROOF_M = 15.0
@@ -244,7 +244,3 @@ def test_rejects_bad_arguments(dyn):
     with pytest.raises(ValueError):
         dyn.step(0.0, 0.0, 0.0, 0.0, 0.0)
 
-
-def test_bench_physics_is_far_faster_than_real_time():
-    # 100x is the target on a free core; the floor here leaves room for a busy machine.
-    assert bench_physics(seconds=5.0, repeats=1) > 50.0

@@ -62,15 +62,13 @@ Python callable at every 300 Hz step would cost more than the physics.
 
 Speed: one ``FGFDMExec.run()`` of the F450 costs about 6 us, the Python rate
 loop and mixer about 3 us, the outer loops (every third step) about 5 us: a
-real-time factor of about 340x at 300 Hz on one core (``bench_physics``).
+real-time factor of about 340x at 300 Hz on one core (``python -m bench.physics``).
 JSBSim output goes to ``logging`` (logger ``sim.jsbsim``), not stdout.
 """
 from __future__ import annotations
 
 import logging
 import math
-import statistics
-import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -433,32 +431,3 @@ class Dynamics:
             "agl": z - float(self._ground(x, y)),
             "on_ground": self._on_ground,
         }
-
-
-def bench_physics(seconds: float = 60.0, repeats: int = 3) -> float:
-    """Median real-time factor (sim s per wall s) of physics + autopilot.
-
-    Each repeat flies ``seconds`` of sim time in 0.1 s steps from 100 m: the
-    first half hovering, the second half descending at 1 m/s with a slow yaw.
-    """
-    dyn = Dynamics()
-    factors = []
-    for _ in range(repeats):
-        dyn.reset(0.0, 0.0, 100.0, 0.0, ground_height_fn=lambda x, y: 0.0)
-        frames = int(round(seconds / 0.1))
-        start = time.perf_counter()
-        for i in range(frames):
-            if i < frames // 2:
-                dyn.step(0.0, 0.0, 0.0, 0.0, 0.1)
-            else:
-                dyn.step(0.5, 0.0, -1.0, 0.1, 0.1)
-        factors.append(seconds / (time.perf_counter() - start))
-    rtf = statistics.median(factors)
-    log.info("physics %.0f Hz: real-time factor %.0fx (median of %d)",
-             dyn.cfg.physics_hz, rtf, repeats)
-    return rtf
-
-
-if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO)
-    bench_physics()
