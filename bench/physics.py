@@ -44,16 +44,19 @@ def bench_physics(seconds: float = 60.0, repeats: int = 3) -> float:
     return rtf
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def main(argv=None) -> float:
+    """The command line: run the benchmark, print ``sim_rtf=<n>`` and return the factor."""
     p = argparse.ArgumentParser(prog="python -m bench.physics", description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=positive_float("--seconds"), default=60.0,
                    help="sim seconds per run (default %(default)s)")
     p.add_argument("--repeats", type=positive_int("--repeats"), default=3,
                    help="runs; the median counts (default %(default)s)")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    rtf = bench_physics(a.seconds, a.repeats)
+    print(f"sim_rtf={rtf:.0f}")
+    return rtf
 
 
 if __name__ == "__main__":
-    a = parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    print(f"sim_rtf={bench_physics(a.seconds, a.repeats):.0f}")
+    main()
