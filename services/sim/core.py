@@ -115,8 +115,9 @@ class SimCore:
 
     def state(self) -> VehicleState:
         s = self.dyn.state()
-        return VehicleState(seq=self.seq, t=self.t, trial=self.req.trial, **{k: (bool(v) if k == "on_ground" else float(v))
-                                                                             for k, v in s.items()})
+        return VehicleState(seq=self.seq, t=self.t, trial=self.req.trial, x=s.x_m, y=s.y_m, z=s.z_m,
+                            vx=s.vx_mps, vy=s.vy_mps, vz=s.vz_mps, roll=s.roll_rad, pitch=s.pitch_rad,
+                            yaw=s.yaw_rad, agl=s.agl_m, on_ground=s.on_ground)
 
     def observe(self) -> tuple[VehicleState, Frame]:
         """The state and the camera frame of the current step (seq)."""
@@ -142,16 +143,16 @@ class SimCore:
     def _end(self, kind: str, reason: str) -> Event:
         self.done = True
         s = self.dyn.state()
-        err = math.hypot(s["x"] - self.req.helipad_x, s["y"] - self.req.helipad_y)
-        vz = self.dyn.touchdown_vz if kind != "timeout" else s["vz"]
+        err = math.hypot(s.x_m - self.req.helipad_x, s.y_m - self.req.helipad_y)
+        vz = self.dyn.touchdown_vz if kind != "timeout" else s.vz_mps
         log.info("trial %s: %s at (%.2f, %.2f, %.2f), %.2f m from the pad, t=%.1f s", self.req.trial, kind,
-                 s["x"], s["y"], s["z"], err, self.t)
-        return Event(kind=kind, seq=self.seq, t=self.t, trial=self.req.trial, x=s["x"], y=s["y"], z=s["z"],
+                 s.x_m, s.y_m, s.z_m, err, self.t)
+        return Event(kind=kind, seq=self.seq, t=self.t, trial=self.req.trial, x=s.x_m, y=s.y_m, z=s.z_m,
                      vz=float(vz) if math.isfinite(vz) else 0.0, error_m=err, reason=reason, source="sim")
 
     def reset_event(self) -> Event:
         s = self.dyn.state()
-        return Event(kind="reset", seq=0, t=0.0, trial=self.req.trial, x=s["x"], y=s["y"], z=s["z"], source="sim",
+        return Event(kind="reset", seq=0, t=0.0, trial=self.req.trial, x=s.x_m, y=s.y_m, z=s.z_m, source="sim",
                      reason=f"scene {self.req.scene_seed}")
 
 

@@ -213,6 +213,23 @@ class _Nodes:
         self.propagate = node("simulation/models/FGPropagate/enabled")
 
 
+@dataclass(frozen=True, slots=True)
+class DynamicsState:
+    """The vehicle at one instant, in the world frame of the module docstring."""
+
+    x_m: float           # east
+    y_m: float           # north
+    z_m: float           # up, above the z = 0 ground plane
+    vx_mps: float        # ground velocity east
+    vy_mps: float        # ground velocity north
+    vz_mps: float        # ground velocity up
+    roll_rad: float      # right wing down positive
+    pitch_rad: float     # nose up positive
+    yaw_rad: float       # in [-pi, pi), 0 facing east, CCW positive
+    agl_m: float         # CG above the surface under it
+    on_ground: bool      # the episode's contact happened (state frozen since)
+
+
 class Dynamics:
     """The F450 in JSBSim under velocity-command autopilot, on a rooftop world.
 
@@ -221,18 +238,21 @@ class Dynamics:
     """
 
     def __init__(self, cfg: DynamicsConfig = DynamicsConfig()):
+        # Written so that NaN fails too; an infinite rate would make dt zero.
+        if not (math.isfinite(cfg.physics_hz) and cfg.physics_hz >= 250.0):
+            raise ValueError(f"physics_hz must be a finite rate >= 250 Hz, got {cfg.physics_hz}")
+        if not (math.isfinite(cfg.outer_hz) and cfg.outer_hz > 0.0):
+            raise ValueError(f"outer_hz must be a finite rate > 0 Hz, got {cfg.outer_hz}")
         self.cfg = cfg
         self.dt = 1.0 / cfg.physics_hz
-        if cfg.physics_hz < 250.0 or cfg.outer_hz <= 0.0:
-            raise ValueError("physics_hz must be >= 250 Hz and outer_hz > 0")
         # The outer loops run every `decimation` physics steps (nearest whole number).
         self._decimation = max(1, int(round(cfg.physics_hz / cfg.outer_hz)))
         self._map = _FlatEarth(cfg.ref_lat_deg, cfg.ref_lon_deg)
-        self._fdm, self._n = self._new_fdm()
-        self._fdm.run_ic()  # mass properties are only filled in by RunIC
-        self._vehicle = self._read_vehicle()
-        self._ap = Autopilot(cfg.gains, self._vehicle, math.radians(cfg.max_tilt_deg),
-                             outer_dt_s=self.dt * self._decimation, inner_dt_s=self.dt)
+        # JSBSim and the autopilot come with the first reset: the autopilot needs the
+        # mass and inertia, which JSBSim fills in only on RunIC of a loaded model.
+        self._fdm: jsbsim.FGFDMExec | None = None
+        self._n: _Nodes | None = None
+        self._ap: Autopilot | None = None
         self._ground: Callable[[float, float], float] = lambda x, y: 0.0
         self._terrain_m = 0.0
         self._tick = 0
@@ -251,7 +271,7 @@ class Dynamics:
         return fdm, _Nodes(fdm)
 
     def _read_vehicle(self) -> VehicleParams:
-        """Autopilot constants with mass and inertia taken from the loaded model."""
+        """Autopilot constants with mass and inertia taken from the loaded model (after RunIC)."""
         f = self._fdm
         return VehicleParams(
             mass_kg=f.get_property_value("inertia/mass-slugs") * SLUG_KG,
@@ -288,6 +308,9 @@ class Dynamics:
             raise ValueError(f"start z={z} m is not above the surface ({self._terrain_m} m)")
         self._fdm, self._n = self._new_fdm()
         self._set_initial_conditions(x, y, z, yaw)
+        if self._ap is None:  # the first reset: mass properties of the model just initialised
+            self._ap = Autopilot(self.cfg.gains, self._read_vehicle(), math.radians(self.cfg.max_tilt_deg),
+                                 outer_dt_s=self.dt * self._decimation, inner_dt_s=self.dt)
         self._set_atmosphere(wind_mps, wind_dir_deg, gust_mps, seed)
         self._spin_up()
         self._ap.reset(wrap_pi(yaw))
@@ -412,22 +435,21 @@ class Dynamics:
 
     # -- output ------------------------------------------------------------
 
-    def state(self) -> dict:
-        """Vehicle state: x, y, z (m), vx, vy, vz (m/s), roll, pitch, yaw (rad), agl (m), on_ground.
-
-        Frames as in the module docstring; frozen at the contact once it happened.
-        """
+    def state(self) -> DynamicsState:
+        """The vehicle now (frames as in the module docstring); frozen at the contact once it happened."""
         n = self._n
+        if n is None:
+            raise RuntimeError("Dynamics.state() before the first reset()")
         x, y = self._map.to_xy(n.lat.get_double_value(), n.lon.get_double_value())
         z = n.h.get_double_value()
-        return {
-            "x": x, "y": y, "z": z,
-            "vx": n.ve.get_double_value() * FT_M,
-            "vy": n.vn.get_double_value() * FT_M,
-            "vz": -n.vd.get_double_value() * FT_M,
-            "roll": n.phi.get_double_value(),
-            "pitch": n.theta.get_double_value(),
-            "yaw": wrap_pi(math.pi / 2.0 - n.psi.get_double_value()),
-            "agl": z - float(self._ground(x, y)),
-            "on_ground": self._on_ground,
-        }
+        return DynamicsState(
+            x_m=x, y_m=y, z_m=z,
+            vx_mps=n.ve.get_double_value() * FT_M,
+            vy_mps=n.vn.get_double_value() * FT_M,
+            vz_mps=-n.vd.get_double_value() * FT_M,
+            roll_rad=n.phi.get_double_value(),
+            pitch_rad=n.theta.get_double_value(),
+            yaw_rad=wrap_pi(math.pi / 2.0 - n.psi.get_double_value()),
+            agl_m=z - float(self._ground(x, y)),
+            on_ground=self._on_ground,
+        )
