@@ -57,9 +57,6 @@ class MessageError(ValueError):
         self.reason = reason
 
 
-Box = list  # [u_px, v_px, w_px, h_px] (centre, size) in camera-frame pixels
-
-
 @dataclass
 class Message:
     seq: int = 0
