@@ -143,7 +143,7 @@ def test_handover_altitudes_from_tracks(run):
     agl, expert, handovers = figures.choices_by_altitude(run["rows"], "dual", run["out"])
     assert agl.size == 4 * 20 and set(expert) == {"far", "near"}
     assert len(handovers) == 4 and all(h <= 30 for h in handovers)
-    edges, frac, counts = figures.near_fraction_by_bin(agl, expert)
+    edges, frac, counts = figures.expert_fraction_by_bin(agl, expert, "near")
     assert counts.sum() == agl.size and frac[0] == 1.0 and np.nanmax(frac[-2:]) == 0.0
 
 

@@ -344,12 +344,6 @@ def expert_fraction_by_bin(agl: np.ndarray, expert: np.ndarray, choice: str, bin
     return edges, frac, counts
 
 
-def near_fraction_by_bin(agl: np.ndarray, expert: np.ndarray, bin_m: float = ALT_BIN_M
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Bin edges (m), fraction of frames with "near" chosen per bin, and frames per bin."""
-    return expert_fraction_by_bin(agl, expert, "near", bin_m)
-
-
 def fig_handover(rows: Sequence[dict], model: str = "dual", path: str | Path | None = None,
                  path_for_track: PathForTrack = None) -> Path:
     """Which expert the gate chose against altitude, over all trials of ``model``; returns ``path``.
