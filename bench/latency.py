@@ -1,6 +1,7 @@
 """Latency of the loop in real time, from real-time landings.
 
     python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K] [--pin-experts [split|shared]]
+                            [--record DIR]
 
 Runs the dual stack (router and service processes from compose.yaml) with
 the sim in real-time mode (wall-clock pacing, 10 Hz camera) and one landing
@@ -16,17 +17,22 @@ landings, p50/p95/p99 of:
 - end to end: Frame published -> VelocityCommand of that frame received here;
 
 and the frames each expert never processed. All stamps are this machine's
-wall clock. The last line is ``transport_p99_ms=<n> e2e_p95_ms=<n>``.
+wall clock. The last line is ``transport_p99_ms=<n> e2e_p95_ms=<n>``. With
+``--record DIR`` every landing is flown twice, without and then with
+services.recorder recording it, each variant reported on its own, and the
+last line adds ``e2e_p95_ms_recording=<n> e2e_p95_delta_ms=<n>``.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import sys
 import threading
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 
@@ -188,23 +194,44 @@ def expert_env(pin: str | None, policy: str | None) -> dict:
 
 def main(a) -> int:
     model = ModelConfig("dual")
-    reports, results = [], []
+    variants = ("plain", "recorded") if a.record else ("plain",)
+    reports, results = {v: [] for v in variants}, []
     # In real time a frame an expert skipped never comes: decide after ~one frame period.
     with LandingRunner(model, namespace="bench/latency", extra_env={"FUSION_DEADLINE_S": "0.08"},
                        service_env=expert_env(a.pin_experts, a.expert_policy)) as runner:
         for req in requests(a):
-            probe = Probe(runner, req.trial, a.probe_frames)
-            res = runner.fly(req)
-            time.sleep(0.3)
-            probe.close()
-            reports.append(probe.report())
-            results.append(res)
-            print(f"landing in real time from ({req.x:.1f}, {req.y:.1f}, {req.z:.0f}): {res.outcome} ({res.reason}), "
-                  f"error {res.error_m:.2f} m, {reports[-1]['frames']} frames", flush=True)
-    rep = merge(reports)
+            for variant in variants:  # each start flown once per variant, one after the other
+                if variant == "recorded":  # a trial id of its own: the experts skip seqs not newer than a trial's last
+                    req = dataclasses.replace(req, trial=f"{req.trial}-recorded")
+                probe = Probe(runner, req.trial, a.probe_frames)
+                mcap = a.record / f"{req.trial}.mcap" if variant == "recorded" else None
+                res = runner.fly(req, record_mcap=mcap)
+                time.sleep(0.3)
+                probe.close()
+                reports[variant].append(probe.report())
+                results.append(res)
+                print(f"landing in real time from ({req.x:.1f}, {req.y:.1f}, {req.z:.0f}){' recorded' * bool(mcap)}: "
+                      f"{res.outcome} ({res.reason}), error {res.error_m:.2f} m, {reports[variant][-1]['frames']} frames",
+                      flush=True)
     landed = sum(r.success for r in results)
     print(f"landed {landed} of {len(results)}; mean error of the landings "
           f"{np.mean([r.error_m for r in results if r.success] or [float('nan')]):.2f} m")
+    reps = {v: merge(reports[v]) for v in variants}
+    for v, rep in reps.items():
+        print_report(f"{v} ({'services.recorder writing ' + str(a.record) if v == 'recorded' else 'no recorder'})"
+                     if a.record else None, rep)
+    t99 = reps["plain"]["rows"]["frame transport"].get("p99", float("nan"))
+    e95 = {v: rep["rows"]["end to end"].get("p95", float("nan")) for v, rep in reps.items()}
+    last = f"transport_p99_ms={t99:.2f} e2e_p95_ms={e95['plain']:.2f}"
+    if a.record:
+        last += f" e2e_p95_ms_recording={e95['recorded']:.2f} e2e_p95_delta_ms={e95['recorded'] - e95['plain']:.2f}"
+    print(last)
+    return 0 if landed == len(results) else 1
+
+
+def print_report(title: str | None, rep: dict) -> None:
+    if title:
+        print(title)
     print(f"{'hop':>20} {'n':>6} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8}")
     for name, r in rep["rows"].items():
         if r["n"]:
@@ -212,10 +239,6 @@ def main(a) -> int:
     for e in EXPERTS:
         print(f"{e} expert: {rep['dropped'][e]} of {rep['frames']} frames not processed, "
               f"at most {rep['max_gap'][e]} in a row")
-    t99 = rep["rows"]["frame transport"].get("p99", float("nan"))
-    e95 = rep["rows"]["end to end"].get("p95", float("nan"))
-    print(f"transport_p99_ms={t99:.2f} e2e_p95_ms={e95:.2f}")
-    return 0 if landed == len(results) else 1
 
 
 def parse_args(argv=None):
@@ -232,7 +255,13 @@ def parse_args(argv=None):
                    help="also receive every frame here and report its transport to this process (adds load)")
     p.add_argument("--paper-starts", type=positive_int("--paper-starts"), default=None, metavar="K",
                    help="fly the first K starts of the paper's protocol (seed 0) instead of --start")
-    return p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="fly every landing twice, without and with services.recorder writing DIR/<trial>-recorded.mcap, "
+                        "and report both (the recorder's overhead)")
+    a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    if a.record is not None and a.record.exists() and not a.record.is_dir():
+        p.error(f"--record: {str(a.record)!r} is a file; give a directory for the recordings")
+    return a
 
 
 if __name__ == "__main__":

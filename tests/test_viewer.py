@@ -62,7 +62,7 @@ def chromium_path() -> str:
 class Browser:
     """Headless Chromium, driven over the DevTools protocol."""
 
-    def __init__(self, tmp: Path, width: int = 1280, height: int = 860):
+    def __init__(self, tmp: Path, width: int = 1280, height: int = 780):
         port = free_port()
         self.log = tmp / "chromium.log"
         self.proc = subprocess.Popen(
@@ -87,6 +87,8 @@ class Browser:
         self.errors: list[str] = []
         for method in ("Runtime.enable", "Log.enable", "Page.enable"):
             self.call(method)
+        # The page's own size, whatever the window's decorations take.
+        self.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
 
     def call(self, method: str, **params) -> dict:
         i = next(self._ids)

@@ -23,11 +23,10 @@ from pathlib import Path
 
 import zenoh
 
-from common.argtypes import number, one_of
+from common.argtypes import floats, join_negative_values, number, one_of
 from common.keys import Keys
 from common.service import payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
-from common.argtypes import floats, join_negative_values
 from services.recorder.core import IMAGE_FORMATS, Pad, RecorderConfig, RecorderCore
 from services.recorder.mcap_file import COMPRESSIONS, McapSink
 
@@ -134,9 +133,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "JPEG (env RECORDER_IMAGE; default %(default)s)")
     g.add_argument("--jpeg-quality", type=number("--jpeg-quality (or env RECORDER_JPEG_QUALITY)", int, 1, 100),
                    default=env("RECORDER_JPEG_QUALITY", "90"), help="1..100 (env RECORDER_JPEG_QUALITY; default %(default)s)")
+    # The sim's frames carry sensor noise: lz4 saves 1.6 % of a raw frame for 2.6 ms, zstd 29 % for 14 ms.
     g.add_argument("--compression", type=one_of(tuple(COMPRESSIONS), "--compression (or env RECORDER_COMPRESSION)"),
-                   default=env("RECORDER_COMPRESSION", "lz4"), metavar="{" + ",".join(COMPRESSIONS) + "}",
-                   help="chunk compression (env RECORDER_COMPRESSION; default %(default)s)")
+                   default=env("RECORDER_COMPRESSION", "none"), metavar="{" + ",".join(COMPRESSIONS) + "}",
+                   help="chunk compression (env RECORDER_COMPRESSION; default %(default)s: rendered frames hardly "
+                        "compress)")
+    g.add_argument("--nice", type=number("--nice (or env RECORDER_NICE)", int, 0, 19), default=env("RECORDER_NICE", "10"),
+                   help="niceness added at start, 0..19: the loop's light services preempt the recorder, which "
+                        "shares the CPU with the (equally niced) experts; its queue absorbs the wait "
+                        "(env RECORDER_NICE; default %(default)s)")
     g.add_argument("--chunk-kb", type=number("--chunk-kb (or env RECORDER_CHUNK_KB)", int, 16, 65536),
                    default=env("RECORDER_CHUNK_KB", "1024"),
                    help="chunk size before compression, KiB, 16..65536 (env RECORDER_CHUNK_KB; default %(default)s)")
@@ -162,7 +167,16 @@ def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     keys = keys_from_args(args)
     cfg = RecorderConfig(image=args.image, jpeg_quality=args.jpeg_quality, pad=pad_of(args))
     stop = stop if stop is not None else stop_on_signals()
-    with open_session(config_from_args(args), stop) as session:
+    if args.nice:
+        os.nice(args.nice)  # before Zenoh starts its threads, which inherit it
+    try:
+        session = open_session(config_from_args(args), stop)
+    except zenoh.ZError:
+        if not stop.is_set():
+            raise
+        log.info("recorder stopped before a router answered: nothing recorded")
+        return 0
+    with session:
         svc = RecorderService(session, keys, RecorderCore(keys, cfg), args.queue)
         meta = {"namespace": keys.ns, "image": cfg.image, "started_ns": str(time.time_ns())}
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,14 +1,13 @@
 """The recorder as a child process of a harness (experiments.runner, bench.latency).
 
 :class:`RecorderProcess` starts ``python -m services.recorder`` on a running
-stack's router, waits until it records (its subscription reached the
-router), and stops it with SIGTERM so that the file is finished.
+stack's router (through :func:`common.supervisor.start_child`: its own
+process group, SIGTERM if the starting thread dies), waits until it records
+(its subscription reached the router), and stops it with SIGTERM so that
+the file is finished.
 """
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -16,15 +15,15 @@ from collections import deque
 from pathlib import Path
 from typing import Callable
 
-from common.launch import _die_with_parent
 from common.session import DEFAULT_CONNECT
+from common.supervisor import start_child
 
 ROOT = Path(__file__).resolve().parents[2]
 # The recorder's login at a router with access control: DEMO credentials, the
 # same as zenoh/users.txt, which a deployment replaces (docs/security.md).
 LOGIN = {"ZENOH_USER": "recorder", "ZENOH_PASSWORD": "demo-recorder-change-me"}
 READY_S = 30.0  # start-up: imports, the session, one round trip, s
-GRACE_S = 20.0  # SIGTERM -> SIGKILL: time to write the summary of a long recording, s
+GRACE_S = 20.0  # SIGTERM -> SIGKILL: time to write out the queue and the summary, s
 
 
 class RecorderProcess:
@@ -42,42 +41,29 @@ class RecorderProcess:
                 "--connect", endpoint, f"--helipad={helipad[0]},{helipad[1]}", *extra_args]
         if scene_seed is not None:
             argv += ["--scene-seed", str(scene_seed)]
-        self._sink = log_sink or (lambda line: None)
+        self._log = log_sink or (lambda line: None)
         self._ready = threading.Event()
         self._tail: deque[str] = deque(maxlen=5)  # the last lines, for the error of a failed start
-        self.proc = subprocess.Popen(argv, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1", **LOGIN},
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     start_new_session=True,
-                                     preexec_fn=_die_with_parent)  # a killed harness leaves no recorder behind
-        self._reader = threading.Thread(target=self._pump, name="recorder-log", daemon=True)
-        self._reader.start()
+        self.child = start_child(argv, name="recorder", cwd=ROOT, env=LOGIN,
+                                 sink=self._line)
         deadline = time.monotonic() + READY_S
         while not self._ready.wait(0.1):
-            if self.proc.poll() is not None or time.monotonic() > deadline:
+            if self.child.exited() or time.monotonic() > deadline:
                 self.stop()
-                raise RuntimeError(f"recorder for {self.out} not recording (exit code {self.proc.returncode}): "
+                raise RuntimeError(f"recorder for {self.out} not recording (exit code {self.child.returncode}): "
                                    + " | ".join(self._tail))
 
-    def _pump(self) -> None:
-        with self.proc.stdout as stream:
-            for raw in iter(stream.readline, b""):
-                line = raw.decode("utf-8", "replace").rstrip()
-                if " recording " in line:
-                    self._ready.set()
-                self._tail.append(line)
-                self._sink(line)
+    def _line(self, name: str, line: str) -> None:
+        if " recording " in line:
+            self._ready.set()
+        self._tail.append(line)
+        self._log(line)
 
     def stop(self) -> int:
         """SIGTERM (the file is finished), SIGKILL after :data:`GRACE_S`; returns the exit code."""
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=GRACE_S)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
-        self._reader.join(timeout=5)
-        return self.proc.returncode
+        code = self.child.stop(GRACE_S)
+        self.child.join_reader()
+        return code
 
     def __enter__(self):
         return self

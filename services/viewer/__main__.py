@@ -21,11 +21,12 @@ import threading
 import time
 from pathlib import Path
 
-from common.argtypes import number
+import zenoh
+
+from common.argtypes import join_negative_values, number
 from common.keys import Keys
 from common.service import Inbox, payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
-from common.argtypes import join_negative_values
 from services.recorder.__main__ import add_pad_args, pad_of
 from services.recorder.core import message_types
 from services.recorder.mcap_file import read_messages, recorded_namespace
@@ -127,6 +128,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return parse_checked(build_parser(), config_from, argv)
 
 
+def serve_live(svc: ViewerService, args: argparse.Namespace, keys: Keys, stop: threading.Event) -> None:
+    """Feed ``svc`` from ``{ns}/**`` until ``stop`` (also when it comes before a router answered)."""
+    try:
+        session = open_session(config_from_args(args), stop)
+    except zenoh.ZError:
+        if not stop.is_set():
+            raise
+        return
+    with session:
+        sub = session.declare_subscriber(keys.everything, svc.on_sample)
+        token = session.liveliness().declare_token(keys.alive("viewer"))
+        stop.wait()
+        sub.undeclare()
+        token.undeclare()
+
+
 def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     stop = stop if stop is not None else stop_on_signals()
     pad = pad_of(args)
@@ -145,12 +162,7 @@ def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
             svc.play(args.recording, args.speed, stop)
             stop.wait()
         else:
-            with open_session(config_from_args(args), stop) as session:
-                sub = session.declare_subscriber(keys.everything, svc.on_sample)
-                token = session.liveliness().declare_token(keys.alive("viewer"))
-                stop.wait()
-                sub.undeclare()
-                token.undeclare()
+            serve_live(svc, args, keys, stop)
     finally:
         svc.feed.close()
     log.info("viewer stopped: %s", svc.summary())
