@@ -1,12 +1,12 @@
 # Two commands do everything from a fresh clone:
 #   make run    set up .venv, install the pinned dependencies, run the main job
-#   make test   same set-up, run the test suite
+#   make test   same set-up, run the test suite (make test-fast: the unit lane alone)
 PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: run test setup clean bench
+.PHONY: run test test-fast setup clean bench
 
 setup: $(STAMP)
 
@@ -23,6 +23,10 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest tests
+
+# The unit lane only (pure cores, in-process shells; no router, no processes): about a minute.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest tests/unit -m unit
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.sim

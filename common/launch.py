@@ -73,18 +73,6 @@ ROUTER_READY_S = 20.0      # how long the router may take to accept TCP, s
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
-def _die_with_parent() -> None:
-    """Deprecated ``preexec_fn`` kept for services/recorder/process.py until it
-    starts its child with :func:`common.supervisor.start_child` (which sets the
-    parent-death signal without ctypes in ``preexec_fn``). Not used here."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
 class Stack:
     """The services of a compose file, run as supervised local processes.
 

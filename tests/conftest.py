@@ -1,4 +1,11 @@
-"""Shared fixtures: a real Zenoh router on a free port and a client session to it.
+"""Shared fixtures: a real Zenoh router on a free port and a client session to it; the test lanes.
+
+Tests live in three lanes, by directory: ``tests/unit`` (marked ``unit``:
+pure cores and in-process shells, no router, no processes; ``make test-fast``,
+about a minute), ``tests/training`` (marked ``training``: no processes either,
+but CPU-heavy: rendered datasets, training smoke runs, the shipped weights on
+live frames) and ``tests/live`` (marked ``live``: real routers and service
+processes). ``make test`` runs all three.
 
 ``router`` starts ``python -m common.router --listen tcp/127.0.0.1:<free port>``
 as a child process in its own process group, waits until the port accepts
@@ -29,6 +36,7 @@ from common.launch import free_port
 from common.session import make_config, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
+LANES = ("unit", "training", "live")
 ROUTER_READY_S = 20.0  # start-up of a router on two busy cores, with margin
 GRACE_S = 5.0  # SIGTERM -> SIGKILL at teardown
 
@@ -117,3 +125,23 @@ class Lines:
                     return
             time.sleep(0.02)
         raise AssertionError(f"{line!r} not seen; got {self.lines}")
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Mark every test with its lane, from the directory it lives in."""
+    for item in items:
+        lane = Path(item.fspath).resolve().parent.name
+        if lane in LANES:
+            item.add_marker(getattr(pytest.mark, lane))
+
+
+@pytest.fixture(autouse=True)
+def no_processes_outside_live(request, monkeypatch):
+    """In the unit and training lanes a test that starts a process fails at once (it belongs in tests/live);
+    Zenoh peer sessions inside the test process are allowed (tests/unit/test_shells.py)."""
+    if Path(request.node.fspath).resolve().parent.name not in ("unit", "training"):
+        return
+
+    def refuse(self, args, *a, **kw):
+        raise AssertionError(f"a {request.node.nodeid} test started a process ({args!r}): it belongs in tests/live")
+    monkeypatch.setattr(subprocess.Popen, "__init__", refuse)

@@ -29,7 +29,7 @@ from experiments.training.make_dataset import TRIAL_SEEDS_END
 from services.sim.camera import CameraModel, Renderer
 from services.sim.scene import make_scene
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 WEIGHTS = {"far": ROOT / "weights" / "far.pt", "near": ROOT / "weights" / "near.pt"}
 MAX_FILE_BYTES = 10 * 1024 * 1024
 MIN_IOU = 0.7

@@ -15,7 +15,7 @@ import pytest
 
 from common.compose import ComposeError, build_specs, compose_env, load_compose
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ROUTER = """
 services:
   router:

@@ -35,7 +35,7 @@ from common.launch import (ComposeError, RestartPolicy, Stack, build_specs, free
 from common.session import DEMO_HARNESS_PASSWORD, HARNESS_USER, harness_login, make_config, open_session
 from tests.conftest import Lines
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "compose.yaml"
 # The light service the live tests run: no torch, no JSBSim.
 LIGHT = "fusion"

@@ -204,7 +204,7 @@ N_FUZZ_FRAMES = 300
 
 def fuzz_loads(keys: Keys, seed: int) -> dict[str, tuple[type, list[bytes]]]:
     """Mutated and random payloads for every key the recorder (and the viewer) reads."""
-    from tests import test_fuzz_services as fz
+    from tests.live import test_fuzz_services as fz
 
     r = fz.Draws(np.random.default_rng([fz.SEED, seed]))
     makers = {Frame: (fz.frame_bases(), fz.frame_faults), VehicleState: (fz.state_bases(), fz.state_faults),
@@ -223,7 +223,7 @@ def fuzz_loads(keys: Keys, seed: int) -> dict[str, tuple[type, list[bytes]]]:
 
 def flood(client, loads: dict) -> dict[str, int]:
     """Publish every load (BLOCK: all delivered); returns the payloads per key that do not decode."""
-    from tests.test_fuzz_services import decodes
+    from tests.live.test_fuzz_services import decodes
 
     pubs = {key: client.declare_publisher(key, congestion_control=BLOCK) for key in loads}
     for key, (_, payloads) in loads.items():

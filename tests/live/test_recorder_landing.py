@@ -33,8 +33,8 @@ from experiments.landing.runner import LandingRunner, ModelConfig
 from services.recorder.core import IMAGE, annotations_topic
 from services.recorder.mcap_file import read_messages
 from tests.conftest import ROOT, stop_process
-from tests.test_recorder import _annotations
-from tests.test_viewer import Browser, camera_shows_a_picture, start_viewer, stop_viewer
+from tests.live.test_recorder import _annotations
+from tests.live.test_viewer import Browser, camera_shows_a_picture, start_viewer, stop_viewer
 
 NS = "test/recorded"
 START = (-70.0, 65.0, 40.0)

@@ -61,6 +61,13 @@ class Inbox:
         return self.items
 
 
+def _eventually(pred) -> bool:
+    deadline = time.monotonic() + WAIT_S
+    while not pred() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return pred()
+
+
 def _put_when_matched(session, key: str, payloads: list[bytes]) -> None:
     pub = session.declare_publisher(key)
     deadline = time.monotonic() + WAIT_S
@@ -83,7 +90,7 @@ def test_fusion_shell_pairs_both_experts_into_one_target_and_drops_a_mislabelled
         _put_when_matched(b, KEYS.detections("near"), [near.encode()])
         got = targets.wait(1, tick=svc.poll)
         assert len(got) == 1 and got[0].seq == 0 and got[0].expert == "far" and got[0].raw_box[0] == 230.0
-        assert svc.inbox.by_key[KEYS.detections("far")] == 1  # the mislabelled one
+        assert _eventually(lambda: svc.inbox.by_key[KEYS.detections("far")] == 1)  # the mislabelled one
     finally:
         targets.sub.undeclare()
         svc.close()
@@ -99,9 +106,8 @@ def test_controller_shell_answers_a_target_with_a_command_of_its_seq(peers):
                         box=[200.0, 224.0, 30.0, 30.0], conf=0.9, valid=True)
         _put_when_matched(b, KEYS.target, [target.encode(), target.encode()])  # the repeat is not answered
         got = cmds.wait(1)
-        time.sleep(0.2)
+        assert _eventually(lambda: svc.core.counts["duplicate"] == 1)
         assert [(c.seq, c.trial, c.phase) for c in got] == [(4, "c", "acquire")]
-        assert svc.core.counts["duplicate"] == 1
     finally:
         cmds.sub.undeclare()
         svc.close()
@@ -128,7 +134,9 @@ def test_expert_shell_answers_the_newest_frame_with_its_seq_and_drops_a_bad_one(
         img = np.zeros((48, 64, 3), np.uint8)
         img[30, 10] = 255
         good = Frame.from_image(img, seq=3, t=0.3, trial="e", fx=32.0, fy=32.0, cx=32.0, cy=24.0)
-        _put_when_matched(b, KEYS.camera_frame, [b"not msgpack", good.encode()])
+        _put_when_matched(b, KEYS.camera_frame, [b"not msgpack"])
+        assert _eventually(lambda: node.inbox.dropped == 1)  # one slot: the next frame would overwrite it
+        _put_when_matched(b, KEYS.camera_frame, [good.encode()])
         got = dets.wait(1)
         assert len(got) == 1 and got[0].seq == 3 and got[0].boxes[0][:2] == [10.0, 30.0] and got[0].fx == 32.0
         assert node.inbox.dropped == 1
