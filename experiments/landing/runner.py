@@ -30,6 +30,7 @@ log = logging.getLogger("runner")
 
 MODELS = MODES  # fusion's modes are the models a trial compares
 TERMINAL = ("touchdown", "crash", "timeout", "abort")
+SETTLE_S = 2.0  # after the terminal Event, how long the last frame's state and command may still take, s
 RECORD_LINGER_S = 0.5  # after a recorded trial's end, so that its last messages reach the recorder too, s
 SERVICES = {"dual": ["sim", "far_expert", "near_expert", "fusion", "controller"],
             "near": ["sim", "near_expert", "fusion", "controller"],
@@ -80,6 +81,7 @@ class _Recorder:
         self.by_seq: dict[int, VehicleState] = {}
         self.expert_by_seq: dict[int, str] = {}
         self.phase = ""
+        self.last_cmd_seq = self.last_target_seq = -1  # the newest command's and Target's seq
         self.result_event: Event | None = None
         self.r_track, self.r_phases, self.r_events, self.selections = [], [], [], {}
 
@@ -96,14 +98,31 @@ class _Recorder:
     def on_target(self, tg: Target) -> None:
         if tg.trial == self.trial:
             with self.lock:
+                self.last_target_seq = max(self.last_target_seq, tg.seq)
                 self.expert_by_seq[tg.seq] = tg.expert
                 self.selections[tg.expert] = self.selections.get(tg.expert, 0) + 1
 
     def on_cmd(self, cmd: VelocityCommand) -> None:
-        if cmd.trial == self.trial and cmd.phase != self.phase:
-            with self.lock:
+        if cmd.trial != self.trial:
+            return
+        with self.lock:
+            self.last_cmd_seq = max(self.last_cmd_seq, cmd.seq)
+            if cmd.phase != self.phase:
                 self.phase = cmd.phase
                 self.r_phases.append([round(cmd.t, 2), cmd.phase])
+
+    def settled(self) -> bool:
+        """Whether the messages of the trial's last frame are in. For the controller's abort (of frame k) that
+        is the sim's state k, fusion's Target k and the controller's command k: each comes from its own
+        publisher, so under load the Event may overtake them (seen as a missing last frame, phase or choice
+        in 3 of 30 rows). A sim Event is
+        the sim's own last word (its seq is the step after the last frame): nothing to wait for."""
+        with self.lock:
+            ev = self.result_event
+            if ev is None:
+                return False
+            return ev.source != "controller" or (ev.seq in self.by_seq and self.last_cmd_seq >= ev.seq
+                                                 and self.last_target_seq >= ev.seq)
 
     def on_event(self, ev: Event) -> None:
         if ev.trial != self.trial:
@@ -262,6 +281,9 @@ class LandingRunner:
             if not reply.ok:
                 raise ValueError(reply.error)
             finished = rec.done.wait(wall_timeout_s)
+            settle_until = time.monotonic() + SETTLE_S
+            while finished and not rec.settled() and time.monotonic() < settle_until:
+                time.sleep(0.01)
         finally:
             if mcap is not None:
                 time.sleep(RECORD_LINGER_S)

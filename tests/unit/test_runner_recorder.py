@@ -31,3 +31,21 @@ def test_other_trials_states_are_ignored():
     rec = _Recorder("t")
     rec.on_state(VehicleState(seq=0, trial="other", z=9.0))
     assert rec.last_state is None and rec.r_track == []
+
+
+def test_a_controller_abort_settles_only_once_its_frame_and_command_are_in():
+    from common.messages import Event, Target, VehicleState, VelocityCommand
+    from experiments.landing.runner import _Recorder
+
+    rec = _Recorder("t")
+    rec.on_event(Event(kind="abort", seq=5, trial="t", source="controller"))  # overtook its frame's messages
+    assert rec.done.is_set() and not rec.settled()
+    rec.on_state(VehicleState(seq=5, trial="t"))
+    assert not rec.settled()
+    rec.on_cmd(VelocityCommand(seq=5, trial="t", phase="abort"))
+    assert not rec.settled()
+    rec.on_target(Target(seq=5, trial="t"))
+    assert rec.settled() and rec.r_phases[-1][1] == "abort" and len(rec.r_track) == 1
+    sim = _Recorder("u")
+    sim.on_event(Event(kind="touchdown", seq=9, trial="u", source="sim"))
+    assert sim.settled()  # the sim's own Event: nothing to wait for
