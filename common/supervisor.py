@@ -511,9 +511,10 @@ class Supervisor:
         no sooner than ``hold_s`` from now."""
         with self._lock:
             p = self._process(name)
+            # Before the kill: the monitor may see the exit before kill() returns, and must already see the hold.
+            p.hold_until = time.monotonic() + hold_s
             if p.child is not None:
                 p.child.kill()
-            p.hold_until = time.monotonic() + hold_s
 
     def restart(self, name: str) -> None:
         """Stop a process gracefully and have it started again at once (not a crash)."""

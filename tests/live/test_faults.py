@@ -146,7 +146,7 @@ def test_far_expert_killed_low_near_expert_lands_and_far_rejoins(lockstep):
         watch.wait_agl_below(18.0)
         lockstep.stack.kill("far_expert")
         t_kill = time.monotonic()
-        back_s = wait_alive(lockstep, ["far_expert"], 30.0)
+        back_s = wait_alive(lockstep, ["far_expert"], 120.0)  # torch and the weights: 10 s idle, far more on a busy host
         t_token = time.monotonic()
         while not [t for t in list(watch.detections) if t > t_token] and time.monotonic() - t_token < 10:
             time.sleep(0.02)
@@ -170,7 +170,7 @@ def test_far_expert_killed_high_vehicle_holds_then_reacquires(lockstep):
         while (st := watch.latest()) is None or st.t < 1.0:
             time.sleep(0.02)
         lockstep.stack.kill("far_expert", hold_s=4.0)
-        wait_alive(lockstep, ["far_expert"], 40.0)
+        wait_alive(lockstep, ["far_expert"], 120.0)
         with watch.lock:
             t_back = watch.states[-1][1].t
         return st, t_back
