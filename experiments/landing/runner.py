@@ -98,6 +98,9 @@ class _Recorder:
     def on_target(self, tg: Target) -> None:
         if tg.trial == self.trial:
             with self.lock:
+                end = self.result_event
+                if end is not None and tg.seq > end.seq:
+                    return  # after a controller's abort fusion decides on: not part of the trial
                 self.last_target_seq = max(self.last_target_seq, tg.seq)
                 self.expert_by_seq[tg.seq] = tg.expert
                 self.selections[tg.expert] = self.selections.get(tg.expert, 0) + 1
@@ -106,6 +109,9 @@ class _Recorder:
         if cmd.trial != self.trial:
             return
         with self.lock:
+            end = self.result_event
+            if end is not None and cmd.seq > end.seq:
+                return
             self.last_cmd_seq = max(self.last_cmd_seq, cmd.seq)
             if cmd.phase != self.phase:
                 self.phase = cmd.phase

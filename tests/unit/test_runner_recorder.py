@@ -46,6 +46,8 @@ def test_a_controller_abort_settles_only_once_its_frame_and_command_are_in():
     assert not rec.settled()
     rec.on_target(Target(seq=5, trial="t"))
     assert rec.settled() and rec.r_phases[-1][1] == "abort" and len(rec.r_track) == 1
+    rec.on_target(Target(seq=6, trial="t"))  # fusion decides on after the abort: not part of the trial
+    assert sum(rec.selections.values()) == 1
     sim = _Recorder("u")
     sim.on_event(Event(kind="touchdown", seq=9, trial="u", source="sim"))
     assert sim.settled()  # the sim's own Event: nothing to wait for
