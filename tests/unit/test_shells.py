@@ -69,31 +69,45 @@ def _eventually(pred) -> bool:
 
 
 def _put_when_matched(session, key: str, payloads: list[bytes]) -> None:
-    pub = session.declare_publisher(key)
+    _put_all_when_matched(session, {key: payloads})
+
+
+def _put_all_when_matched(session, by_key: dict[str, list[bytes]]) -> None:
+    """Publish on every key once each has a subscriber (so no put waits on another key's matching)."""
+    pubs = {key: session.declare_publisher(key) for key in by_key}
     deadline = time.monotonic() + WAIT_S
-    while not pub.matching_status.matching and time.monotonic() < deadline:
+    while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < deadline:
         time.sleep(0.01)
-    for p in payloads:
-        pub.put(p)
-    pub.undeclare()
+    for key, payloads in by_key.items():
+        for p in payloads:
+            pubs[key].put(p)
+    for p in pubs.values():
+        p.undeclare()
 
 
 def test_fusion_shell_pairs_both_experts_into_one_target_and_drops_a_mislabelled_one(peers):
     a, b = peers
-    svc = FusionService(a, KEYS, FusionConfig())
+    # Both experts alive (their liveliness tokens), so the frame waits for both; pairing waits longer than
+    # the test does, so a slow machine cannot turn this into a one-expert frame.
+    tokens = [b.liveliness().declare_token(KEYS.alive(f"{e}_expert")) for e in ("far", "near")]
+    svc = FusionService(a, KEYS, FusionConfig(deadline_s=2 * WAIT_S))
     targets = Inbox(b, KEYS.target, Target)
     try:
+        assert _eventually(lambda: svc.core.expected == {"far", "near"})
         far = Detections(seq=0, t=0.0, trial="s", expert="far", boxes=[[230.0, 224.0, 20.0, 20.0, 0.9]])
         near = Detections(seq=0, t=0.0, trial="s", expert="near", boxes=[[300.0, 224.0, 40.0, 40.0, 0.8]])
         liar = Detections(seq=1, t=0.1, trial="s", expert="near", boxes=[])
-        _put_when_matched(b, KEYS.detections("far"), [far.encode(), liar.encode()])  # near's boxes on far's key
-        _put_when_matched(b, KEYS.detections("near"), [near.encode()])
+        _put_all_when_matched(b, {KEYS.detections("far"): [far.encode(), liar.encode()],  # near's on far's key
+                                  KEYS.detections("near"): [near.encode()]})
         got = targets.wait(1, tick=svc.poll)
         assert len(got) == 1 and got[0].seq == 0 and got[0].expert == "far" and got[0].raw_box[0] == 230.0
+        assert got[0].distances_px == {"far": 6.0, "near": 76.0}  # both experts' boxes were gated
         assert _eventually(lambda: svc.inbox.by_key[KEYS.detections("far")] == 1)  # the mislabelled one
     finally:
         targets.sub.undeclare()
         svc.close()
+        for t in tokens:
+            t.undeclare()
 
 
 def test_controller_shell_answers_a_target_with_a_command_of_its_seq(peers):
