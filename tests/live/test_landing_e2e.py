@@ -43,7 +43,7 @@ TIME_LIMIT_S = 90.0  # simulated seconds per trial: a 15-85 m descent, or the lo
 TRIAL_WALL_S = 300.0  # wall-clock bound on one lock-step trial on two busy cores
 REPLAY_WALL_S = 240.0  # wall-clock bound on one in-process flight
 MOVED_PAD = (-60.0, 95.0)
-REPLAY_OFFSET = (4.0, -3.0, 42.0)  # start relative to the pad (x, y) and absolute z, m
+REPLAY_OFFSET = (4.0, -3.0, 36.0)  # start relative to the pad (x, y) and absolute z (19 m over the roof), m
 
 
 def _request(trial: str, start, pad=PAD) -> ResetRequest:

@@ -38,7 +38,9 @@ KILL_WAIT_S = 300.0  # wall bound until the first of two trials is written
 BAD_OPTION_S = 10.0  # a rejected option returns within this
 SAME = ("start", "outcome", "success", "touchdown", "error_m", "touchdown_vz", "sim_time_s", "frames", "selections",
         "phases", "events", "stat_error_m")  # what a trial's result is; wall times are not
-COMMON = ["--trials", "1", "--z0", "40", "--x0", "-82,-78", "--y0", "73,77", "--time-limit-s", "60"]
+# 14 m over the pad's roof (scene 0: 26 m): dual lands in about 20 s of flight; a model that loses the pad
+# (far, low down) flies until the limit, so the limit is what this test's run costs.
+COMMON = ["--trials", "1", "--z0", "40", "--x0", "-82,-78", "--y0", "73,77", "--time-limit-s", "35"]
 
 
 def harness_env(tag: str) -> dict[str, str]:
