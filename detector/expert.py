@@ -19,19 +19,22 @@ import os
 import warnings
 from dataclasses import asdict, fields, replace
 
-import cv2
 import numpy as np
 import torch
 
+from detector.errors import WeightsError
+from detector.inference import EXPERT_INPUT_SIZE, resize, scale_boxes, validate_frame
 from detector.model import Detector, DetectorConfig, build_model, fuse_for_inference
 from detector.postprocess import postprocess
+
+__all__ = ["EXPERT_INPUT_SIZE", "FRAME_SIZE", "Expert", "WeightsError", "default_config", "load_weights",
+           "preprocess", "save_weights", "scale_boxes", "validate_frame"]
 
 log = logging.getLogger(__name__)
 
 WEIGHTS_FORMAT = "dual-expert-landing/detector"
 WEIGHTS_VERSION = 1
 FRAME_SIZE = 448  # default camera frame side, px
-EXPERT_INPUT_SIZE = {"near": 512, "far": 832}  # network input side per expert, px
 
 # Chosen for the per-frame budget on one CPU thread (near <= 30 ms, far <= 80 ms,
 # see bench/detector.py): YOLOv8 layout at width 0.125 with slim head branches;
@@ -40,10 +43,6 @@ _DEFAULT_CONFIGS = {
     "near": DetectorConfig(width_multiple=0.125, depth_multiple=0.33, box_channels=32, cls_channels=32),
     "far": DetectorConfig(width_multiple=0.125, depth_multiple=0.33, box_channels=48, cls_channels=32),
 }
-
-
-class WeightsError(ValueError):
-    """A weights file is missing, unreadable, of another format, or does not fit the architecture."""
 
 
 def default_config(expert: str) -> DetectorConfig:
@@ -167,18 +166,6 @@ def _load_state(path, model: Detector, state) -> None:
 # --------------------------------------------------------------------------- inference
 
 
-def validate_frame(image_rgb) -> None:
-    """Raise ValueError unless ``image_rgb`` is a non-empty HxWx3 uint8 array."""
-    if not isinstance(image_rgb, np.ndarray):
-        raise ValueError(f"image must be a numpy array, got {type(image_rgb).__name__}")
-    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
-        raise ValueError(f"image must have shape (H, W, 3), got {image_rgb.shape}")
-    if image_rgb.dtype != np.uint8:
-        raise ValueError(f"image must be uint8, got {image_rgb.dtype}")
-    if image_rgb.shape[0] == 0 or image_rgb.shape[1] == 0:
-        raise ValueError(f"image is empty: shape {image_rgb.shape}")
-
-
 def preprocess(image_rgb: np.ndarray, input_size: int) -> torch.Tensor:
     """Camera frame -> network input; the same for training data and inference.
 
@@ -190,7 +177,7 @@ def preprocess(image_rgb: np.ndarray, input_size: int) -> torch.Tensor:
         without keeping the aspect ratio. Its memory is NHWC (channels_last),
         which the fused model runs fastest on; values are independent of layout.
     """
-    resized = cv2.resize(image_rgb, (input_size, input_size), interpolation=cv2.INTER_LINEAR)
+    resized = resize(image_rgb, input_size)
     # HWC -> CHW as a view keeps NHWC memory: no copy besides the float conversion.
     return torch.from_numpy(resized).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
 
@@ -210,6 +197,8 @@ class Expert:
         model: a Detector to use instead of a file; it is copied, fused and put in eval.
         cfg: architecture for a random model; defaults to ``DetectorConfig()``.
     """
+
+    backend = "torch"  # what runs the network (detector.backends has the others)
 
     def __init__(
         self,
@@ -281,11 +270,3 @@ def frozen(model: Detector, input_size: int):
     except Exception as exc:  # noqa: BLE001 - eager is always correct, only slower
         log.warning("could not trace the detector (%s); running it eagerly", _one_line(exc))
         return model
-
-
-def scale_boxes(boxes: np.ndarray, input_size: int, frame_hw: tuple[int, int]) -> np.ndarray:
-    """``(N, 5)`` [u, v, w, h, conf] from network-input px to frame px (in place, returned)."""
-    sy, sx = frame_hw[0] / input_size, frame_hw[1] / input_size
-    boxes[:, [0, 2]] *= sx
-    boxes[:, [1, 3]] *= sy
-    return boxes

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-STRIDES = (8, 16, 32)  # px of input per head cell, finest level first
+from detector.inference import STRIDES  # px of input per head cell, finest level first (one definition)
 # YOLOv8 channel widths (stem, P2, P3, P4, P5) and block repeats before scaling.
 _BASE_CHANNELS = (64, 128, 256, 512, 1024)
 _BASE_REPEATS = (3, 6, 6, 3)
