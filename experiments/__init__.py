@@ -1,6 +1,7 @@
 """The project's experiments, in three kinds:
 
-- :mod:`experiments.training` — the experts: datasets, training, hard negatives, COCO metrics, live IoU, model card;
+- :mod:`experiments.training` — the experts: datasets, training, hard negatives, COCO metrics, live IoU, model card,
+  the ONNX export;
 - :mod:`experiments.landing` — landings through the real stack: the harness, the paper's trials, one landing,
   replays, rendered descents;
 - :mod:`experiments.analysis` — what the trials mean: statistics, the report, figures, video.
@@ -21,7 +22,8 @@ import sys
 
 COMMANDS = {
     **{name: f"experiments.training.{name}" for name in
-       ("make_dataset", "mine_negatives", "train_expert", "eval_detector", "coco", "live_iou", "model_card")},
+       ("make_dataset", "mine_negatives", "train_expert", "eval_detector", "coco", "live_iou", "model_card",
+        "export")},
     **{name: f"experiments.landing.{name}" for name in
        ("runner", "trials", "land", "replay", "main", "replay_mcap", "render_descent")},
     **{name: f"experiments.analysis.{name}" for name in ("stats", "report", "figures", "video")},
