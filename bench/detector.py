@@ -1,34 +1,51 @@
-"""Per-frame latency of the near (512 px) and far (832 px) helipad experts on CPU.
+"""Per-frame latency and memory of the near (512 px) and far (832 px) helipad experts on CPU, per backend.
 
-Times ``Expert.detect`` on 448x448 synthetic camera frames: cv2 resize to the
-network input, forward pass, decoding and NMS. Reports the median over
-``--frames`` frames after a warm-up, with 1 and 2 torch threads, and ends with
-the line ``near_ms=<n> far_ms=<n>`` (one-thread medians, ms).
+Times ``detect`` on 448x448 synthetic camera frames (resize to the network
+input, forward pass, decoding and NMS) with one thread (torch: one intra-op
+thread; ONNX Runtime: intra- and inter-op 1; OpenVINO: one inference
+thread), for every backend of detector.backends whose runtime is installed
+and whose exported file is there. The backends take turns, a few frames
+each, so that a busy host slows them alike; each median is over
+``--frames`` frames after a warm-up. Then, per backend and expert, a fresh
+process (multiprocessing, spawn) imports only that backend, loads the expert,
+runs a few frames and reads its VmRSS from /proc/self/status. Ends with
 
-Budget (one thread): near <= 30 ms, far <= 80 ms.
+    near_ms=<best> far_ms=<best> backend=<name> torch_near_ms=<n> torch_far_ms=<n>
 
-    python -m bench.detector [--weights-dir weights] [--frames N]
+where the best backend is the one with the lowest near + far median.
+Budget (one thread): near <= 30 ms, far <= 80 ms; issue 14's targets: the
+best backend >= 1.8x faster than torch for both experts, an expert process
+<= 200 MB RSS.
+
+    python -m bench.detector [--weights-dir weights] [--frames N] [--backends torch,onnxruntime,...]
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
+import multiprocessing
 import os
+import sys
 import time
 
 import cv2
 import numpy as np
-import torch
 
-from detector.expert import EXPERT_INPUT_SIZE, FRAME_SIZE, Expert, default_config
-from detector.model import count_parameters
 from common.argtypes import positive_int
+from detector.backends import BACKENDS
+from detector.exported import exported_path
+from detector.inference import EXPERT_INPUT_SIZE as EXPERTS  # input side, px, of each expert
 
 log = logging.getLogger("bench.detector")
 
+FRAME_SIZE = 448  # camera frame side, px
 WARMUP_FRAMES = 5
-THREADS = (1, 2)
+TURN_FRAMES = 5  # frames one backend runs before the next takes its turn
+RSS_FRAMES = 3  # detects the RSS child runs before reading its memory
 BUDGET_MS = {"near": 30.0, "far": 80.0}
+TARGET_SPEEDUP, TARGET_RSS_MB = 1.8, 200.0
+RUNTIME_MODULE = {"torch": "torch", "onnxruntime": "onnxruntime", "openvino": "openvino"}
 
 
 def synthetic_frames(n: int, size: int = FRAME_SIZE, seed: int = 0) -> list[np.ndarray]:
@@ -47,65 +64,150 @@ def synthetic_frames(n: int, size: int = FRAME_SIZE, seed: int = 0) -> list[np.n
     return frames
 
 
-def make_expert(name: str, weights_dir: str) -> tuple[Expert, str]:
-    """The expert from ``<weights_dir>/<name>.pt``, or a random one of the default config; and its source."""
+def available(backend: str, weights_dir: str) -> str | None:
+    """Why ``backend`` cannot be timed here (None: it can)."""
+    if importlib.util.find_spec(RUNTIME_MODULE[backend]) is None:
+        return f"{RUNTIME_MODULE[backend]} is not installed"
+    if backend != "torch":
+        missing = [p for n in EXPERTS if not os.path.isfile(p := exported_path(os.path.join(weights_dir, f"{n}.pt")))]
+        if missing:
+            return f"{', '.join(missing)} missing (python -m experiments.export)"
+    return None
+
+
+def make_expert(name: str, backend: str, weights_dir: str):
+    """The expert ``name`` on ``backend``: never a fallback, so a refused exported file stops the benchmark."""
     path = os.path.join(weights_dir, f"{name}.pt")
-    size = EXPERT_INPUT_SIZE[name]
-    if os.path.isfile(path):
-        return Expert(path, input_size=size, threads=None), path
-    log.info("%s: %s not found, timing a randomly initialised default config", name, path)
-    return Expert(input_size=size, cfg=default_config(name), threads=None), "random init"
+    if backend == "torch":
+        from detector.expert import Expert, default_config  # torch is imported only here
+
+        if os.path.isfile(path):
+            return Expert(path, input_size=EXPERTS[name], threads=1)
+        log.info("%s: %s not found, timing a randomly initialised default config", name, path)
+        return Expert(input_size=EXPERTS[name], cfg=default_config(name), threads=1)
+    from detector.backends import ExportedExpert
+
+    return ExportedExpert(exported_path(path), path, backend, threads=1)
 
 
-def median_detect_ms(expert: Expert, frames: list[np.ndarray], n: int) -> float:
-    """Median wall time of ``expert.detect`` in ms over ``n`` frames after a warm-up."""
-    for i in range(WARMUP_FRAMES):
-        expert.detect(frames[i % len(frames)])
-    times = []
-    for i in range(n):
-        t0 = time.perf_counter()
-        expert.detect(frames[i % len(frames)])
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+def time_turns(experts: dict, frames: list[np.ndarray], n: int) -> dict[str, float]:
+    """Median ms of ``detect`` per backend over ``n`` frames each, the backends taking turns of TURN_FRAMES."""
+    for ex in experts.values():
+        for i in range(WARMUP_FRAMES):
+            ex.detect(frames[i % len(frames)])
+    times: dict[str, list[float]] = {b: [] for b in experts}
+    i = 0
+    while len(next(iter(times.values()))) < n:
+        for backend, ex in experts.items():
+            for k in range(min(TURN_FRAMES, n - len(times[backend]))):
+                frame = frames[(i + k) % len(frames)]
+                t0 = time.perf_counter()
+                ex.detect(frame)
+                times[backend].append(time.perf_counter() - t0)
+        i += TURN_FRAMES
+    return {b: float(np.median(t) * 1e3) for b, t in times.items()}
 
 
-def main(weights_dir: str = "weights", frames: int = 50) -> dict[str, dict[int, float]]:
-    """Time both experts; returns ``{expert: {threads: median ms}}`` and prints the table."""
+def rss_child(backend: str, name: str, weights_dir: str, queue) -> None:
+    """In a fresh process: load one expert, run a few frames, report (VmRSS MB, torch loaded?)."""
+    logging.basicConfig(level=logging.WARNING)
+    ex = make_expert(name, backend, weights_dir)
+    for frame in synthetic_frames(RSS_FRAMES):
+        ex.detect(frame)
+    queue.put((vm_rss_mb(), "torch" in sys.modules))
+
+
+def vm_rss_mb(status_path: str = "/proc/self/status") -> float:
+    """This process's resident set size, MB (VmRSS)."""
+    with open(status_path) as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"{status_path}: no VmRSS line")
+
+
+def measure_rss(backend: str, name: str, weights_dir: str) -> tuple[float, bool]:
+    """(RSS MB, torch loaded) of a fresh spawned process holding expert ``name`` on ``backend``."""
+    ctx = multiprocessing.get_context("spawn")  # not fork: the child must not inherit this process's imports
+    queue = ctx.Queue()
+    proc = ctx.Process(target=rss_child, args=(backend, name, weights_dir, queue))
+    proc.start()
+    try:
+        return queue.get(timeout=300)
+    finally:
+        proc.join(timeout=30)
+
+
+def best_backend(ms: dict[str, dict[str, float]]) -> str:
+    """The backend with the lowest near + far median."""
+    return min(ms, key=lambda b: ms[b]["near"] + ms[b]["far"])
+
+
+def summary_line(ms: dict[str, dict[str, float]]) -> str:
+    best = best_backend(ms)
+    return (f"near_ms={ms[best]['near']:.1f} far_ms={ms[best]['far']:.1f} backend={best} "
+            f"torch_near_ms={ms['torch']['near']:.1f} torch_far_ms={ms['torch']['far']:.1f}")
+
+
+def main(weights_dir: str = "weights", frames: int = 50, backends: tuple[str, ...] = BACKENDS) -> dict:
+    """Time and weigh every available backend; returns ``{backend: {expert: median ms}}`` and prints the table."""
+    skipped = {b: why for b in backends if (why := available(b, weights_dir))}
+    for b, why in skipped.items():
+        log.warning("%s: not measured: %s", b, why)
+    run = [b for b in backends if b not in skipped]
+    if "torch" not in run:
+        raise SystemExit(f"bench.detector: torch cannot be measured ({skipped['torch']}): it is the baseline")
     images = synthetic_frames(16)
-    results: dict[str, dict[int, float]] = {}
-    rows = []
-    for name in ("near", "far"):
-        expert, source = make_expert(name, weights_dir)
-        results[name] = {}
-        for threads in THREADS:
-            torch.set_num_threads(threads)
-            results[name][threads] = median_detect_ms(expert, images, frames)
-        params = count_parameters(expert.model)
-        rows.append((name, expert.input_size, params, source, results[name]))
-    torch.set_num_threads(1)
-    _print_table(rows)
-    print(f"near_ms={results['near'][1]:.1f} far_ms={results['far'][1]:.1f}")
-    return results
+    ms: dict[str, dict[str, float]] = {b: {} for b in run}
+    for name in EXPERTS:
+        for b, v in time_turns({b: make_expert(name, b, weights_dir) for b in run}, images, frames).items():
+            ms[b][name] = v
+    rss = {(b, n): measure_rss(b, n, weights_dir) for b in run for n in EXPERTS}
+    _print_table(ms, rss)
+    print(summary_line(ms))
+    return ms
 
 
-def _print_table(rows) -> None:
-    header = f"{'expert':<6} {'input':>5} {'params':>9} " + " ".join(f"{f'{t} thr ms':>9}" for t in THREADS)
-    print(header + f" {'budget':>7}  weights")
-    for name, size, params, source, ms in rows:
-        cells = " ".join(f"{ms[t]:>9.1f}" for t in THREADS)
-        ok = "ok" if ms[1] <= BUDGET_MS[name] else "OVER"
-        print(f"{name:<6} {size:>5} {params:>9,} {cells} {BUDGET_MS[name]:>5.0f}{ok:>3}  {source}")
+def _print_table(ms, rss) -> None:
+    print(f"{'expert':<6} {'backend':<12} {'1 thr ms':>8} {'vs torch':>8} {'budget':>7} {'RSS MB':>7}  torch loaded")
+    for name in EXPERTS:
+        for b in ms:
+            mb, has_torch = rss[(b, name)]
+            ok = "ok" if ms[b][name] <= BUDGET_MS[name] else "OVER"
+            print(f"{name:<6} {b:<12} {ms[b][name]:>8.1f} {ms['torch'][name] / ms[b][name]:>7.2f}x "
+                  f"{BUDGET_MS[name]:>4.0f}{ok:>3} {mb:>7.0f}  {'yes' if has_torch else 'no'}")
+    best = best_backend(ms)
+    speedups = [ms["torch"][n] / ms[best][n] for n in EXPERTS]
+    worst_rss = max(rss[(best, n)][0] for n in EXPERTS)
+    print(f"targets: best backend {best} >= {TARGET_SPEEDUP}x torch for both experts: "
+          f"{'met' if min(speedups) >= TARGET_SPEEDUP else 'NOT met'} ({min(speedups):.2f}x at worst); "
+          f"expert process <= {TARGET_RSS_MB:.0f} MB: {'met' if worst_rss <= TARGET_RSS_MB else 'NOT met'} "
+          f"({worst_rss:.0f} MB at most)")
+
+
+def backend_list(text: str) -> tuple[str, ...]:
+    """``torch,onnxruntime`` -> a tuple of known backends (argparse type)."""
+    names = tuple(b.strip() for b in text.split(",") if b.strip())
+    bad = [b for b in names if b not in BACKENDS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"--backends: {text!r}: expected a comma-separated list of {', '.join(BACKENDS)}")
+    return names
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m bench.detector", description=__doc__.split("\n\n")[0])
-    p.add_argument("--weights-dir", default="weights", help="folder holding near.pt and far.pt (default: weights)")
+    p.add_argument("--weights-dir", default="weights", help="folder holding near.pt, far.pt and their .onnx (default: weights)")
     p.add_argument("--frames", type=positive_int("--frames"), default=50,
-                   help="timed frames per expert and thread count (default: 50)")
-    return p.parse_args(argv)
+                   help="timed frames per expert and backend (default: 50)")
+    p.add_argument("--backends", type=backend_list, default=BACKENDS,
+                   help=f"comma-separated, torch among them (default: {','.join(BACKENDS)})")
+    a = p.parse_args(argv)
+    if "torch" not in a.backends:
+        p.error("--backends: torch must be among them (the baseline of the summary line)")
+    return a
 
 
 if __name__ == "__main__":
     args = parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    main(args.weights_dir, args.frames)
+    main(args.weights_dir, args.frames, args.backends)

@@ -75,7 +75,28 @@ def expert_section(name: str, path: Path) -> list[str]:
     if last_val:
         lines.append(f"- last validation (`{meta.get('val')}`): mAP50 {last_val['map50']:.3f}, "
                      f"mAP50-95 {last_val['map50_95']:.3f}")
-    return lines + [""]
+    return lines + exported_lines(path) + [""]
+
+
+def exported_lines(path: Path) -> list[str]:
+    """One line on the exported ONNX file beside weights file ``path``, if there is one: made from it, or stale."""
+    import onnx
+
+    from detector.errors import WeightsError
+    from detector.exported import check_metadata, exported_path
+
+    onnx_path = Path(exported_path(path))
+    if not onnx_path.is_file():
+        return []
+    proto = onnx.load(str(onnx_path), load_external_data=False)
+    props = {p.key: p.value for p in proto.metadata_props}
+    try:
+        check_metadata(onnx_path, props, path)
+        state = f"exported from this file (sha256 {props['source_sha256'][:12]}...)"
+    except WeightsError as e:
+        state = f"STALE, the experts refuse it and run torch: {e}"
+    return [f"- `{onnx_path.name}` ({onnx_path.stat().st_size / 1e6:.1f} MB, ONNX opset "
+            f"{proto.opset_import[0].version}, for `EXPERT_BACKEND=onnxruntime|openvino`): {state}"]
 
 
 def _epochs(n) -> str:

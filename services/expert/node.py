@@ -38,6 +38,7 @@ from common.params import check, param  # noqa: E402
 from common.keys import FRAME_SOURCES, Keys  # noqa: E402
 from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
 from common.trial_gate import TrialGate  # noqa: E402
+from detector.backends import BACKENDS  # noqa: E402  (torch-free: numpy and OpenCV)
 
 log = logging.getLogger("expert")
 
@@ -123,11 +124,13 @@ class ExpertNode:
 
 
 def load_detector(expert: str, args):
-    """The detector from its weights file; a bad file is a one-line SystemExit."""
-    from detector.expert import Expert, WeightsError  # torch is imported only here
+    """The detector of its weights file on ``args.backend`` (torch is imported only for the torch backend, or
+    when a refused exported file falls back to it, which is logged); a bad weights file is a one-line SystemExit."""
+    from detector.backends import WeightsError, load_expert
 
     try:
-        return Expert(args.weights, input_size=None, conf_threshold=args.conf, nms_iou=args.nms_iou, threads=args.threads)
+        return load_expert(args.weights, args.backend, conf_threshold=args.conf, nms_iou=args.nms_iou,
+                           threads=args.threads)
     except WeightsError as e:
         raise SystemExit(f"{expert}_expert: --weights: {e}") from None
 
@@ -163,9 +166,9 @@ def main(expert: str, args: argparse.Namespace) -> None:
     with zs.open_session(conf, stop) as session:
         node = ExpertNode(session, keys, ExpertCore(expert, detector), args.frame_source)
         log.info("%s expert ready on %s (frames %s, input %d, conf %.2f, %d threads, policy %s, nice %d, cpus %s, "
-                 "weights %s)", expert, keys.ns, node.frame_key, detector.input_size, args.conf, args.threads,
-                 args.policy, os.nice(0),
-                 ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights)
+                 "weights %s, backend %s)", expert, keys.ns, node.frame_key, detector.input_size, args.conf,
+                 args.threads, args.policy, os.nice(0),
+                 ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights, detector.backend)
         node.run(stop)
         skipped = " ".join(f"{k}={n}" for k, n in sorted(node.core.counts.items())) or "none"
         log.info("%s expert stopped: %d frames processed, %d overwritten unseen, %d bad dropped, skipped: %s", expert,
@@ -199,10 +202,15 @@ class ExpertConfig:
     """Everything an expert service is told (both experts take the same options)."""
 
     weights: str = param("", "weights file, its input size is the expert's (empty: weights/<far|near>.pt)")
+    backend: str = param("torch", "what runs the network: torch (the weights file), or onnxruntime / openvino (the "
+                                  "exported file beside it, weights/<far|near>.onnx from python -m experiments.export; "
+                                  "one not made from the weights file is refused and torch runs, logged)",
+                         choices=BACKENDS)
     conf: float = param(0.5, "confidence threshold, chosen on validation scenes (weights/MODEL_CARD.md)", lo=0.0,
                         hi=1.0)
     nms_iou: float = param(0.5, "NMS IoU threshold", lo=0.0, hi=1.0)
-    threads: int = param(1, "torch intra-op threads (two experts share two cores)", "threads", lo=1, hi=64)
+    threads: int = param(1, "intra-op threads of torch or the backend's runtime (two experts share two cores)",
+                         "threads", lo=1, hi=64)
     nice: int = param(10, "niceness added at start: the experts yield the CPU to the light services", lo=0, hi=19)
     policy: str = param("other", "Linux scheduling policy: other, batch or idle (SCHED_IDLE: any light service "
                                  "that wakes preempts the expert)", choices=tuple(POLICIES))

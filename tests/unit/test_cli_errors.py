@@ -34,7 +34,7 @@ MODULES = {
     "camera": "services.camera.__main__", "mavlink_bridge": "services.mavlink_bridge.__main__",
     "render_descent": "experiments.render_descent",
     "recorder": "services.recorder.__main__", "viewer": "services.viewer.__main__",
-    "replay_mcap": "experiments.replay_mcap",
+    "replay_mcap": "experiments.replay_mcap", "export": "experiments.export",
 }
 # Options every case of a command line needs besides the bad one.
 REQUIRED = {
@@ -46,7 +46,7 @@ REQUIRED = {
     "live_iou": ["--expert", "far", "--weights", "weights/far.pt"],
     "camera": ["--source", "video.mp4"], "mavlink_bridge": ["--mavlink", "udpout:127.0.0.1:14540"],
     "recorder": ["--out", "out.mcap"], "replay_mcap": [str(ROOT / "README.md")],
-    "render_descent": ["--out", "descent.avi"],
+    "render_descent": ["--out", "descent.avi"], "export": ["--expert", "far"],
 }
 
 
@@ -112,6 +112,7 @@ BAD_OPTIONS = [
     case("controller", ["--final-descent-mps", "9"]),  # above --max-descent-mps: a cross-field check
     case("controller", ["--t-lost-s", "0"]), case("controller", ["--max-lateral-mps", "inf"]),
     case("far_expert", ["--frame-source", "usb"]), case("controller", ["--state-source", "gps"]),
+    case("far_expert", ["--backend", "tensorrt"]), case("near_expert", ["--backend", ""]),
     case("camera", ["--rate", "-1"]), case("camera", ["--rate", "nan"]), case("camera", ["--size", "448"]),
     case("camera", ["--size", "0x10"]), case("camera", ["--hfov-deg", "180"]), case("camera", ["--encoding", "png"]),
     case("camera", ["--connect", "x"]),
@@ -160,11 +161,14 @@ BAD_OPTIONS = [
     case("live_iou", ["--heights", "80,x"]), case("live_iou", ["--heights", "-5"]),
     case("live_iou", ["--cities", "0"]), case("live_iou", ["--first-seed", "300000"]),
     case("live_iou", ["--weights", "/nonexistent.pt"]), case("live_iou", ["--offset-m", "nan"]),
+    case("export", ["--expert", "mid"]), case("export", ["--weights", "/nonexistent.pt"]),
+    case("export", ["--out", "weights/far.pt"], "--out", "weights file itself"),
     case("report", ["--n-boot", "0"]), case("report", ["--n-boot", "x"]), case("report", ["--seed", "-1"]),
     # bench
     case("bench_sim", ["--frames", "0"]), case("bench_sim", ["--physics-s", "nan"]), case("bench_sim", ["--clock", "x"]),
     case("bench_sim", ["--weather", "fog"]), case("bench_sim", ["--seed", "-1"]), case("bench_sim", ["--repeats", "1.5"]),
     case("bench_detector", ["--frames", "0"]), case("bench_detector", ["--frames", "abc"]),
+    case("bench_detector", ["--backends", "tensorrt"]), case("bench_detector", ["--backends", "onnxruntime"]),
     case("bench_latency", ["--start", "1,2"]), case("bench_latency", ["--time-limit-s", "nan"]),
     case("bench_latency", ["--time-limit-s", "-1"]), case("bench_latency", ["--scene-seed", "x"]),
     case("bench_latency", ["--paper-starts", "0"]), case("bench_latency", ["--expert-policy", "fifo"]),
@@ -231,6 +235,7 @@ BAD_ENVIRONMENT = [
     env_case("controller", {"ZENOH_TLS_ROOT_CA": "/nonexistent/ca.pem"}, "--tls-root-ca", "ZENOH_TLS_ROOT_CA"),
     env_case("sim", {"LOG_LEVEL": "LOUD"}, "--log-level"),
     env_case("far_expert", {"EXPERT_FRAME_SOURCE": "usb"}, "--frame-source", "EXPERT_FRAME_SOURCE"),
+    env_case("near_expert", {"EXPERT_BACKEND": "cuda"}, "--backend", "EXPERT_BACKEND"),
     env_case("controller", {"CONTROLLER_STATE_SOURCE": "gps"}, "--state-source", "CONTROLLER_STATE_SOURCE"),
     env_case("camera", {"CAMERA_RATE_HZ": "fast"}, "--rate", "CAMERA_RATE_HZ"),
     env_case("camera", {"CAMERA_SIZE": "big"}, "--size", "CAMERA_SIZE"),
@@ -271,4 +276,4 @@ def test_good_values_still_parse(monkeypatch):
 LIGHT = {name: MODULES[name] for name in ("sim", "fusion", "controller", "router", "launch", "health", "trials",
                                           "land", "replay", "make_dataset", "eval_detector", "bench_sim",
                                           "bench_latency", "live_iou", "bench_transport", "recorder", "viewer",
-                                          "replay_mcap")}
+                                          "replay_mcap", "export", "bench_detector")}
