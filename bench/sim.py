@@ -39,8 +39,8 @@ import numpy as np  # noqa: E402
 from common.messages import WEATHERS  # noqa: E402
 from common.argtypes import non_negative_int, positive_float, positive_int  # noqa: E402
 from bench.physics import bench_physics  # noqa: E402
-from services.sim.camera import WEATHER_PRESETS, CameraModel, Renderer  # noqa: E402
-from services.sim.scene import make_scene  # noqa: E402
+from world.camera import WEATHER_PRESETS, CameraModel, Renderer  # noqa: E402
+from world.scene import make_scene  # noqa: E402
 
 log = logging.getLogger("bench.sim")
 

@@ -23,8 +23,8 @@ import numpy as np
 from tqdm import tqdm
 
 from common.argtypes import finite, non_negative, positive_float, positive_int
-from services.sim.camera import CameraModel, Renderer, Weather, pad_box
-from services.sim.scene import make_scene
+from world.camera import CameraModel, Renderer, Weather, pad_box
+from world.scene import make_scene
 
 log = logging.getLogger("render_descent")
 

@@ -62,7 +62,7 @@ class OracleDetector:
     def detect(self, img):
         import numpy as np
 
-        from services.sim.camera import pad_box
+        from world.camera import pad_box
 
         st = self.sim.state()
         box = pad_box(self.sim.renderer.scene.pad, (st.x, st.y, st.z, st.roll, st.pitch, st.yaw), self.sim.cam, 0.3)

@@ -35,8 +35,8 @@ from common.keys import Keys
 from common.messages import Frame, Message, MessageError, Target
 from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
 from services.fusion.gates import GATES
-from services.recorder.core import message_types
-from services.recorder.mcap_file import read_messages, recorded_namespace
+from recording.channels import message_types
+from recording.mcap_file import read_messages, recorded_namespace
 
 log = logging.getLogger("replay_mcap")
 

@@ -16,7 +16,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from common.keys import Keys
 from common.launch import Stack, free_port, make_sink

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from common.argtypes import floats, non_negative, positive_int
 from experiments.training.make_dataset import split_range
-from services.sim.camera import Weather, pad_box
+from world.camera import Weather, pad_box
 
 log = logging.getLogger("live_iou")
 
@@ -41,8 +41,8 @@ def measure(expert: str, weights: Path, heights: list[float], seeds: range, offs
     """Per height: IoU statistics of the top box over ``seeds`` (two frames per city)."""
     from detector.expert import Expert  # torch is imported only here
     from experiments.training.coco import iou
-    from services.sim.camera import CameraModel, Renderer
-    from services.sim.scene import make_scene
+    from world.camera import CameraModel, Renderer
+    from world.scene import make_scene
 
     det, cam, rng = Expert(str(weights), input_size=None, threads=threads), CameraModel(), np.random.default_rng(0)
     ious = {h: [] for h in heights}

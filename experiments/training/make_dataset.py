@@ -34,8 +34,8 @@ import numpy as np
 from tqdm import tqdm
 
 from common.argtypes import interval, non_negative_int, positive_int, unit_interval
-from services.sim.camera import CameraModel, Renderer, Weather, pad_box
-from services.sim.scene import make_scene
+from world.camera import CameraModel, Renderer, Weather, pad_box
+from world.scene import make_scene
 
 log = logging.getLogger("make_dataset")
 

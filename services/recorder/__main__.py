@@ -23,12 +23,13 @@ from pathlib import Path
 
 import zenoh
 
-from common.argtypes import floats, join_negative_values, number, one_of
+from common.argtypes import join_negative_values, number, one_of
 from common.keys import Keys
 from common.service import payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
-from services.recorder.core import IMAGE_FORMATS, Pad, RecorderConfig, RecorderCore
-from services.recorder.mcap_file import COMPRESSIONS, McapSink
+from recording.channels import add_pad_args, pad_of
+from services.recorder.core import IMAGE_FORMATS, RecorderConfig, RecorderCore
+from recording.mcap_file import COMPRESSIONS, McapSink
 
 log = logging.getLogger("recorder")
 
@@ -87,27 +88,6 @@ class RecorderService:
 
     def close(self) -> None:
         self._token.undeclare()
-
-
-def pad_of(args: argparse.Namespace) -> Pad | None:
-    """The helipad of the sim's scene ``--scene-seed`` around ``--helipad`` (None without a seed)."""
-    if args.scene_seed is None:
-        return None
-    from services.sim.scene import make_scene
-
-    p = make_scene(args.scene_seed, tuple(args.helipad)).pad
-    return Pad(p.x, p.y, p.z, p.size)
-
-
-def add_pad_args(group, env_prefix: str, use: str) -> None:
-    """``--scene-seed`` and ``--helipad``, the city whose pad :func:`pad_of` finds (env ``<PREFIX>_...``)."""
-    env = os.environ.get
-    group.add_argument("--scene-seed", type=number(f"--scene-seed (or env {env_prefix}_SCENE_SEED)", int, 0),
-                       default=env(f"{env_prefix}_SCENE_SEED") or None,
-                       help=f"the sim's city seed: {use} (env {env_prefix}_SCENE_SEED; default none: no pad)")
-    group.add_argument("--helipad", type=floats(2, f"--helipad (or env {env_prefix}_HELIPAD)"),
-                       default=env(f"{env_prefix}_HELIPAD", "-80,75"),
-                       help=f"pad centre X,Y of that city, m (env {env_prefix}_HELIPAD; default %(default)s)")
 
 
 def config_from(args: argparse.Namespace) -> RecorderConfig:

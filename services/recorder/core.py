@@ -38,8 +38,10 @@ from typing import Any
 from common.keys import EXPERTS, Keys
 from common.messages import Detections, Event, Frame, Message, Target, VehicleState, VelocityCommand
 from common.service import Inbox
-from services.recorder import foxglove as fx
-from services.recorder.schemas import JsonSchema, json_fields, message_schema, object_schema
+from recording.channels import Pad, message_types
+from recording.mcap_file import Write
+from recording import foxglove as fx
+from recording.schemas import JsonSchema, json_fields, message_schema, object_schema
 
 log = logging.getLogger("recorder")
 
@@ -54,40 +56,6 @@ PHASE_SCHEMA = object_schema("PhaseChange", {"trial": "string", "seq": "integer"
 
 def annotations_topic(expert: str) -> str:
     return f"/expert/{expert}/annotations"
-
-
-def message_types(keys: Keys) -> dict[str, type[Message]]:
-    """The message type of every key of the namespace that carries one."""
-    types: dict[str, type[Message]] = {keys.frame: Frame, keys.state: VehicleState, keys.event: Event,
-                                       keys.target: Target, keys.cmd: VelocityCommand, keys.controller_event: Event,
-                                       # the vehicle's own services: a real camera, the autopilot's link
-                                       keys.camera_frame: Frame, keys.camera_event: Event,
-                                       keys.mavlink_state: VehicleState, keys.mavlink_event: Event}
-    types.update({keys.detections(e): Detections for e in EXPERTS})
-    return types
-
-
-@dataclass(frozen=True)
-class Pad:
-    """The helipad in the world frame: centre x, y and roof height z, m; diameter, m."""
-
-    x: float
-    y: float
-    z: float
-    size: float
-
-
-@dataclass(frozen=True)
-class Write:
-    """One MCAP message: its channel (topic, encoding, schema) and its record."""
-
-    topic: str
-    encoding: str  # "protobuf" (schema: a protobuf message class), "json" or "msgpack" (a JsonSchema)
-    schema: Any
-    data: bytes
-    log_time_ns: int
-    publish_time_ns: int
-    sequence: int = 0
 
 
 @dataclass(frozen=True)

@@ -25,9 +25,9 @@ import numpy as np
 
 from common.messages import Event, Frame, MessageError, ResetRequest, VehicleState, VelocityCommand
 from common.params import check, param
-from services.sim.camera import WEATHER_PRESETS, CameraModel, Renderer
+from world.camera import WEATHER_PRESETS, CameraModel, Renderer
 from services.sim.dynamics import Dynamics, DynamicsConfig
-from services.sim.scene import make_scene
+from world.scene import make_scene
 
 log = logging.getLogger("sim.core")
 

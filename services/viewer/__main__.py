@@ -27,9 +27,8 @@ from common.argtypes import join_negative_values, number
 from common.keys import Keys
 from common.service import Inbox, payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
-from services.recorder.__main__ import add_pad_args, pad_of
-from services.recorder.core import message_types
-from services.recorder.mcap_file import read_messages, recorded_namespace
+from recording.channels import add_pad_args, message_types, pad_of
+from recording.mcap_file import read_messages, recorded_namespace
 from services.viewer.core import ViewerConfig, ViewerCore
 from services.viewer.server import FeedServer
 

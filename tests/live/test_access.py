@@ -47,7 +47,7 @@ from common.router import local_path
 from common.session import (DEMO_HARNESS_PASSWORD, HARNESS_USER, add_args, config_from_args, make_config,
                             open_failure, open_session)
 from experiments.landing.runner import LandingRunner, ModelConfig
-from services.sim.scene import make_scene
+from world.scene import make_scene
 from tests.conftest import ROOT, ROUTER_READY_S, spawn, stop_process, wait_for_tcp
 
 COMPOSE = ROOT / "compose.yaml"

@@ -25,8 +25,8 @@ import zenoh
 
 from common.keys import Keys
 from common.messages import Detections, Frame
-from services.sim.camera import CameraModel, Renderer, Weather, pad_box
-from services.sim.scene import make_scene
+from world.camera import CameraModel, Renderer, Weather, pad_box
+from world.scene import make_scene
 from tests.conftest import ROOT, spawn, stop_process
 from experiments.coco import iou
 

@@ -33,7 +33,7 @@ from common.keys import SERVICES
 from common.messages import Detections, ResetRequest, VehicleState
 from common.supervisor import wait_for_tcp
 from experiments.landing.runner import LandingRunner, ModelConfig
-from services.sim.scene import make_scene
+from world.scene import make_scene
 
 PAD = (-80.0, 75.0)
 SCENE = 0

@@ -14,7 +14,7 @@ import threading  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from common.launch import free_port  # noqa: E402
-from services.sim.scene import make_scene  # noqa: E402
+from world.scene import make_scene  # noqa: E402
 from tests.conftest import ROOT  # noqa: E402
 
 LAND_S = 400.0  # start-up of five services and a short lock-step landing on two busy cores, s

@@ -22,7 +22,7 @@ from common.launch import Stack, free_port
 from common.messages import ResetRequest
 from common.session import harness_login, make_config, open_session
 from experiments.landing.runner import LandingRunner, ModelConfig
-from services.sim.scene import make_scene
+from world.scene import make_scene
 from tests.conftest import ROOT
 
 COMPOSE = ROOT / "compose.yaml"

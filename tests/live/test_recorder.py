@@ -25,8 +25,9 @@ from common.keys import Keys
 from common.launch import free_port
 from common.messages import Detections, Event, Frame, Target, VehicleState, VelocityCommand
 from common.session import make_config, open_session
-from services.recorder.core import IMAGE, annotations_topic, message_types
-from services.recorder.mcap_file import read_messages
+from recording.channels import message_types
+from services.recorder.core import IMAGE, annotations_topic
+from recording.mcap_file import read_messages
 from tests.conftest import ROUTER_READY_S, spawn, stop_process, wait_for_tcp
 
 READY_S = 20.0  # recorder start-up (imports, session, first round trip), s
@@ -258,7 +259,7 @@ def test_fuzz_on_every_key_is_dropped_and_counted_and_recording_goes_on(router, 
 def write_recording(path: Path, keys: Keys, n: int) -> Path:
     """An MCAP of ``n`` frames of :func:`loop_messages`, written by the recorder's core (no processes)."""
     from services.recorder.core import RecorderCore
-    from services.recorder.mcap_file import McapSink
+    from recording.mcap_file import McapSink
 
     core, sink = RecorderCore(keys), McapSink(path)
     t0 = time.time_ns()

@@ -31,7 +31,7 @@ from common.keys import EXPERTS
 from common.messages import Detections, Frame, ResetRequest, Target, VehicleState
 from experiments.landing.runner import LandingRunner, ModelConfig
 from services.recorder.core import IMAGE, annotations_topic
-from services.recorder.mcap_file import read_messages
+from recording.mcap_file import read_messages
 from tests.conftest import ROOT, stop_process
 from tests.live.test_recorder import _annotations
 from tests.live.test_viewer import Browser, camera_shows_a_picture, start_viewer, stop_viewer

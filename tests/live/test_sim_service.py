@@ -19,7 +19,7 @@ import pytest
 from common.keys import Keys
 from common.messages import Event, Frame, ResetReply, ResetRequest, VehicleState, VelocityCommand
 from services.sim.dynamics import GEAR_HEIGHT_M
-from services.sim.scene import make_scene
+from world.scene import make_scene
 from tests.conftest import spawn, stop_process
 
 NAMESPACE = "test/sim"

@@ -19,7 +19,7 @@ import yaml
 
 from experiments.training.make_dataset import (REGIMES, SPLIT_SEEDS, TRIAL_SEEDS_END, SampleSource, parse_args,
                                       write_dataset)
-from services.sim.camera import CameraModel, Renderer, Weather, pad_box
+from world.camera import CameraModel, Renderer, Weather, pad_box
 
 CAM = CameraModel()
 N = 12  # frames per written dataset (one scene)

@@ -16,8 +16,8 @@ import yaml
 
 from experiments.training.make_dataset import SPLIT_SEEDS, SampleSource, decoy_boxes, parse_args, write_dataset
 from experiments.training.train_expert import Augment, load_splits
-from services.sim.camera import CameraModel
-from services.sim.scene import make_scene
+from world.camera import CameraModel
+from world.scene import make_scene
 from tests.conftest import ROOT
 
 CAM = CameraModel()

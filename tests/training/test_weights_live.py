@@ -26,8 +26,8 @@ from experiments.training.coco import iou
 from experiments.training.live_iou import main as live_iou_main
 from experiments.training.live_iou import top_box
 from experiments.training.make_dataset import TRIAL_SEEDS_END
-from services.sim.camera import CameraModel, Renderer
-from services.sim.scene import make_scene
+from world.camera import CameraModel, Renderer
+from world.scene import make_scene
 
 ROOT = Path(__file__).resolve().parents[2]
 WEIGHTS = {"far": ROOT / "weights" / "far.pt", "near": ROOT / "weights" / "near.pt"}

@@ -340,8 +340,8 @@ def test_frozen_network_gives_bit_identical_outputs(tiny_model):
 
 def test_shipped_experts_frozen_match_eager_on_a_rendered_frame():
     from detector.expert import Expert, preprocess
-    from services.sim.camera import CameraModel, Renderer, WEATHER_PRESETS
-    from services.sim.scene import make_scene
+    from world.camera import CameraModel, Renderer, WEATHER_PRESETS
+    from world.scene import make_scene
 
     img = Renderer(make_scene(7, (-80.0, 75.0)), CameraModel(448, 448, 90.0), noise_seed=7).render(
         (-78.0, 73.0, 60.0, 0.0, 0.0, 0.3), WEATHER_PRESETS["clear"], np.random.default_rng(0))

@@ -18,7 +18,7 @@ from experiments.landing.replay_mcap import Replay, differences, parse_args, rec
 from services.expert.node import ExpertCore
 from services.fusion.core import Fusion, FusionConfig
 from services.recorder.core import RecorderCore
-from services.recorder.mcap_file import McapSink
+from recording.mcap_file import McapSink
 
 KEYS = Keys("replay/test")
 N = 12

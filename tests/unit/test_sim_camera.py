@@ -15,9 +15,9 @@ import math
 import numpy as np
 import pytest
 
-from services.sim.camera import (WEATHER_PRESETS, CameraModel, Renderer, Weather, pad_box, project,
+from world.camera import (WEATHER_PRESETS, CameraModel, Renderer, Weather, pad_box, project,
                                  world_to_camera)
-from services.sim.scene import Pad, Scene, make_scene
+from world.scene import Pad, Scene, make_scene
 
 CIRCLE_SEED = 3  # circle_h pad, 10.9 m: its extent does not depend on its rotation
 SQUARE_SEED = 0  # square_h pad, rotated 77 deg

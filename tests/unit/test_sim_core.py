@@ -10,7 +10,7 @@ import pytest
 from common.messages import Event, MessageError, ResetRequest, VelocityCommand
 from services.sim.core import SimCore
 from services.sim.dynamics import GEAR_HEIGHT_M
-from services.sim.scene import make_scene
+from world.scene import make_scene
 
 SEED = 4  # circle_h pad on a 15.5 m roof
 PAD = make_scene(SEED).pad

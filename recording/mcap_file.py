@@ -1,4 +1,4 @@
-"""Writes :class:`services.recorder.core.Write` records to an MCAP file.
+"""Writes :class:`Write` records to an MCAP file.
 
 Schemas and channels are registered on first use. The file is chunked
 (``chunk_size`` bytes before compression, each chunk carrying the schemas
@@ -10,8 +10,9 @@ survives a ``kill -9`` of the recorder, readable with a non-seeking reader
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
@@ -20,14 +21,25 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from common.keys import DEFAULT_NAMESPACE, Keys
-from services.recorder.core import Write
-from services.recorder.schemas import JsonSchema
 
 COMPRESSIONS = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 DEFAULT_CHUNK_BYTES = 1 << 20  # 1 MiB: one or two raw 448x448 frames per chunk
 PROFILE = ""  # no MCAP profile: a mix of protobuf, JSON and msgpack channels
 LIBRARY = "dual-expert-landing services.recorder"
 FRAME_SUFFIX = Keys(DEFAULT_NAMESPACE).frame[len(DEFAULT_NAMESPACE):]  # "/sim/frame"
+
+
+@dataclass(frozen=True)
+class Write:
+    """One MCAP message: its channel (topic, encoding, schema) and its record."""
+
+    topic: str
+    encoding: str  # "protobuf" (schema: a protobuf message class), "json" or "msgpack" (a JsonSchema)
+    schema: Any
+    data: bytes
+    log_time_ns: int
+    publish_time_ns: int
+    sequence: int = 0
 
 
 class McapSink:

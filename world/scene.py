@@ -3,7 +3,7 @@
 The scene is pure geometry: flat 3-D polygons (ground patches, roads, cars,
 tree crowns, rooftops, roof details, pad markings) and vertical building
 walls, each with a colour, in the world frame (x east, y north, z up, m).
-:mod:`services.sim.camera` projects and fills them, so the picture stays
+:mod:`world.camera` projects and fills them, so the picture stays
 sharp at any range (no texture is ever magnified).
 
 Everything is drawn from ``numpy.random.default_rng(seed)``: one seed, one

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from services.sim.scene import Scene
+from world.scene import Scene
 
 SHIFT = 4  # fractional bits of the fixed-point vertices handed to OpenCV
 _ONE = 1 << SHIFT
