@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import re
 import threading
 from collections import Counter
 from dataclasses import dataclass

@@ -32,7 +32,7 @@ from websockets.sync.client import connect
 from common.keys import Keys
 from common.launch import free_port
 from common.session import make_config, open_session
-from tests.conftest import ROOT, spawn, stop_process
+from tests.conftest import spawn, stop_process
 from tests.live.test_recorder import dropped_by_key, flood, fuzz_loads, publish, router_process, write_recording
 
 READY_S = 20.0

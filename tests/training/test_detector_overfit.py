@@ -3,18 +3,11 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-import pytest
 import torch
-from torch import nn
 
-from detector.expert import (
-    Expert, WeightsError, default_config, load_weights, preprocess, save_weights,
-)
-from detector.loss import DetectionLoss, TaskAlignedAssigner, box_iou, targets_to_padded
-from detector.model import (
-    STRIDES, DetectorConfig, build_model, decode_outputs, fuse_for_inference, fused_copy, make_anchors,
-)
-from detector.postprocess import postprocess
+from detector.expert import Expert, preprocess
+from detector.loss import DetectionLoss
+from detector.model import DetectorConfig, build_model
 from experiments.coco import iou
 
 torch.set_num_threads(1)

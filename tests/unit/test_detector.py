@@ -12,10 +12,9 @@ from detector.expert import (
 )
 from detector.loss import DetectionLoss, TaskAlignedAssigner, box_iou, targets_to_padded
 from detector.model import (
-    STRIDES, DetectorConfig, build_model, decode_outputs, fuse_for_inference, fused_copy, make_anchors,
+    STRIDES, DetectorConfig, build_model, decode_outputs, fused_copy, make_anchors,
 )
 from detector.postprocess import postprocess
-from experiments.coco import iou
 
 torch.set_num_threads(1)
 

@@ -10,7 +10,6 @@ covered in test_fusion.py.
 from __future__ import annotations
 
 import logging
-import math
 
 import numpy as np
 import pytest
