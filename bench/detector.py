@@ -2,10 +2,10 @@
 
 Times ``detect`` on 448x448 synthetic camera frames (resize to the network
 input, forward pass, decoding and NMS) with one thread (torch: one intra-op
-thread; ONNX Runtime: intra- and inter-op 1; OpenVINO: one inference
-thread), for every backend of detector.backends whose runtime is installed
-and whose exported file is there. The backends take turns, a few frames
-each, so that a busy host slows them alike; each median is over
+thread; ONNX Runtime: intra- and inter-op 1), for every backend of
+detector.backends whose runtime is installed and whose exported file is
+there (``--int8``: also the int8 file, timed only). The backends take
+turns, a few frames each, so that a busy host slows them alike; each median is over
 ``--frames`` frames after a warm-up. Then, per backend and expert, a fresh
 process (multiprocessing, spawn) imports only that backend, loads the expert,
 runs a few frames and reads its VmRSS from /proc/self/status. Ends with
@@ -17,7 +17,7 @@ Budget (one thread): near <= 30 ms, far <= 80 ms; issue 14's targets: the
 best backend >= 1.8x faster than torch for both experts, an expert process
 <= 200 MB RSS.
 
-    python -m bench.detector [--weights-dir weights] [--frames N] [--backends torch,onnxruntime,...]
+    python -m bench.detector [--weights-dir weights] [--frames N] [--backends torch,onnxruntime] [--int8]
 """
 from __future__ import annotations
 
@@ -45,7 +45,8 @@ TURN_FRAMES = 5  # frames one backend runs before the next takes its turn
 RSS_FRAMES = 3  # detects the RSS child runs before reading its memory
 BUDGET_MS = {"near": 30.0, "far": 80.0}
 TARGET_SPEEDUP, TARGET_RSS_MB = 1.8, 200.0
-RUNTIME_MODULE = {"torch": "torch", "onnxruntime": "onnxruntime", "openvino": "openvino"}
+INT8 = "onnxruntime-int8"  # --int8: weights/<expert>.int8.onnx (experiments.export --int8) on ONNX Runtime
+RUNTIME_MODULE = {"torch": "torch", "onnxruntime": "onnxruntime", INT8: "onnxruntime"}
 
 
 def synthetic_frames(n: int, size: int = FRAME_SIZE, seed: int = 0) -> list[np.ndarray]:
@@ -69,9 +70,10 @@ def available(backend: str, weights_dir: str) -> str | None:
     if importlib.util.find_spec(RUNTIME_MODULE[backend]) is None:
         return f"{RUNTIME_MODULE[backend]} is not installed"
     if backend != "torch":
-        missing = [p for n in EXPERTS if not os.path.isfile(p := exported_path(os.path.join(weights_dir, f"{n}.pt")))]
+        files = [_exported(os.path.join(weights_dir, f"{n}.pt"), backend) for n in EXPERTS]
+        missing = [p for p in files if not os.path.isfile(p)]
         if missing:
-            return f"{', '.join(missing)} missing (python -m experiments.export)"
+            return f"{', '.join(missing)} missing (python -m experiments.export{' --int8' if backend == INT8 else ''})"
     return None
 
 
@@ -87,7 +89,11 @@ def make_expert(name: str, backend: str, weights_dir: str):
         return Expert(input_size=EXPERTS[name], cfg=default_config(name), threads=1)
     from detector.backends import ExportedExpert
 
-    return ExportedExpert(exported_path(path), path, backend, threads=1)
+    return ExportedExpert(_exported(path, backend), path, threads=1)
+
+
+def _exported(weights: str, backend: str) -> str:
+    return exported_path(weights, "int8-static" if backend == INT8 else "none")
 
 
 def time_turns(experts: dict, frames: list[np.ndarray], n: int) -> dict[str, float]:
@@ -139,8 +145,8 @@ def measure_rss(backend: str, name: str, weights_dir: str) -> tuple[float, bool]
 
 
 def best_backend(ms: dict[str, dict[str, float]]) -> str:
-    """The backend with the lowest near + far median."""
-    return min(ms, key=lambda b: ms[b]["near"] + ms[b]["far"])
+    """The backend with the lowest near + far median, among those that give torch's boxes (int8 does not)."""
+    return min((b for b in ms if b != INT8), key=lambda b: ms[b]["near"] + ms[b]["far"])
 
 
 def summary_line(ms: dict[str, dict[str, float]]) -> str:
@@ -149,8 +155,10 @@ def summary_line(ms: dict[str, dict[str, float]]) -> str:
             f"torch_near_ms={ms['torch']['near']:.1f} torch_far_ms={ms['torch']['far']:.1f}")
 
 
-def main(weights_dir: str = "weights", frames: int = 50, backends: tuple[str, ...] = BACKENDS) -> dict:
+def main(weights_dir: str = "weights", frames: int = 50, backends: tuple[str, ...] = BACKENDS,
+         int8: bool = False) -> dict:
     """Time and weigh every available backend; returns ``{backend: {expert: median ms}}`` and prints the table."""
+    backends = (*backends, INT8) if int8 else backends
     skipped = {b: why for b in backends if (why := available(b, weights_dir))}
     for b, why in skipped.items():
         log.warning("%s: not measured: %s", b, why)
@@ -169,12 +177,12 @@ def main(weights_dir: str = "weights", frames: int = 50, backends: tuple[str, ..
 
 
 def _print_table(ms, rss) -> None:
-    print(f"{'expert':<6} {'backend':<12} {'1 thr ms':>8} {'vs torch':>8} {'budget':>7} {'RSS MB':>7}  torch loaded")
+    print(f"{'expert':<6} {'backend':<16} {'1 thr ms':>8} {'vs torch':>8} {'budget':>7} {'RSS MB':>7}  torch loaded")
     for name in EXPERTS:
         for b in ms:
             mb, has_torch = rss[(b, name)]
             ok = "ok" if ms[b][name] <= BUDGET_MS[name] else "OVER"
-            print(f"{name:<6} {b:<12} {ms[b][name]:>8.1f} {ms['torch'][name] / ms[b][name]:>7.2f}x "
+            print(f"{name:<6} {b:<16} {ms[b][name]:>8.1f} {ms['torch'][name] / ms[b][name]:>7.2f}x "
                   f"{BUDGET_MS[name]:>4.0f}{ok:>3} {mb:>7.0f}  {'yes' if has_torch else 'no'}")
     best = best_backend(ms)
     speedups = [ms["torch"][n] / ms[best][n] for n in EXPERTS]
@@ -190,17 +198,22 @@ def backend_list(text: str) -> tuple[str, ...]:
     names = tuple(b.strip() for b in text.split(",") if b.strip())
     bad = [b for b in names if b not in BACKENDS]
     if bad or not names:
-        raise argparse.ArgumentTypeError(f"--backends: {text!r}: expected a comma-separated list of {', '.join(BACKENDS)}")
+        raise argparse.ArgumentTypeError(f"--backends: {text!r}: expected a comma-separated list of "
+                                         f"{', '.join(BACKENDS)}")
     return names
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m bench.detector", description=__doc__.split("\n\n")[0])
-    p.add_argument("--weights-dir", default="weights", help="folder holding near.pt, far.pt and their .onnx (default: weights)")
+    p.add_argument("--weights-dir", default="weights",
+                   help="folder holding near.pt, far.pt and their .onnx (default: weights)")
     p.add_argument("--frames", type=positive_int("--frames"), default=50,
                    help="timed frames per expert and backend (default: 50)")
     p.add_argument("--backends", type=backend_list, default=BACKENDS,
                    help=f"comma-separated, torch among them (default: {','.join(BACKENDS)})")
+    p.add_argument("--int8", action="store_true",
+                   help="also time weights/<expert>.int8.onnx on ONNX Runtime (python -m experiments.export --int8); "
+                        "never the summary's best: its boxes are not torch's")
     a = p.parse_args(argv)
     if "torch" not in a.backends:
         p.error("--backends: torch must be among them (the baseline of the summary line)")
@@ -210,4 +223,4 @@ def parse_args(argv=None) -> argparse.Namespace:
 if __name__ == "__main__":
     args = parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    main(args.weights_dir, args.frames, args.backends)
+    main(args.weights_dir, args.frames, args.backends, args.int8)

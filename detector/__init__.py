@@ -1,5 +1,5 @@
 """YOLOv8-style helipad detectors (near: 512 px input, far: 832 px), trained and run in PyTorch,
-also run from their exported ONNX files by ONNX Runtime or OpenVINO without torch.
+also run from their exported ONNX files by ONNX Runtime without torch.
 
 Modules: ``model`` (architecture, BN fusion, decoding), ``loss`` (YOLOv8
 training loss and task-aligned assigner), ``postprocess`` (threshold + NMS),

@@ -1,5 +1,5 @@
 """The experts' inference backends: torch (the weights file), or the exported ONNX file beside it run by
-ONNX Runtime or OpenVINO, without torch.
+ONNX Runtime, without torch.
 
     load_expert("weights/far.pt", "onnxruntime", conf_threshold=0.5, nms_iou=0.5, threads=1)
 
@@ -9,8 +9,13 @@ which must say it was exported from the very weights file given (its sha256,
 :mod:`detector.exported`). A file that is missing, unreadable, of another
 format or made from other weights is refused in one log line naming it and
 why, and the expert then runs the weights file with torch (said in that line:
-never a silent fallback). Importing this module loads neither torch nor a
-runtime; each is imported when an expert of its backend is built.
+never a silent fallback). Importing this module loads neither torch nor ONNX
+Runtime; each is imported when an expert of its backend is built.
+
+OpenVINO 2026.5 was tried on the same file and left out: on this CPU it was
+slower than ONNX Runtime for both experts (near 51.4 / far 138.9 ms against
+47.9 / 131.0, torch 60.9 / 151.8, one bench.detector run) and held more
+memory (160 / 190 MB against 115 / 153).
 """
 from __future__ import annotations
 
@@ -25,7 +30,7 @@ from detector.inference import decode, preprocess_nchw, scale_boxes, validate_fr
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("torch", "onnxruntime", "openvino")
+BACKENDS = ("torch", "onnxruntime")
 
 
 def _one_line(exc: BaseException) -> str:
@@ -59,43 +64,13 @@ class OnnxRuntimeNet:
         return self.session.run(self.output_names, {INPUT_NAME: x})
 
 
-class OpenVinoNet:
-    """The exported network compiled by OpenVINO for this CPU, f32, one stream, ``threads`` threads."""
-
-    def __init__(self, path, threads: int = 1):
-        import openvino as ov
-
-        core = ov.Core()
-        try:
-            model = core.read_model(str(path))
-            frame = model.get_rt_info()["framework"] if model.has_rt_info(["framework"]) else {}
-            # ONNX metadata_props, as OpenVINO keeps them (values are OVAny: read each as str)
-            self.metadata = {k: model.get_rt_info(["framework", k]).astype(str) for k in frame}
-            self.input_shape = tuple(model.inputs[0].get_shape())
-            self.output_names = [o.get_any_name() for o in model.outputs]
-            compiled = core.compile_model(model, "CPU", {
-                "INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
-                "INFERENCE_PRECISION_HINT": "f32"})  # f32: a bf16/f16 CPU path would break parity with torch
-        except Exception as exc:  # noqa: BLE001 - OpenVINO raises RuntimeError with pages of context
-            raise ExportedFileError(f"{path}: OpenVINO cannot read it ({_one_line(exc)})") from None
-        self.request = compiled.create_infer_request()
-        self._outputs = [compiled.output(n) for n in self.output_names]
-
-    def __call__(self, x: np.ndarray) -> list[np.ndarray]:
-        res = self.request.infer({INPUT_NAME: x})
-        return [res[o] for o in self._outputs]
-
-
-_NETS = {"onnxruntime": OnnxRuntimeNet, "openvino": OpenVinoNet}
-
-
 class ExportedExpert:
-    """An expert whose network runs from an exported file: the interface of :class:`detector.expert.Expert`.
+    """An expert whose network runs from an exported file in ONNX Runtime: the interface of
+    :class:`detector.expert.Expert`.
 
     Args:
         path: the exported file (``weights/far.onnx``).
         weights: the weights file it must have been exported from (its sha256 is checked).
-        backend: ``onnxruntime`` or ``openvino``.
         conf_threshold, nms_iou: as the torch expert's.
         threads: the runtime's intra-op threads (this session only; inter-op: 1).
     Raises:
@@ -103,14 +78,13 @@ class ExportedExpert:
         WeightsError: ``weights`` is missing.
     """
 
-    def __init__(self, path, weights, backend: str = "onnxruntime", *, conf_threshold: float = 0.5,
-                 nms_iou: float = 0.5, threads: int = 1):
-        if backend not in _NETS:
-            raise ValueError(f"backend {backend!r}: expected one of {tuple(_NETS)}")
-        self.backend, self.path = backend, str(path)
+    backend = "onnxruntime"
+
+    def __init__(self, path, weights, *, conf_threshold: float = 0.5, nms_iou: float = 0.5, threads: int = 1):
+        self.path = str(path)
         if not os.path.isfile(self.path):
             raise ExportedFileError(f"{path}: not found (write it with python -m experiments.export)")
-        self.net = _NETS[backend](path, threads)
+        self.net = OnnxRuntimeNet(path, threads)
         self.info: ExportInfo = check_metadata(path, self.net.metadata, weights)
         _check_graph(path, self.info, self.net)
         self.input_size = self.info.input_size
@@ -147,11 +121,10 @@ def load_expert(weights, backend: str = "torch", *, conf_threshold: float = 0.5,
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend {backend!r}: expected one of {BACKENDS}")
-    if backend != "torch":
+    if backend == "onnxruntime":
         path = exported or exported_path(weights)
         try:
-            return ExportedExpert(path, weights, backend, conf_threshold=conf_threshold, nms_iou=nms_iou,
-                                  threads=threads)
+            return ExportedExpert(path, weights, conf_threshold=conf_threshold, nms_iou=nms_iou, threads=threads)
         except ExportedFileError as e:
             log.warning("%s backend refused %s; falling back to %s with torch", backend, e, weights)
         except ImportError as e:  # a runtime missing from this install: say so, run torch
@@ -161,5 +134,4 @@ def load_expert(weights, backend: str = "torch", *, conf_threshold: float = 0.5,
     return Expert(str(weights), input_size=None, conf_threshold=conf_threshold, nms_iou=nms_iou, threads=threads)
 
 
-__all__ = ["BACKENDS", "ExportedExpert", "ExportedFileError", "OnnxRuntimeNet", "OpenVinoNet", "WeightsError",
-           "load_expert"]
+__all__ = ["BACKENDS", "ExportedExpert", "ExportedFileError", "OnnxRuntimeNet", "WeightsError", "load_expert"]

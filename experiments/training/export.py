@@ -32,13 +32,14 @@ from detector.exported import INPUT_NAME, exported_path, metadata
 
 log = logging.getLogger("export")
 
-OPSET = 17  # ONNX Runtime 1.32 and OpenVINO 2026 run it; the legacy exporter writes it without onnxscript
+OPSET = 17  # ONNX Runtime 1.32 runs it; torch's legacy exporter writes it without onnxscript
 MAX_OUTPUT_DIFF = 1e-3  # head logits, abs: float reordering gives ~1e-5; more means a wrong graph
 PRODUCER = "dual-expert-landing experiments.export"
 CALIBRATION_FRAMES = 64  # int8: validation frames whose activation ranges set the scales
 
 
-def export(expert: str, weights, out, int8: bool = False, calibration_frames: int = CALIBRATION_FRAMES) -> tuple[Path, float]:
+def export(expert: str, weights, out, int8: bool = False,
+           calibration_frames: int = CALIBRATION_FRAMES) -> tuple[Path, float]:
     """Write the exported file of ``weights`` to ``out``; returns (out, max |ORT - torch| of the head outputs).
 
     ``int8``: the network statically quantised (:func:`quantize_int8`); its difference from torch is that of
@@ -145,10 +146,13 @@ def max_output_diff(data: bytes, model, x) -> float:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m experiments.export", description=__doc__.splitlines()[0])
     p.add_argument("--expert", required=True, choices=("far", "near"))
-    p.add_argument("--weights", type=Path, default=None, help="the expert's weights file (default: weights/<expert>.pt)")
-    p.add_argument("--out", type=Path, default=None, help="the ONNX file to write (default: beside the weights, .onnx)")
+    p.add_argument("--weights", type=Path, default=None,
+                   help="the expert's weights file (default: weights/<expert>.pt)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="the ONNX file to write (default: beside the weights, .onnx)")
     p.add_argument("--int8", action="store_true",
-                   help="static int8 quantisation, calibrated on validation frames (default out: weights/<expert>.int8.onnx)")
+                   help="static int8 quantisation, calibrated on validation frames "
+                        "(default out: weights/<expert>.int8.onnx)")
     p.add_argument("--calibration-frames", type=positive_int("--calibration-frames"), default=CALIBRATION_FRAMES,
                    help=f"--int8: validation frames to calibrate on (default: {CALIBRATION_FRAMES})")
     a = p.parse_args(argv)

@@ -202,9 +202,9 @@ class ExpertConfig:
     """Everything an expert service is told (both experts take the same options)."""
 
     weights: str = param("", "weights file, its input size is the expert's (empty: weights/<far|near>.pt)")
-    backend: str = param("torch", "what runs the network: torch (the weights file), or onnxruntime / openvino (the "
-                                  "exported file beside it, weights/<far|near>.onnx from python -m experiments.export; "
-                                  "one not made from the weights file is refused and torch runs, logged)",
+    backend: str = param("torch", "what runs the network: torch (the weights file), or onnxruntime (the exported "
+                                  "file beside it, weights/<far|near>.onnx from python -m experiments.export; one not "
+                                  "made from the weights file is refused and torch runs, logged)",
                          choices=BACKENDS)
     conf: float = param(0.5, "confidence threshold, chosen on validation scenes (weights/MODEL_CARD.md)", lo=0.0,
                         hi=1.0)

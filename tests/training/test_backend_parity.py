@@ -1,53 +1,50 @@
-"""The exported backends give the torch expert's boxes on validation frames, and the shipped exported
-files are what experiments.export writes from the shipped weights.
+"""The ONNX Runtime backend gives the torch expert's boxes on validation frames, and the shipped
+exported files are what experiments.export writes from the shipped weights.
 
 Frames: each expert's validation split as the training tools render it
 (SampleSource over scene seeds 200000+ for far, 250000+ for near: pads at the
-expert's heights, a quarter pad-free over decoy roofs). On each frame every
-exported backend must return the same number of boxes as torch, in the same
+expert's heights, a quarter pad-free over decoy roofs). On each frame the
+ONNX Runtime expert must return the same number of boxes as torch, in the same
 order, every box coordinate within 1e-3 px of torch's and the confidence
 within 1e-4; at the services' threshold (0.5) and at the evaluation's
 (0.001), where decoys and duplicates give NMS work to do.
 """
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from detector.backends import BACKENDS, load_expert
+from detector.backends import load_expert
 from experiments.training.export import export, validation_frames
 
 ROOT = Path(__file__).resolve().parents[2]
-EXPORTED = [b for b in BACKENDS if b != "torch" and importlib.util.find_spec(b) is not None]
 N_FRAMES = 24
 MAX_BOX_DIFF_PX, MAX_CONF_DIFF = 1e-3, 1e-4
 
 
 @pytest.fixture(scope="module")
 def frames() -> dict[str, list[np.ndarray]]:
-    return {name: validation_frames(name, N_FRAMES, seed=14) for name in ("far", "near")}  # not int8's (seed 0)
+    return {name: validation_frames(name, N_FRAMES, seed=14) for name in ("far", "near")}  # not calibration's (0)
 
 
 @pytest.mark.parametrize("conf", [0.5, 0.001])
-@pytest.mark.parametrize("backend", EXPORTED)
 @pytest.mark.parametrize("expert", ["far", "near"])
-def test_exported_backends_give_torchs_boxes_on_validation_frames(frames, expert, backend, conf):
+def test_onnxruntime_gives_torchs_boxes_on_validation_frames(frames, expert, conf):
     pt = ROOT / "weights" / f"{expert}.pt"
-    ref, det = (load_expert(pt, b, conf_threshold=conf) for b in ("torch", backend))
-    assert det.backend == backend, "the exported file was refused"
+    ref, det = (load_expert(pt, b, conf_threshold=conf) for b in ("torch", "onnxruntime"))
+    assert det.backend == "onnxruntime", "the exported file was refused"
     worst_px = worst_conf = 0.0
     total = 0
     for i, img in enumerate(frames[expert]):
         want, got = ref.detect(img), det.detect(img)
-        assert got.shape == want.shape, f"frame {i}: {len(got)} boxes on {backend}, {len(want)} on torch"
+        assert got.shape == want.shape, f"frame {i}: {len(got)} boxes on onnxruntime, {len(want)} on torch"
         if len(want):
             worst_px = max(worst_px, float(np.abs(got[:, :4] - want[:, :4]).max()))
             worst_conf = max(worst_conf, float(np.abs(got[:, 4] - want[:, 4]).max()))
         total += len(want)
-    print(f"\n{expert} {backend} conf {conf}: {total} boxes on {len(frames[expert])} frames, worst "
+    print(f"\n{expert} onnxruntime conf {conf}: {total} boxes on {len(frames[expert])} frames, worst "
           f"|d box| {worst_px:.2e} px, |d conf| {worst_conf:.2e}")
     assert total >= len(frames[expert]) // 2, "too few boxes for the comparison to mean anything"
     assert worst_px <= MAX_BOX_DIFF_PX and worst_conf <= MAX_CONF_DIFF

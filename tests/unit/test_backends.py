@@ -30,7 +30,6 @@ from detector.postprocess import postprocess
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = DetectorConfig(width_multiple=0.125, depth_multiple=0.33, box_channels=16, cls_channels=16)
-EXPORTED = [b for b in BACKENDS if b != "torch" and importlib.util.find_spec(b) is not None]
 
 
 def raw_levels(size: int, seed: int, nc: int = 1) -> list[torch.Tensor]:
@@ -112,33 +111,41 @@ def _stripped() -> bytes:
 # kind -> (the bytes to put at near.onnx beside the tiny weights (None: no file), a phrase of the refusal)
 REFUSED = {
     "missing": (lambda: None, "not found"),
-    "corrupt": (lambda: np.random.default_rng(0).bytes(4096), "cannot read it|not a readable ONNX file"),
-    "truncated": (lambda: SHIPPED_NEAR.read_bytes()[:50_000], "cannot read it|not a readable ONNX file"),
+    "corrupt": (lambda: np.random.default_rng(0).bytes(4096), "not a readable ONNX file"),
+    "truncated": (lambda: SHIPPED_NEAR.read_bytes()[:50_000], "not a readable ONNX file"),
     "no metadata": (_stripped, "not an exported detector"),
     "other weights": (SHIPPED_NEAR.read_bytes, "exported from another weights file"),
 }
 
 
-# Every kind on ONNX Runtime; on OpenVINO the two its reader handles on its own (bytes, metadata): unit-lane time.
-CASES = [("onnxruntime", k) for k in REFUSED] + [(b, k) for b in EXPORTED if b != "onnxruntime"
-                                                  for k in ("corrupt", "other weights")]
-
-
-@pytest.mark.parametrize("backend,kind", CASES)
-def test_a_refused_exported_file_falls_back_to_torch_and_says_so(tiny_weights, caplog, backend, kind):
+def _place(tiny_weights: Path, kind: str) -> tuple[Path, str]:
+    """Put the ``kind`` of refused file at near.onnx beside the tiny weights; returns it and its refusal's phrase."""
     make, phrase = REFUSED[kind]
     onnx_path, data = tiny_weights.with_suffix(".onnx"), make()
     if data is not None:
         onnx_path.write_bytes(data)
+    return onnx_path, phrase
+
+
+@pytest.mark.parametrize("kind", list(REFUSED))
+def test_a_bad_exported_file_is_refused_in_one_line_naming_it(tiny_weights, kind):
+    onnx_path, phrase = _place(tiny_weights, kind)
     with pytest.raises(ExportedFileError, match=phrase) as e:
-        ExportedExpert(onnx_path, tiny_weights, backend)
+        ExportedExpert(onnx_path, tiny_weights)
     assert "\n" not in str(e.value) and str(e.value).startswith(f"{onnx_path}: ")
+
+
+# Two kinds only: each fallback builds a torch expert (3-4 s of tracing in the unit lane).
+@pytest.mark.parametrize("kind", ["corrupt", "other weights"])
+def test_a_refused_exported_file_falls_back_to_torch_and_says_so(tiny_weights, caplog, kind):
+    onnx_path, phrase = _place(tiny_weights, kind)
     with caplog.at_level(logging.WARNING, logger="detector.backends"):
-        det = load_expert(tiny_weights, backend)
+        det = load_expert(tiny_weights, "onnxruntime")
     assert isinstance(det, Expert) and det.backend == "torch" and det.input_size == 128
     lines = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(lines) == 1 and "\n" not in lines[0], lines
     assert str(onnx_path) in lines[0] and f"falling back to {tiny_weights} with torch" in lines[0]
+    assert phrase in lines[0]  # why, in the same line
 
 
 def test_missing_weights_are_an_error_on_every_backend(tmp_path):
@@ -149,12 +156,11 @@ def test_missing_weights_are_an_error_on_every_backend(tmp_path):
         load_expert(ROOT / "weights" / "near.pt", "tensorrt")
 
 
-@pytest.mark.parametrize("backend", EXPORTED)
 @pytest.mark.parametrize("expert", ["far", "near"])
-def test_the_shipped_exported_files_come_from_the_shipped_weights(expert, backend):
+def test_the_shipped_exported_files_come_from_the_shipped_weights(expert):
     pt = ROOT / "weights" / f"{expert}.pt"
-    det = load_expert(pt, backend)
-    assert isinstance(det, ExportedExpert) and det.backend == backend
+    det = load_expert(pt, "onnxruntime")
+    assert isinstance(det, ExportedExpert) and det.backend == "onnxruntime"
     assert det.input_size == EXPERT_INPUT_SIZE[expert] and det.info.expert == expert
     assert det.info.quantization == "none" and det.net.metadata["source_sha256"] == file_sha256(pt)
     boxes = det.detect(np.zeros((448, 448, 3), np.uint8))
@@ -166,8 +172,8 @@ def test_the_expert_service_takes_the_backend_option_and_env(monkeypatch):
 
     assert parse_args("far", []).backend == "torch"
     assert parse_args("far", ["--backend", "onnxruntime"]).backend == "onnxruntime"
-    monkeypatch.setenv("EXPERT_BACKEND", "openvino")
-    assert parse_args("near", []).backend == "openvino"
+    monkeypatch.setenv("EXPERT_BACKEND", "onnxruntime")
+    assert parse_args("near", []).backend == "onnxruntime"
 
 
 # --------------------------------------------------------------------------- no torch
@@ -197,7 +203,7 @@ def module_imports(name: str) -> set[str]:
 
 def import_closure(start: str) -> set[str]:
     """Every module that importing ``start`` imports, following the project's own modules (and their packages)."""
-    project = ("common", "detector", "services", "experiments", "bench")
+    project = ("common", "detector", "world", "recording", "services", "experiments", "bench")
     seen, todo, outside = set(), [start], set()
     while todo:
         name = todo.pop()
