@@ -72,10 +72,14 @@ def raw_frame(seq: int, width: int, height: int, data: bytes, encoding: str = "r
 class Link:
     """The sim's side of the expert: a frame publisher and a detections subscriber."""
 
-    def __init__(self, session, proc, log_path):
-        self.proc, self.log_path = proc, log_path
-        self.pub = session.declare_publisher(KEYS.frame, congestion_control=zenoh.CongestionControl.BLOCK)
-        self.sub = session.declare_subscriber(KEYS.detections("near"))
+    def __init__(self, session, proc, log_path, keys: Keys = KEYS):
+        self.proc, self.log_path, self.keys = proc, log_path, keys
+        self.pub = session.declare_publisher(keys.frame, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.sub = session.declare_subscriber(keys.detections("near"))
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.pub.undeclare()
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
@@ -83,7 +87,7 @@ class Link:
     def drain(self) -> list[Detections]:
         out = []
         while (s := self.sub.try_recv()) is not None:
-            out.append(Detections.decode(s.payload.to_bytes(), KEYS.detections("near")))
+            out.append(Detections.decode(s.payload.to_bytes(), self.keys.detections("near")))
         return out
 
     def collect(self, timeout_s: float, until=None) -> list[Detections]:
@@ -237,3 +241,32 @@ def test_bench_latency_pins_the_experts_as_asked(pin):
     near = env["near_expert"]["EXPERT_CPUS"].split(",")
     others = [str(c) for c in sorted(os.sched_getaffinity(0))[:-1]] or [last]
     assert near == ([last] if pin == "shared" else others)
+
+
+def test_the_onnxruntime_backend_answers_the_same_boxes_without_loading_torch(router, client, link, scene_frame,
+                                                                              tmp_path):
+    """The same frame through a second near expert, ``--backend onnxruntime``, in its own namespace: the
+    boxes equal the torch service's (the parity bound, 1e-3 px), and the process never maps torch."""
+    img, _ = scene_frame
+    ns = "test/exp-ort"
+    log_path = tmp_path / "near_expert_ort.log"
+    proc = spawn(["-m", "services.near_expert", "--connect", router, "--namespace", ns, "--backend", "onnxruntime"],
+                 log_path)
+    try:
+        keys = Keys(ns)
+        deadline = time.monotonic() + READY_S
+        while not any(r.ok is not None for r in client.liveliness().get(keys.alive("near_expert"), timeout=1.0)):
+            assert proc.poll() is None, f"exited with {proc.returncode}:\n{log_path.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, f"not alive after {READY_S} s:\n{log_path.read_text()[-3000:]}"
+            time.sleep(0.2)
+        ort = Link(client, proc, log_path, keys)
+        got = ort.answer(frame(img, seq=31, trial="ort"), seq=31)
+        ort.close()
+        want = link.answer(frame(img, seq=31, trial="ort"), seq=31)
+        assert len(got.boxes) == len(want.boxes) > 0
+        assert np.abs(np.asarray(got.boxes) - np.asarray(want.boxes)).max() <= 1e-3
+        maps = open(f"/proc/{proc.pid}/maps").read()
+        assert "libtorch" not in maps, "the onnxruntime expert loaded torch"
+        assert "onnxruntime" in maps
+    finally:
+        stop_process(proc)
