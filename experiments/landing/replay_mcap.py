@@ -33,6 +33,7 @@ from tqdm import tqdm
 from common.argtypes import number
 from common.keys import Keys
 from common.messages import Frame, Message, MessageError, Target
+from detector.backends import BACKENDS
 from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
 from services.fusion.gates import GATES
 from recording.channels import message_types
@@ -145,6 +146,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--conf", type=number("--conf", float, 0.0, 1.0), default=0.5,
                    help="experts' confidence threshold 0..1 (default %(default)s, the services')")
     p.add_argument("--nms-iou", type=number("--nms-iou", float, 0.0, 1.0), default=0.5, help="NMS IoU 0..1")
+    p.add_argument("--backend", choices=BACKENDS, default="torch",
+                   help="the experts' inference backend (default %(default)s, compose.yaml's)")
     p.add_argument("--smoothing", choices=SMOOTHINGS, default="ma5", help="fusion's smoothing (default ma5)")
     p.add_argument("--window", type=number("--window", int, 1), default=5, help="moving-average length, frames, >= 1")
     p.add_argument("--namespace", default=None, help="the recorded namespace (default: the file's first)")
@@ -158,7 +161,7 @@ def load_experts(mode: str, a: argparse.Namespace) -> dict:
     weights = {"far": a.weights_far, "near": a.weights_near}
     names = ("far", "near") if mode == "dual" else (mode,)
     return {n: ExpertCore(n, load_detector(n, SimpleNamespace(weights=weights[n], conf=a.conf, nms_iou=a.nms_iou,
-                                                              threads=1))) for n in names}
+                                                              backend=a.backend, threads=1))) for n in names}
 
 
 def main(a: argparse.Namespace) -> int:

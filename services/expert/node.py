@@ -162,6 +162,7 @@ def main(expert: str, args: argparse.Namespace) -> None:
     conf = zs.config_from_args(args)  # a bad login/TLS combination exits here, before torch loads
     claim_cpu(args.nice, cpu_set(args.cpus), args.policy)
     detector = load_detector(expert, args)
+    warm_up(detector)
     stop = stop_on_signals()
     with zs.open_session(conf, stop) as session:
         node = ExpertNode(session, keys, ExpertCore(expert, detector), args.frame_source)
@@ -173,6 +174,17 @@ def main(expert: str, args: argparse.Namespace) -> None:
         skipped = " ".join(f"{k}={n}" for k, n in sorted(node.core.counts.items())) or "none"
         log.info("%s expert stopped: %d frames processed, %d overwritten unseen, %d bad dropped, skipped: %s", expert,
                  node.processed, node.slot.overwritten, node.inbox.dropped, skipped)
+
+
+def warm_up(detector, calls: int = 2) -> None:
+    """A few detections on a blank frame before the service says it is alive: torch optimises a traced
+    graph on its first calls (seconds for the far network on a busy host), and no real frame may wait for
+    that (a restarted expert must answer its first frame at its usual speed)."""
+    t0 = time.perf_counter()
+    blank = np.zeros((448, 448, 3), np.uint8)
+    for _ in range(calls):
+        detector.detect(blank)
+    log.info("warmed up in %.1f s (%d detections on a blank frame)", time.perf_counter() - t0, calls)
 
 
 def cpu_set(text: str) -> set[int] | None:

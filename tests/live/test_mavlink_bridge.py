@@ -52,7 +52,9 @@ class FakeAutopilot:
         m, k = self.conn.mav, 0
         while not self.stop.is_set():
             if self.conn.clients:  # udpin replies to whoever has spoken to it: once the bridge has
-                if self.heartbeats and k % 20 == 0:
+                # 2 Hz, not PX4's 1: with the fixture's 1 s link timeout, a 1 Hz beat plus this loop's own
+                # time lands past the timeout now and then (a spurious link_lost and a second arming request)
+                if self.heartbeats and k % 10 == 0:
                     m.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 4)
                 m.attitude_send(k * 50, ATT["roll"], ATT["pitch"], ATT["yaw"], 0.0, 0.0, 0.0)
                 m.distance_sensor_send(k * 50, 20, 4000, RANGE_CM, 0, 0, 25, 0)
