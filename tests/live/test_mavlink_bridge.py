@@ -143,6 +143,7 @@ def test_landing_targets_heartbeats_state_and_a_link_that_comes_and_goes(bridge,
         ap.heartbeats = True
         assert _wait(lambda: [e.kind for e in events][-1:] == ["link_back"], 10), [e.kind for e in events]
         assert proc.poll() is None
+        assert _wait(lambda: len(ap.got["HEARTBEAT"]) >= 4, 10)  # enough of the bridge's beats to time them
         beats = [t for t, _ in ap.got["HEARTBEAT"]]
         span = beats[-1] - beats[0]
         assert span > 2.5 and 0.7 <= (len(beats) - 1) / span <= 1.3, f"{len(beats)} heartbeats over {span:.1f} s"
