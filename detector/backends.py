@@ -24,19 +24,13 @@ import os
 
 import numpy as np
 
-from detector.errors import ExportedFileError, WeightsError
+from detector.errors import ExportedFileError, WeightsError, one_line
 from detector.exported import INPUT_NAME, ExportInfo, check_metadata, exported_path
 from detector.inference import decode, preprocess_nchw, scale_boxes, validate_frame
 
 log = logging.getLogger(__name__)
 
 BACKENDS = ("torch", "onnxruntime")
-
-
-def _one_line(exc: BaseException) -> str:
-    """``Type: first line`` of a runtime's exception (theirs run to many lines)."""
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
 
 
 class OnnxRuntimeNet:
@@ -55,7 +49,7 @@ class OnnxRuntimeNet:
         try:
             self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
         except Exception as exc:  # noqa: BLE001 - ORT raises its own types (InvalidProtobuf, Fail, ...) for bad bytes
-            raise ExportedFileError(f"{path}: not a readable ONNX file ({_one_line(exc)})") from None
+            raise ExportedFileError(f"{path}: not a readable ONNX file ({one_line(exc)})") from None
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
         self.input_shape = tuple(self.session.get_inputs()[0].shape)
         self.output_names = [o.name for o in self.session.get_outputs()]

@@ -22,7 +22,7 @@ from dataclasses import asdict, fields, replace
 import numpy as np
 import torch
 
-from detector.errors import WeightsError
+from detector.errors import WeightsError, one_line
 from detector.inference import EXPERT_INPUT_SIZE, resize, scale_boxes, validate_frame
 from detector.model import Detector, DetectorConfig, build_model, fuse_for_inference
 from detector.postprocess import postprocess
@@ -107,10 +107,7 @@ def init_from(path, model: Detector) -> dict:
 
 
 def _one_line(exc: BaseException) -> str:
-    """``Type: first sentence`` of an exception; torch's messages run to many lines of advice."""
-    text = str(exc).strip().splitlines()
-    first = text[0].split(". ")[0][:160] if text else ""
-    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+    return one_line(exc, first_sentence=True, limit=160)
 
 
 def _read_payload(path) -> dict:
