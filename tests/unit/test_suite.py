@@ -1,0 +1,76 @@
+"""Benchmark suites (experiments.landing.suite) and their statistics (experiments.analysis.robustness)."""
+from __future__ import annotations
+
+import pytest
+
+from experiments.analysis.robustness import model_numbers, scenario_numbers, wilson_ci
+from experiments.landing.suite import SuiteError, load_suite, parse_suite
+
+
+def test_a_scenario_becomes_the_trials_options_it_names():
+    s = parse_suite({"trials": 3, "seed": 4, "models": ["dual", "dual:tracked"],
+                     "scenarios": {"nominal": {"models": ["dual", "near"]}, "wind8": {"wind": 8, "gust": 2.0},
+                                   "high": {"z0": "120,150", "trials": 2}}})
+    assert s.scenarios["nominal"].argv() == ["--models", "dual,near", "--trials", "3", "--seed", "4"]
+    assert s.scenarios["wind8"].argv() == ["--models", "dual,dual:tracked=dual:tracked", "--trials", "3", "--seed",
+                                           "4", "--wind", "8", "--gust", "2"]
+    assert s.scenarios["high"].argv()[3] == "2" and s.scenarios["high"].argv()[-2:] == ["--z0", "120,150"]
+    assert s.models() == ["dual", "near", "dual:tracked"]
+
+
+@pytest.mark.parametrize("data, phrase", [
+    ({"scenarios": {"x": {"wind": -1}}}, "scenario 'x', key 'wind'"),
+    ({"scenarios": {"x": {"windy": 1}}}, "unknown key(s) ['windy']"),
+    ({"scenarios": {"x": {"weather": "snow"}}}, "key 'weather'"),
+    ({"scenarios": {"x": {"models": ["dual:nogate"]}}}, "bad configuration"),
+    ({"scenarios": {"x": {"trials": 0}}}, "trials: expected a positive integer"),
+    ({"scenarios": {"a b": {}}}, "names a folder"),
+    ({"scenarios": {}}, "non-empty mapping"),
+    ({"scenario": {"x": {}}}, "unknown top-level key(s) ['scenario']"),
+    ({"seed": -1, "scenarios": {"x": {}}}, "seed: expected a non-negative integer"),
+    ({"models": ["dual", "dual"], "scenarios": {"x": {}}}, "models named twice"),
+])
+def test_bad_suites_are_refused_before_anything_flies_naming_scenario_and_key(data, phrase):
+    with pytest.raises(SuiteError) as e:
+        parse_suite(data)
+    assert phrase in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_suite_file_that_is_not_yaml_or_missing_is_one_line(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("scenarios: {x: [\n")
+    for path, phrase in ((bad, "not YAML"), (tmp_path / "none.yaml", "cannot read")):
+        with pytest.raises(SuiteError, match=phrase):
+            load_suite(path)
+
+
+def test_wilson_interval_matches_known_values():
+    assert wilson_ci(10, 10) == pytest.approx([0.7225, 1.0], abs=1e-4)
+    assert wilson_ci(0, 10) == pytest.approx([0.0, 0.2775], abs=1e-4)
+    assert wilson_ci(5, 10) == pytest.approx([0.2366, 0.7634], abs=1e-4)
+    assert wilson_ci(0, 0) == [0.0, 1.0]
+
+
+def _row(trial, model, outcome, error, success=None, t=30.0):
+    return {"trial": trial, "model": model, "outcome": outcome, "error_m": error, "sim_time_s": t,
+            "success": outcome == "touchdown" if success is None else success}
+
+
+def test_model_numbers_count_failures_by_kind_and_apply_the_paper_rule():
+    rows = [_row("t0", "dual", "touchdown", 0.2, t=40.0), _row("t1", "dual", "touchdown", 0.4, t=50.0),
+            _row("t2", "dual", "abort", 3.0), _row("t3", "dual", "decoy_landing", 55.0),
+            _row("t4", "dual", "hang", None), _row("t5", "dual", "crash", 1.0)]
+    n = model_numbers(rows)
+    assert n["n"] == 6 and n["success_rate"] == pytest.approx(2 / 6)
+    assert n["mean_error_m"] == pytest.approx((0.2 + 0.4 + 10 + 55 + 10 + 10) / 6)
+    assert n["mean_success_error_m"] == pytest.approx(0.3) and n["max_error_m"] == 55.0
+    assert (n["aborts"], n["timeouts"], n["crashes"], n["decoy_landings"]) == (1, 1, 1, 1)
+    assert n["mean_time_to_land_s"] == pytest.approx(45.0)
+
+
+def test_scenario_numbers_test_each_model_against_dual_by_trial():
+    rows = [_row(f"t{i}", "dual", "touchdown", 0.1) for i in range(10)]
+    rows += [_row(f"t{i}", "far", "abort", 2.0) for i in range(10)]
+    got = scenario_numbers(rows, ["dual", "far"])
+    assert got["wilcoxon_vs_dual"] == {"far": pytest.approx(0.001953125)}
+    assert got["models"]["far"]["success_rate"] == 0.0
