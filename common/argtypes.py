@@ -90,6 +90,22 @@ def interval(name: str):
     return parse
 
 
+def int_range(name: str, lo: int, hi: int):
+    """A parser of ``A,B``: integers with ``lo <= A <= B <= hi`` (a range of seeds, both ends included)."""
+    def parse(text: str) -> list[int]:
+        parts = text.split(",")
+        try:
+            a, b = (int(v) for v in parts) if len(parts) == 2 else (None, None)
+        except ValueError:
+            a = b = None
+        if a is None:
+            raise argparse.ArgumentTypeError(f"{name}: expected two comma-separated integers A,B, got {text!r}")
+        if not lo <= a <= b <= hi:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} must have {lo} <= A <= B <= {hi}")
+        return [a, b]
+    return parse
+
+
 def non_negative(name: str):
     """A finite number >= 0."""
     return number(name, float, 0.0)

@@ -45,8 +45,8 @@ from common.launch import Stack, compose_env, free_port, load_compose
 from common.keys import EXPERTS
 from common.messages import WEATHERS, ResetRequest
 from experiments.analysis import stats
-from common.argtypes import (floats, interval, join_negative_values, namespace, non_negative, non_negative_int,
-                             positive_int)
+from common.argtypes import (floats, int_range, interval, join_negative_values, namespace, non_negative,
+                             non_negative_int, positive_int)
 from experiments.training.make_dataset import TRIAL_SEEDS_END
 from experiments.landing.runner import MODELS, LandingRunner, ModelConfig, result_dict
 from services.fusion.core import SMOOTHINGS
@@ -55,6 +55,7 @@ from services.fusion.gates import GATES
 log = logging.getLogger("trials")
 
 COMPOSE = Path(__file__).resolve().parents[2] / "compose.yaml"
+CITY_STREAM = 1  # the random stream (beside --seed) that draws each trial's city with --scene-seeds
 
 
 def parse_models(text: str, gate: str, smoothing: str) -> list[ModelConfig]:
@@ -77,19 +78,25 @@ def parse_models(text: str, gate: str, smoothing: str) -> list[ModelConfig]:
     return out
 
 
-def draw_starts(n: int, seed: int, x0, y0, z0s) -> list[dict]:
-    """The trials' starts: drawn once, shared by every model."""
+def draw_starts(n: int, seed: int, x0, y0, z0s, scene_seeds=None) -> list[dict]:
+    """The trials' starts: drawn once, shared by every model. With ``scene_seeds`` (A, B) each trial
+    also draws its city from A..B, from a stream of its own: the other draws stay those of ``seed``."""
     rng = np.random.default_rng(seed)
     zs = list(z0s) * (n // len(z0s)) + list(rng.choice(z0s, n % len(z0s), replace=False))
     rng.shuffle(zs)
-    return [{"trial": f"t{i:03d}", "index": i, "x": float(rng.uniform(*x0)), "y": float(rng.uniform(*y0)),
-             "z": float(zs[i]), "yaw": float(rng.uniform(-math.pi, math.pi)),
-             "wind_dir_deg": float(rng.uniform(0, 360))} for i in range(n)]
+    starts = [{"trial": f"t{i:03d}", "index": i, "x": float(rng.uniform(*x0)), "y": float(rng.uniform(*y0)),
+               "z": float(zs[i]), "yaw": float(rng.uniform(-math.pi, math.pi)),
+               "wind_dir_deg": float(rng.uniform(0, 360))} for i in range(n)]
+    if scene_seeds is not None:
+        cities = np.random.default_rng([seed, CITY_STREAM]).integers(scene_seeds[0], scene_seeds[1] + 1, n)
+        for s, city in zip(starts, cities):
+            s["scene_seed"] = int(city)
+    return starts
 
 
 def request(a, start: dict) -> ResetRequest:
     return ResetRequest(trial=start["trial"], x=start["x"], y=start["y"], z=start["z"], yaw=start["yaw"],
-                        scene_seed=a.scene_seed, helipad_x=a.helipad[0], helipad_y=a.helipad[1], wind_mps=a.wind,
+                        scene_seed=start.get("scene_seed", a.scene_seed), helipad_x=a.helipad[0], helipad_y=a.helipad[1], wind_mps=a.wind,
                         wind_dir_deg=start["wind_dir_deg"], gust_mps=a.gust, weather=a.weather,
                         time_limit_s=a.time_limit_s)
 
@@ -154,7 +161,8 @@ def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) ->
     row = result_dict(r, with_track=False)
     track_file = Path("tracks") / f"{model.name}_{s['trial']}.json"
     (out / track_file).write_text(json.dumps(r.track))
-    row.update(index=s["index"], z0=s["z"], helipad=list(a.helipad), track_file=str(track_file),
+    row.update(index=s["index"], z0=s["z"], scene_seed=s.get("scene_seed", a.scene_seed), helipad=list(a.helipad),
+               track_file=str(track_file),
                stat_error_m=stats.stat_error({**row, "error_m": r.error_m}))
     return row
 
@@ -162,6 +170,7 @@ def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) ->
 def config_of(a, models) -> dict:
     return {"models": {m.name: {"mode": m.mode, "gate": m.gate, "smoothing": m.smoothing} for m in models},
             "trials": a.trials, "seed": a.seed, "helipad": a.helipad, "scene_seed": a.scene_seed, "x0": a.x0,
+            **({"scene_seeds": a.scene_seeds} if a.scene_seeds is not None else {}),
             "y0": a.y0, "z0": a.z0, "wind_mps": a.wind, "gust_mps": a.gust, "weather": a.weather,
             "gate": a.gate, "smoothing": a.smoothing, "time_limit_s": a.time_limit_s,
             "failure_penalty_m": stats.FAILURE_PENALTY_M, "camera_hz": 10.0, "mode": "lockstep",
@@ -237,6 +246,9 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
     p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0], help="pad centre X,Y, m")
     p.add_argument("--scene-seed", type=int, default=0, help="city seed (0..9999: never seen in training)")
+    p.add_argument("--scene-seeds", type=int_range("--scene-seeds", 0, TRIAL_SEEDS_END - 1), default=None,
+                   metavar="A,B", help="each trial draws its own city from seeds A..B (within 0..9999; the same "
+                                       "city for every model); overrides --scene-seed")
     p.add_argument("--x0", type=interval("--x0"), default=[-95.0, -65.0], help="start x range A,B, m")
     p.add_argument("--y0", type=interval("--y0"), default=[60.0, 90.0], help="start y range A,B, m")
     p.add_argument("--z0", default="70,80,90,110", help="start altitudes, comma-separated, m")
@@ -277,7 +289,7 @@ def main(a) -> dict:
         raise SystemExit(f"--out: {out / 'trials.jsonl'} exists; pass --resume to continue it or choose another --out")
     (out / "tracks").mkdir(parents=True, exist_ok=True)
     check_run_record(out, run_record(a, a.models_cfg))
-    starts = draw_starts(a.trials, a.seed, a.x0, a.y0, a.z0)
+    starts = draw_starts(a.trials, a.seed, a.x0, a.y0, a.z0, a.scene_seeds)
     (out / "starts.json").write_text(json.dumps(starts, indent=1))
     t0 = time.monotonic()
     total = len(starts) * len(a.models_cfg)

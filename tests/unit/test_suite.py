@@ -74,3 +74,25 @@ def test_scenario_numbers_test_each_model_against_dual_by_trial():
     got = scenario_numbers(rows, ["dual", "far"])
     assert got["wilcoxon_vs_dual"] == {"far": pytest.approx(0.001953125)}
     assert got["models"]["far"]["success_rate"] == 0.0
+
+
+def test_scene_seeds_give_each_trial_its_city_and_leave_every_other_draw_as_it_was():
+    from experiments.landing.trials import draw_starts
+
+    args = (40, 7, [-95.0, -65.0], [60.0, 90.0], [70.0, 80.0, 90.0, 110.0])
+    plain, cities = draw_starts(*args), draw_starts(*args, scene_seeds=[100, 140])
+    assert [{k: v for k, v in s.items() if k != "scene_seed"} for s in cities] == plain
+    seeds = [s["scene_seed"] for s in cities]
+    assert all(100 <= c <= 140 for c in seeds) and len(set(seeds)) > 10
+    assert seeds == [s["scene_seed"] for s in draw_starts(*args, scene_seeds=[100, 140])]  # the seed fixes them
+    assert "scene_seed" not in plain[0]
+
+
+def test_scene_seeds_outside_the_trial_cities_are_refused(capsys):
+    from experiments.landing.trials import parse_args
+
+    for text in ("5,20000", "9,3", "a,b", "7"):
+        with pytest.raises(SystemExit):
+            parse_args(["--scene-seeds", text])
+        assert "--scene-seeds" in capsys.readouterr().err
+    assert parse_args(["--scene-seeds", "0,9999"]).scene_seeds == [0, 9999]
