@@ -396,7 +396,7 @@ class Event(Message):
 
 
 MODES = ("lockstep", "realtime")
-WEATHERS = ("clear", "haze", "dusk", "noise")
+WEATHERS = ("clear", "haze", "dusk", "noise", "night", "rain", "glare")
 
 
 @dataclass

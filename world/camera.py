@@ -68,6 +68,13 @@ class Weather:
     blur_px_per_mps: float = 0.0  # motion blur length per m/s of image-plane motion at 1 m range... see blur_px
     blur_px: float = 0.0  # motion-blur streak length, px (set per frame by the sim from the motion)
     shadow: float = 0.45  # how much light a shadow takes away, 0..1
+    # The robustness benchmark's conditions (all off by default: the frames above stay bit for bit).
+    pad_lights: int = 0  # lit perimeter lights around the pad (rooftop TLOF lights, green), count; 0 = off
+    contrast: float = 1.0  # < 1 pulls every pixel towards the frame's mean (rain, fog on the lens)
+    rain: int = 0  # rain streaks per frame, count
+    droplets: int = 0  # water drops on the lens: blurred discs, count per frame
+    flare: float = 0.0  # over-exposed patches of a low sun, 0..1 (their strength)
+    pad_shadow: float = 0.0  # a long shadow band across the pad (low sun behind a mast), light taken, 0..1
 
 
 WEATHER_PRESETS = {
@@ -75,7 +82,15 @@ WEATHER_PRESETS = {
     "haze": Weather(light=0.95, haze=9.0, noise=3.0),
     "dusk": Weather(light=0.55, tint=(1.08, 0.86, 0.7), noise=4.0, exposure=1.15, shadow=0.3),
     "noise": Weather(noise=9.0, blur_px=2.0),
+    # Night: a dark, blue-tinted scene at high gain (strong sensor noise) with the pad's perimeter lit.
+    "night": Weather(light=0.16, tint=(0.8, 0.9, 1.15), noise=11.0, exposure=1.4, shadow=0.1, pad_lights=16),
+    # Rain: streaks, lower contrast, a wet haze and drops on the lens.
+    "rain": Weather(light=0.8, haze=5.0, haze_rgb=(150, 155, 160), noise=4.0, contrast=0.65, rain=140, droplets=5),
+    # Glare: a low sun; long shadows (one across the pad) and over-exposed patches.
+    "glare": Weather(light=1.1, exposure=1.2, shadow=0.6, flare=0.9, pad_shadow=0.6),
 }
+LIGHT_RGB = (90, 255, 110)  # TLOF perimeter lights are green (ICAO Annex 14 vol. II)
+LIGHT_RADIUS_M = 0.12  # a light's glowing disc, m
 
 
 def rotation_world_body(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -184,7 +199,61 @@ class Renderer:
             cv2.fillPoly(img, pts, colors[k], lines[k], SHIFT)
         if shadow_mask is not None:
             self._apply_shadows(img, shadow_mask, weather.shadow)
-        return self._weather(img, weather, float(pose[2]), rng)
+        if weather.pad_shadow > 0:
+            self._pad_shadow(img, pose, weather.pad_shadow)
+        img = self._weather(img, weather, float(pose[2]), rng)
+        if weather.pad_lights > 0:
+            self._pad_lights(img, pose, weather.pad_lights)  # emitters: after the darkening and the noise
+        return img
+
+    def _pad_world_ring(self, n: int, scale: float) -> np.ndarray:
+        """``n`` points on a circle of ``scale`` x the pad's radius around its centre, on its roof."""
+        pad = self.scene.pad
+        a = np.arange(n) * (2 * np.pi / n) + pad.yaw
+        r = 0.5 * pad.size * scale
+        return np.stack([pad.x + r * np.cos(a), pad.y + r * np.sin(a), np.full(n, pad.z + 0.05)], 1)
+
+    def _pad_lights(self, img: np.ndarray, pose, n: int) -> None:
+        """The pad's perimeter lights: green discs with a soft glow, where they are in front of the camera."""
+        if self.scene.pad is None:
+            return
+        pts = self._pad_world_ring(n, 1.08)
+        pc = world_to_camera(pts, pose)
+        front = pc[:, 2] > _NEAR
+        if not front.any():
+            return
+        uv = project(pts[front], pose, self.cam)
+        radius = np.maximum(1.0, self.cam.fx * LIGHT_RADIUS_M / pc[front, 2])
+        glow = np.zeros_like(img)
+        for (u, v), r in zip(uv, radius):
+            if -8 * r <= u <= self.cam.width + 8 * r and -8 * r <= v <= self.cam.height + 8 * r:
+                cv2.circle(glow, (int(round(u * 16)), int(round(v * 16))), int(round(r * 16)), LIGHT_RGB, -1,
+                           cv2.LINE_AA, 4)
+        halo = cv2.GaussianBlur(glow, (0, 0), 2.0 + float(np.median(radius)))
+        cv2.add(img, glow, dst=img)
+        cv2.add(img, halo, dst=img)
+
+    def _pad_shadow(self, img: np.ndarray, pose, strength: float) -> None:
+        """A band of shadow across the pad (a mast's shadow under a low sun): a strip 15 % of the pad
+        wide and two pads long through its centre, along the sun's azimuth, on the roof's plane."""
+        pad, sun = self.scene.pad, self.scene.sun_dir
+        if pad is None or sun is None:
+            return
+        along = np.array([-sun[0], -sun[1]]) / max(float(np.hypot(sun[0], sun[1])), 1e-6)
+        across = np.array([-along[1], along[0]])
+        half_w, half_l = 0.075 * pad.size, 1.0 * pad.size
+        c = np.array([pad.x, pad.y]) + across * 0.1 * pad.size  # a little off the centre, as a real mast would be
+        corners = [c + sa * half_l * along + sb * half_w * across for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+        poly = np.array([[x, y, pad.z + 0.02] for x, y in corners])
+        pc = clip_near(world_to_camera(poly, pose))
+        if len(pc) < 3:
+            return
+        uv = np.stack([self.cam.fx * pc[:, 0] / pc[:, 2] + (self.cam.cx - 0.5),
+                       self.cam.fy * pc[:, 1] / pc[:, 2] + (self.cam.cy - 0.5)], 1)
+        g = 8.0 * max(self.cam.width, self.cam.height)
+        mask = np.zeros(img.shape[:2], np.uint8)
+        cv2.fillPoly(mask, [(np.clip(uv, -g, g) * _ONE).astype(np.int32)], 255, cv2.LINE_8, SHIFT)
+        self._apply_shadows(img, mask, strength)
 
     def _visible_runs(self, pc, uv, needs_clip, cam_pos):
         """Yield (first polygon index, [pixel polygons]) for each run of visible
@@ -265,13 +334,55 @@ class Renderer:
             kernel = np.zeros((k, k), np.float32)
             kernel[k // 2, :] = 1.0 / k
             img = cv2.filter2D(img, -1, kernel)
+        if w.contrast != 1.0:
+            mean = cv2.mean(img)[:3]
+            img = cv2.addWeighted(img, w.contrast, np.full_like(img, [int(m) for m in mean]), 1.0 - w.contrast, 0.0)
+        rng = rng or np.random.default_rng()
+        if w.rain > 0:
+            img = self._rain(img, w.rain, rng)
+        if w.droplets > 0:
+            img = self._droplets(img, w.droplets, rng)
+        if w.flare > 0:
+            img = self._flare(img, w.flare, rng)
         if w.noise > 0:
-            rng = rng or np.random.default_rng()
             up, down = self._noise(w.noise)
             oy, ox = rng.integers(0, self.cam.height), rng.integers(0, self.cam.width)
             win = (slice(oy, oy + self.cam.height), slice(ox, ox + self.cam.width))
             img = cv2.subtract(cv2.add(img, up[win]), down[win])  # saturating uint8: no float round trip
         return img
+
+    def _rain(self, img: np.ndarray, n: int, rng) -> np.ndarray:
+        """``n`` thin bright streaks, all at one slant (wind), blended at a third of their brightness."""
+        h, w = img.shape[:2]
+        layer = np.zeros_like(img)
+        slant = rng.uniform(-0.35, 0.35)
+        x, y = rng.uniform(0, w, n), rng.uniform(0, h, n)
+        length = rng.uniform(0.04, 0.12, n) * h
+        for x0, y0, ln in zip(x, y, length):
+            cv2.line(layer, (int(x0), int(y0)), (int(x0 + slant * ln), int(y0 + ln)), (200, 205, 215), 1, cv2.LINE_AA)
+        return cv2.addWeighted(img, 1.0, cv2.blur(layer, (1, 3)), 0.35, 0.0)
+
+    def _droplets(self, img: np.ndarray, n: int, rng) -> np.ndarray:
+        """``n`` water drops on the lens: discs where the picture is strongly blurred."""
+        h, w = img.shape[:2]
+        blurred = cv2.GaussianBlur(img, (0, 0), 6.0)
+        mask = np.zeros((h, w), np.uint8)
+        for _ in range(n):
+            r = int(rng.uniform(0.03, 0.08) * w)
+            cv2.circle(mask, (int(rng.uniform(0, w)), int(rng.uniform(0, h))), r, 255, -1, cv2.LINE_AA)
+        cv2.copyTo(blurred, mask, img)
+        return img
+
+    def _flare(self, img: np.ndarray, strength: float, rng) -> np.ndarray:
+        """Over-exposed patches: two or three soft bright ellipses that saturate what they cover."""
+        h, w = img.shape[:2]
+        layer = np.zeros((h, w), np.float32)
+        for _ in range(int(rng.integers(2, 4))):
+            centre = (int(rng.uniform(0, w)), int(rng.uniform(0, h)))
+            axes = (int(rng.uniform(0.08, 0.22) * w), int(rng.uniform(0.05, 0.15) * h))
+            cv2.ellipse(layer, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1.0, -1)
+        layer = cv2.GaussianBlur(layer, (0, 0), 0.05 * w) * (255.0 * strength)
+        return cv2.add(img, cv2.merge([layer, layer, layer]).astype(np.uint8))
 
     def _noise(self, std: float):
         """The noise bank at ``std`` grey levels, split in its positive and negative parts (uint8)."""
