@@ -18,6 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 PAD_STYLES = ("circle_h", "square_h", "h_only")
+# Styles no training set draws (the benchmark's --pad-style measures generalisation): a hospital pad (a red
+# cross on white, a red H in a white disc at its centre) and a square TLOF with corner marks and a number (its mass limit, t).
+HELD_OUT_STYLES = ("hospital", "tlof_number")
 DECOY_STYLES = ("circle_x", "circle_plus", "ring", "square_x", "circle_t", "double_ring")
 
 # Palettes (RGB). Real rooftop pads vary: dark decks, green, red, grey.
@@ -42,6 +45,12 @@ class SceneConfig:
     decoy_dist_m: tuple[float, float] = (28.0, 70.0)  # decoy distance from the pad
     trees_per_block: tuple[int, int] = (0, 8)
     cars_per_road_100m: float = 3.0
+    # The robustness benchmark's variations, each drawn from a random stream of its own, so that without them
+    # the city is the same bit for bit, and with one the rest of the city stays as it was where it can.
+    pad_style: str = ""  # force the pad's style ("" = drawn from PAD_STYLES); HELD_OUT_STYLES are allowed
+    twin_pad: bool = False  # a second genuine pad, same style and size, on a roof twin_dist_m from the pad
+    twin_dist_m: tuple[float, float] = (30.0, 70.0)
+    occlusion: float = 0.0  # share of the pad's area covered by a parked vehicle or equipment, 0..0.5
 
 
 @dataclass
@@ -79,6 +88,8 @@ class Scene:
     n_flat: int = 0  # polys[:n_flat] lie on the ground (drawn first, in order)
     spans: np.ndarray = field(repr=False, default=None)  # (B,2) [start, end) of each building's polygons
     span_boxes: np.ndarray = field(repr=False, default=None)  # (B,4) footprint x0,y0,x1,y1 of each span
+    twin: Pad | None = None  # the second genuine pad (SceneConfig.twin_pad), else None
+    occluders: list = field(repr=False, default_factory=list)  # (n,3) outlines on the pad (SceneConfig.occlusion)
 
     def surface_height(self, x: float, y: float) -> float:
         """Height (m) of whatever is under (x, y): a roof, or 0 for the ground."""
@@ -114,7 +125,7 @@ def _marking(pad: Pad, deck, mark, rng) -> list:
     """Polygons of one pad or decoy marking, bottom to top."""
     x, y, z, s, yaw = pad.x, pad.y, pad.z + 0.02, pad.size, pad.yaw
     out = []
-    square = pad.style in ("square_h", "square_x")
+    square = pad.style in ("square_h", "square_x", "hospital", "tlof_number")
     if pad.style == "h_only":
         outline = _place(np.array([[-.5, -.5], [.5, -.5], [.5, .5], [-.5, .5]]), x, y, z, yaw, s * 0.62)
     elif square:
@@ -133,6 +144,8 @@ def _marking(pad: Pad, deck, mark, rng) -> list:
         out.append((_place(np.array([[-.5, -.5], [.5, -.5], [.5, .5], [-.5, .5]]), x, y, z, yaw, s * 0.8), deck))
     zt = z + 0.03
     style = pad.style
+    if style in HELD_OUT_STYLES:
+        return out + _held_out_marking(style, x, y, zt, yaw, s, mark)
     if style.endswith("_h") or style == "h_only":
         out.append((_place(_H, x, y, zt, yaw, s * 0.5), mark))
     elif style.endswith("_x"):
@@ -145,6 +158,60 @@ def _marking(pad: Pad, deck, mark, rng) -> list:
         out.append((_ngon(x, y, zt, s * 0.3, 48), mark))
         out.append((_ngon(x, y, zt + 0.005, s * 0.22, 48), deck))
     return out
+
+
+_CROSS_RED, _WHITE = (200, 30, 36), (245, 245, 242)
+_CORNER = np.array([[-.5, -.5], [-.2, -.5], [-.2, -.42], [-.42, -.42], [-.42, -.2], [-.5, -.2]])
+# A digit as seven-segment bars (unit cell -0.5..0.5 wide, -0.5..0.5 high): the segments of "5" and "3".
+_SEGMENTS = {"a": (0.0, 0.45, 0.8, 0.1), "b": (0.35, 0.22, 0.1, 0.45), "c": (0.35, -0.22, 0.1, 0.45),
+             "d": (0.0, -0.45, 0.8, 0.1), "e": (-0.35, -0.22, 0.1, 0.45), "f": (-0.35, 0.22, 0.1, 0.45),
+             "g": (0.0, 0.0, 0.8, 0.1)}
+_DIGITS = {"3": "abcdg", "5": "acdfg"}
+
+
+def _box2d(cx, cy, w, h) -> np.ndarray:
+    return np.array([[cx - w / 2, cy - h / 2], [cx + w / 2, cy - h / 2], [cx + w / 2, cy + h / 2], [cx - w / 2, cy + h / 2]])
+
+
+def _held_out_marking(style, x, y, z, yaw, s, mark) -> list:
+    """The symbols of the held-out styles, on their square deck."""
+    if style == "hospital":
+        # a white square, a red cross over most of it, a red H in a white disc at its centre
+        out = [(_place(_box2d(0, 0, 0.86, 0.86), x, y, z, yaw, s), _WHITE)]
+        out += [(_place(_box2d(0, 0, w, h), x, y, z + 0.005, yaw, s), _CROSS_RED) for w, h in ((0.8, 0.38), (0.38, 0.8))]
+        return out + [(_ngon(x, y, z + 0.01, s * 0.17, 32), _WHITE), (_place(_H, x, y, z + 0.015, yaw, s * 0.2), _CROSS_RED)]
+    # tlof_number: four corner marks and "5" "3" (a 5.3 t limit) at the centre
+    out = [(_place(_CORNER @ np.diag([sx, sy]), x, y, z, yaw, s * 0.78), mark) for sx in (1, -1) for sy in (1, -1)]
+    for cx, digit in ((-0.14, "5"), (0.14, "3")):
+        for seg in _DIGITS[digit]:
+            sx, sy, w, h = _SEGMENTS[seg]
+            out.append((_place(_box2d(cx + sx * 0.22, sy * 0.4, w * 0.22, h * 0.4), x, y, z, yaw, s), mark))
+    return out
+
+
+def _twin(lots, decoys, px, py, pad_size, rng, cfg) -> int | None:
+    """A lot for the twin pad: twin_dist_m from the pad, big enough, not a decoy's (None if the city has none)."""
+    taken = {i for i, _ in decoys}
+    cands = [i for i, (x0, y0, x1, y1, _) in enumerate(lots[1:], start=1)
+             if i not in taken and min(x1 - x0, y1 - y0) >= pad_size + 2
+             and cfg.twin_dist_m[0] <= np.hypot((x0 + x1) / 2 - px, (y0 + y1) / 2 - py) <= cfg.twin_dist_m[1]]
+    return int(rng.choice(cands)) if cands else None
+
+
+def _occluders(pad: Pad, share: float, rng) -> list:
+    """Outlines (n,3) of what stands on the pad: a vehicle or a crate of ``share`` of the pad's area,
+    wholly inside the marking (so the share covered is the share asked)."""
+    square = pad.style in ("square_h", "square_x", "hospital", "tlof_number")
+    side = pad.size * (0.62 if pad.style == "h_only" else 1.0)
+    area = side * side if square or pad.style == "h_only" else np.pi * (side / 2) ** 2
+    aspect = rng.uniform(1.6, 2.4) if rng.random() < 0.6 else rng.uniform(1.0, 1.3)  # a vehicle, or a crate
+    w = np.sqrt(share * area / aspect)
+    length = w * aspect
+    half_diag = 0.5 * np.hypot(w, length)
+    room = max(0.0, 0.45 * side - half_diag)  # inside the marking's inscribed circle, with a margin
+    r, a = rng.uniform(0, room), rng.uniform(0, 2 * np.pi)
+    return [_place(_box2d(0, 0, length, w), pad.x + r * np.cos(a), pad.y + r * np.sin(a), pad.z + 0.6,
+                   rng.uniform(0, np.pi), 1.0)]
 
 
 def _building(polys, normals, x0, y0, x1, y1, h, roof, rng, sun_dir):
@@ -252,7 +319,13 @@ def make_scene(seed: int, pad_xy: tuple[float, float] = (-80.0, 75.0), cfg: Scen
     order = np.argsort(buildings[:, 4], kind="stable")  # painter's order: low roofs first
     normals: dict[int, np.ndarray] = {}
     pad = Pad(px, py, pad_bld[4], pad_size, PAD_STYLES[int(rng.integers(len(PAD_STYLES)))], rng.uniform(0, 2 * np.pi))
+    if cfg.pad_style:
+        pad.style = _checked_style(cfg.pad_style)
     deck, mark = _DECKS[int(rng.integers(len(_DECKS)))], _MARKS[int(rng.integers(len(_MARKS)))]
+    extra = np.random.default_rng([seed, VARIATION_STREAM])  # twin and occluders: never the city's own draws
+    twin_i = _twin(lots, decoys, px, py, pad_size, extra, cfg) if cfg.twin_pad else None
+    twin = None
+    occluders = _occluders(pad, cfg.occlusion, extra) if cfg.occlusion > 0 else []
     spans = []  # per building (in `order`): its [start, end) in `raised`
     for i in order:
         x0, y0, x1, y1, h = buildings[i]
@@ -262,9 +335,15 @@ def make_scene(seed: int, pad_xy: tuple[float, float] = (-80.0, 75.0), cfg: Scen
         _building(raised, normals, x0, y0, x1, y1, h, roof, rng, sun_dir)
         if i == 0:
             raised += _layer(_marking(pad, deck, mark, rng))
+            raised += [(o, _OCCLUDER_RGB[k % len(_OCCLUDER_RGB)], 2) for k, o in enumerate(occluders)]
             _roof_units(raised, x0, y0, x1, y1, h, rng, keep_out=(px, py, pad_size * 0.75))
             spans[-1][1] = len(raised)
             continue
+        keep_out = None
+        if i == twin_i:
+            twin = Pad((x0 + x1) / 2, (y0 + y1) / 2, h, pad.size, pad.style, extra.uniform(0, 2 * np.pi))
+            raised += _layer(_marking(twin, deck, mark, extra))
+            keep_out = (twin.x, twin.y, twin.size * 0.75)  # the city's own draws, but nothing on the twin
         d = next((d for d in decoys if d[0] == i), None)
         if d is not None:
             dp = d[1]
@@ -272,7 +351,7 @@ def make_scene(seed: int, pad_xy: tuple[float, float] = (-80.0, 75.0), cfg: Scen
             raised += _layer(_marking(dp, _DECKS[int(rng.integers(len(_DECKS)))], _MARKS[int(rng.integers(len(_MARKS)))], rng))
             _roof_units(raised, x0, y0, x1, y1, h, rng, keep_out=(dp.x, dp.y, dp.size * 0.75))
         else:
-            _roof_units(raised, x0, y0, x1, y1, h, rng)
+            _roof_units(raised, x0, y0, x1, y1, h, rng, keep_out=keep_out)
         spans[-1][1] = len(raised)
     trees = _trees(lots, xs, ys, px, py, e, rng, cfg)
     polys = ground_polys + shadows + trees + raised
@@ -280,7 +359,17 @@ def make_scene(seed: int, pad_xy: tuple[float, float] = (-80.0, 75.0), cfg: Scen
     wall_normals = {k + offset: v for k, v in normals.items()}
     return Scene(seed=seed, pad=pad, decoys=[d[1] for d in decoys], ground_rgb=ground, polys=polys,
                  wall_normals=wall_normals, buildings=buildings, sun_dir=sun_dir, n_flat=offset,
-                 spans=np.array(spans) + offset, span_boxes=buildings[order, :4])
+                 spans=np.array(spans) + offset, span_boxes=buildings[order, :4], twin=twin, occluders=occluders)
+
+
+def _checked_style(style: str) -> str:
+    if style not in PAD_STYLES + HELD_OUT_STYLES:
+        raise ValueError(f"pad style {style!r}: expected one of {PAD_STYLES + HELD_OUT_STYLES}")
+    return style
+
+
+VARIATION_STREAM = 2  # the random stream (beside the city's seed) of the twin pad and the occluders
+_OCCLUDER_RGB = [(38, 40, 44), (170, 150, 60), (200, 200, 205)]  # a dark vehicle, a yellow tug, a grey crate
 
 
 def _layer(items):
