@@ -38,12 +38,14 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 SCHEMA_HISTORY = {
     1: "the header and every field not listed under a later version (Detections gained frame_stamp_ns and "
        "received_ns within version 1: optional there)",
     2: "Detections and Target: the frame's intrinsics fx, fy, cx, cy; Event kinds source_end, source_lost, "
        "source_back (services.camera), link_lost, link_back (services.mavlink_bridge)",
+    3: "ResetRequest: the robustness benchmark's pad_style, twin_pad, occlusion, frame_drop and camera_latency_ms; "
+       "Event kind decoy_landing (a touchdown on the twin pad)",
 }
 MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
 
@@ -364,8 +366,9 @@ class VelocityCommand(Message):
 
 EVENT_KINDS = ("reset", "touchdown", "crash", "timeout", "lost", "abort", "cmd_timeout",
                # a real camera's source (services.camera) and autopilot link (services.mavlink_bridge)
-               "source_end", "source_lost", "source_back", "link_lost", "link_back")
-FAILURE_KINDS = ("crash", "timeout", "lost", "abort")
+               "source_end", "source_lost", "source_back", "link_lost", "link_back",
+               "decoy_landing")  # a touchdown on or within the radius of the scene's twin pad
+FAILURE_KINDS = ("crash", "timeout", "lost", "abort", "decoy_landing")
 
 
 @dataclass
@@ -417,6 +420,12 @@ class ResetRequest(Message):
     mode: str = "lockstep"
     camera_hz: float = 10.0
     time_limit_s: float = 300.0
+    # The robustness benchmark (schema 3): the world and the camera made harder.
+    pad_style: str = ""  # force the pad's style ("" = the city's own); world.scene.HELD_OUT_STYLES allowed
+    twin_pad: bool = False  # a second genuine pad of the same style and size 30-70 m away
+    occlusion: float = 0.0  # share of the pad's area covered, 0..0.5
+    frame_drop: float = 0.0  # probability that the camera loses a frame, 0..1
+    camera_latency_ms: float = 0.0  # frames reach the experts this late (lock-step: an older pose is rendered), ms
     KIND: ClassVar[str] = "ResetRequest"
 
     def validate(self, key: str) -> None:
@@ -432,6 +441,9 @@ class ResetRequest(Message):
             raise MessageError(key, f"ResetRequest.time_limit_s: must be positive, got {self.time_limit_s}")
         if self.wind_mps < 0 or self.gust_mps < 0:
             raise MessageError(key, "ResetRequest: wind_mps and gust_mps must be >= 0")
+        for name, hi in (("occlusion", 0.5), ("frame_drop", 1.0), ("camera_latency_ms", 2000.0)):
+            if not 0.0 <= getattr(self, name) <= hi:  # written so that NaN fails too
+                raise MessageError(key, f"ResetRequest.{name}: {getattr(self, name)} outside 0..{hi:g}")
 
 
 @dataclass
@@ -448,6 +460,9 @@ _INTRINSICS = ("fx", "fy", "cx", "cy")
 _OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS)  # schema 1 gained them later
 _OPTIONAL[Target] = _INTRINSICS
 # The schema version that introduced each later field (SCHEMA_HISTORY), and each later Event kind.
-_SINCE: dict[type, dict[str, int]] = {Detections: {k: 2 for k in _INTRINSICS}, Target: {k: 2 for k in _INTRINSICS}}
-_KIND_SINCE = {k: 2 for k in ("source_end", "source_lost", "source_back", "link_lost", "link_back")}
+_BENCHMARK = ("pad_style", "twin_pad", "occlusion", "frame_drop", "camera_latency_ms")
+_SINCE: dict[type, dict[str, int]] = {Detections: {k: 2 for k in _INTRINSICS}, Target: {k: 2 for k in _INTRINSICS},
+                                      ResetRequest: {k: 3 for k in _BENCHMARK}}
+_KIND_SINCE = {**{k: 2 for k in ("source_end", "source_lost", "source_back", "link_lost", "link_back")},
+               "decoy_landing": 3}
 _DEFAULTS = {cls: {f.name: f.default for f in dataclasses.fields(cls)} for cls in _SINCE}

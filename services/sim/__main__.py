@@ -17,8 +17,9 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-from dataclasses import dataclass
+import threading
 import time
+from dataclasses import dataclass
 
 import zenoh
 
@@ -65,6 +66,7 @@ class SimNode:
         self.stale = 0  # commands of another seq or trial, ignored while waiting
         self.drained = 0  # commands that arrived with no trial waiting for them
         self.last_cmd, self.last_cmd_wall = None, 0.0
+        self.delayed = DelayedPublisher(self.pub_frame)  # real time with camera_latency_ms
 
     def _on_cmd(self, sample) -> None:
         cmd = self.inbox.decode(VelocityCommand, payload_bytes(sample), self.keys.cmd)
@@ -104,10 +106,18 @@ class SimNode:
             self.drained += 1
 
     # --- stepping ---------------------------------------------------------
-    def publish_observation(self) -> None:
+    def publish_observation(self) -> bool:
+        """Publish the step's state and frame; False when the camera lost the frame (frame_drop)."""
         st, frame = self.core.observe()
         self.pub_state.put(st.encode())
-        self.pub_frame.put(frame.encode())
+        if frame is None:
+            return False
+        delay_s = self.core.req.camera_latency_ms / 1000.0 if self.core.req.mode == "realtime" else 0.0
+        if delay_s > 0:
+            self.delayed.put(time.monotonic() + delay_s, frame.encode())
+        else:
+            self.pub_frame.put(frame.encode())
+        return True
 
     def wait_command(self, stop) -> VelocityCommand | None:
         """Lock-step: the command for the current seq; None after the timeout
@@ -157,9 +167,12 @@ class SimNode:
 
     def _step_lockstep(self, stop) -> None:
         generation = self.generation
-        self.publish_observation()
+        if not self.publish_observation():
+            self._advance(self.last_cmd)  # no frame, no command to wait for: the last one flies on
+            return
         cmd = self.wait_command(stop)
         if self.generation == generation:
+            self.last_cmd = cmd
             self._advance(cmd)
 
     def _step_realtime(self) -> None:
@@ -175,6 +188,25 @@ class SimNode:
     def _advance(self, cmd) -> None:
         for ev in self.core.advance(cmd):
             self.pub_event.put(ev.encode())
+
+
+class DelayedPublisher:
+    """Puts payloads on a publisher at their due time (monotonic s), in order, from a thread of its own:
+    a camera whose frames reach the experts late (real time, ResetRequest.camera_latency_ms)."""
+
+    def __init__(self, publisher):
+        self.publisher = publisher
+        self.queue: queue.Queue[tuple[float, bytes]] = queue.Queue()
+        threading.Thread(target=self._run, name="sim-delayed-frames", daemon=True).start()
+
+    def put(self, due: float, payload: bytes) -> None:
+        self.queue.put((due, payload))
+
+    def _run(self) -> None:
+        while True:
+            due, payload = self.queue.get()  # FIFO: the delay is the same for every frame, so due times rise
+            time.sleep(max(0.0, due - time.monotonic()))
+            self.publisher.put(payload)
 
 
 def main(args: argparse.Namespace) -> None:

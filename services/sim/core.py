@@ -11,6 +11,15 @@ Episode ends (each an Event, after which the core waits for the next reset):
 | touchdown   | first gear contact at a vertical speed below the crash limit |
 | crash       | contact too fast, too tilted, or into a roof edge            |
 | timeout     | simulation time reached the trial's ``time_limit_s``         |
+| decoy_landing | a touchdown on or within the radius of the twin pad (``twin_pad``) |
+
+The benchmark's camera faults (ResetRequest, schema 3): ``frame_drop`` loses
+each frame with that probability (``observe`` then returns no frame: the
+shell publishes the state alone and flies the last command for that period);
+``camera_latency_ms`` in lock-step renders the pose of that long ago
+(interpolated between the camera steps; real time delays the publication
+instead, in the shell). Both draw from streams of their own: without them a
+trial's frames and flight are what they were, bit for bit.
 
 ``error_m`` of a touchdown or crash is the horizontal distance from the
 vehicle to the trial's pad centre ``(helipad_x, helipad_y)``.
@@ -27,10 +36,11 @@ from common.messages import Event, Frame, MessageError, ResetRequest, VehicleSta
 from common.params import check, param
 from world.camera import WEATHER_PRESETS, CameraModel, Renderer
 from services.sim.dynamics import Dynamics, DynamicsConfig
-from world.scene import make_scene
+from world.scene import HELD_OUT_STYLES, PAD_STYLES, SceneConfig, make_scene
 
 log = logging.getLogger("sim.core")
 
+DROP_STREAM = 3  # the random stream (beside the trial's) that loses frames with ResetRequest.frame_drop
 MAX_WIND_MPS = 50.0  # a reset's wind_mps or gust_mps beyond this is refused, m/s (1e308 gave NaN states)
 
 
@@ -74,7 +84,7 @@ class SimCore:
     def reset(self, req: ResetRequest, key: str = "reset") -> None:
         """Start the trial ``req``; raises MessageError naming a bad field, leaving the core as it was."""
         self._check(req, key)
-        renderer = self._renderer(req.scene_seed, (req.helipad_x, req.helipad_y))
+        renderer = self._renderer(req.scene_seed, (req.helipad_x, req.helipad_y), scene_config(req))
         ground = renderer.scene.surface_height(req.x, req.y)
         if req.z <= ground + 1.0:
             raise MessageError(key, f"ResetRequest.z: {req.z} m is not above the surface ({ground:.1f} m) at ({req.x}, {req.y})")
@@ -83,6 +93,9 @@ class SimCore:
                        wind_mps=req.wind_mps, wind_dir_deg=req.wind_dir_deg, gust_mps=req.gust_mps,
                        seed=req.scene_seed)
         self.rng = np.random.default_rng([req.scene_seed, _trial_hash(req.trial)])
+        self.drop_rng = np.random.default_rng([req.scene_seed, _trial_hash(req.trial), DROP_STREAM])
+        self.poses: list[tuple[float, tuple]] = []  # (t, pose) of each step, for camera_latency_ms
+        self.dropped = 0
         self.weather = WEATHER_PRESETS[req.weather]
         self.seq, self.done = 0, False
         log.info("trial %s: start (%.1f, %.1f, %.1f) yaw %.2f, scene %d, pad (%.1f, %.1f) %s, wind %.1f m/s, %s, %s",
@@ -100,13 +113,16 @@ class SimCore:
         if not req.trial:
             raise MessageError(key, "ResetRequest.trial: empty trial id")
         check_wind(req, key)
+        if req.pad_style and req.pad_style not in PAD_STYLES + HELD_OUT_STYLES:
+            raise MessageError(key, f"ResetRequest.pad_style: {req.pad_style!r} not one of "
+                                    f"{PAD_STYLES + HELD_OUT_STYLES}")
 
-    def _renderer(self, seed: int, pad_xy) -> Renderer:
-        k = (seed, float(pad_xy[0]), float(pad_xy[1]))
+    def _renderer(self, seed: int, pad_xy, scene_cfg: SceneConfig) -> Renderer:
+        k = (seed, float(pad_xy[0]), float(pad_xy[1]), scene_cfg.pad_style, scene_cfg.twin_pad, scene_cfg.occlusion)
         if k not in self._scenes:
             if len(self._scenes) >= self.cfg.scene_cache:
                 self._scenes.pop(next(iter(self._scenes)))
-            self._scenes[k] = Renderer(make_scene(seed, pad_xy), self.cam, noise_seed=seed)
+            self._scenes[k] = Renderer(make_scene(seed, pad_xy, scene_cfg), self.cam, noise_seed=seed)
         return self._scenes[k]
 
     @property
@@ -119,11 +135,21 @@ class SimCore:
                             vx=s.vx_mps, vy=s.vy_mps, vz=s.vz_mps, roll=s.roll_rad, pitch=s.pitch_rad,
                             yaw=s.yaw_rad, agl=s.agl_m, on_ground=s.on_ground)
 
-    def observe(self) -> tuple[VehicleState, Frame]:
-        """The state and the camera frame of the current step (seq)."""
+    def observe(self) -> tuple[VehicleState, Frame | None]:
+        """The state and the camera frame of the current step (seq); no frame when the camera lost it."""
         st = self.state()
-        img = self.renderer.render((st.x, st.y, st.z, st.roll, st.pitch, st.yaw), self.weather, self.rng)
-        frame = Frame.from_image(img, encoding=self.cfg.encoding, seq=self.seq, t=self.t, trial=self.req.trial,
+        pose = (st.x, st.y, st.z, st.roll, st.pitch, st.yaw)
+        req = self.req
+        if req.camera_latency_ms > 0:
+            self.poses.append((self.t, pose))
+            del self.poses[:-(int(math.ceil(req.camera_latency_ms / 1000.0 * req.camera_hz)) + 2)]  # what is needed
+        if req.frame_drop > 0 and self.drop_rng.random() < req.frame_drop:
+            self.dropped += 1
+            return st, None
+        if req.camera_latency_ms > 0 and req.mode == "lockstep":
+            pose = pose_at(self.poses, self.t - req.camera_latency_ms / 1000.0)
+        img = self.renderer.render(pose, self.weather, self.rng)
+        frame = Frame.from_image(img, encoding=self.cfg.encoding, seq=self.seq, t=self.t, trial=req.trial,
                                  fx=self.cam.fx, fy=self.cam.fy, cx=self.cam.cx, cy=self.cam.cy)
         return st, frame
 
@@ -144,6 +170,9 @@ class SimCore:
         self.done = True
         s = self.dyn.state()
         err = math.hypot(s.x_m - self.req.helipad_x, s.y_m - self.req.helipad_y)
+        twin = self.renderer.scene.twin
+        if kind == "touchdown" and twin is not None and math.hypot(s.x_m - twin.x, s.y_m - twin.y) <= twin.size / 2:
+            kind, reason = "decoy_landing", f"{reason}, on the twin pad at ({twin.x:.1f}, {twin.y:.1f})"
         vz = self.dyn.touchdown_vz if kind != "timeout" else s.vz_mps
         log.info("trial %s: %s at (%.2f, %.2f, %.2f), %.2f m from the pad, t=%.1f s", self.req.trial, kind,
                  s.x_m, s.y_m, s.z_m, err, self.t)
@@ -154,6 +183,25 @@ class SimCore:
         s = self.dyn.state()
         return Event(kind="reset", seq=0, t=0.0, trial=self.req.trial, x=s.x_m, y=s.y_m, z=s.z_m, source="sim",
                      reason=f"scene {self.req.scene_seed}")
+
+
+def scene_config(req: ResetRequest) -> SceneConfig:
+    """The city's variations a trial asks for (none: the default city)."""
+    return SceneConfig(pad_style=req.pad_style, twin_pad=req.twin_pad, occlusion=req.occlusion)
+
+
+def pose_at(poses: list[tuple[float, tuple]], t: float) -> tuple:
+    """The pose at time ``t``, linear between the recorded steps (angles the short way round), clamped
+    to the first and last; ``poses`` is (t, (x, y, z, roll, pitch, yaw)) in time order."""
+    if t <= poses[0][0]:
+        return poses[0][1]
+    for (ta, a), (tb, b) in zip(reversed(poses[:-1]), reversed(poses[1:])):
+        if ta <= t <= tb:
+            f = (t - ta) / (tb - ta) if tb > ta else 0.0
+            out = [pa + f * (pb - pa) for pa, pb in zip(a[:3], b[:3])]
+            out += [pa + f * math.remainder(pb - pa, 2 * math.pi) for pa, pb in zip(a[3:], b[3:])]
+            return tuple(out)
+    return poses[-1][1]
 
 
 def _trial_hash(trial: str) -> int:

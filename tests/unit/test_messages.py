@@ -108,13 +108,15 @@ def test_encode_fills_version_and_wall_clock_stamp():
 
 
 def test_the_version_says_which_optional_fields_a_payload_carries():
-    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 2
+    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 3
     old = _wire(Detections(seq=1, expert="far", frame_stamp_ns=5))
     assert old["v"] == 1 and "fx" not in old and old["frame_stamp_ns"] == 5  # readable by version-1 code
     new = _wire(Detections(seq=1, expert="far", fx=224.0, fy=224.0, cx=224.0, cy=224.0))
     assert new["v"] == 2 and new["fx"] == 224.0
     assert _wire(Target(seq=1, fx=300.0))["v"] == 2 and _wire(Target(seq=1))["v"] == 1
     assert _wire(Event(kind="link_lost"))["v"] == 2 and _wire(Event(kind="touchdown"))["v"] == 1
+    assert _wire(Event(kind="decoy_landing"))["v"] == 3
+    assert _wire(ResetRequest(trial="t"))["v"] == 1 and _wire(ResetRequest(trial="t", twin_pad=True))["v"] == 3
 
 
 def test_old_and_new_payloads_decode_both_ways():
@@ -127,8 +129,10 @@ def test_old_and_new_payloads_decode_both_ways():
     assert set(_wire(det)) == set(v1)  # re-encoded: the same fields, the same version
     t2 = Target.decode(Target(seq=4, fx=100.0, fy=100.0, cx=50.0, cy=50.0).encode(), "k")
     assert t2.v == 2 and t2.fx == 100.0
-    with pytest.raises(MessageError, match="schema version 3 not supported"):
-        Target.decode(_pack({**_wire(Target(seq=1)), "v": 3}), "k")
+    with pytest.raises(MessageError, match="schema version 4 not supported"):
+        Target.decode(_pack({**_wire(Target(seq=1)), "v": 4}), "k")
+    with pytest.raises(MessageError, match="ResetRequest.frame_drop: a field of schema version 3"):
+        ResetRequest.decode(_pack({**_wire(ResetRequest(trial="t")), "frame_drop": 0.2}), "k")
     with pytest.raises(MessageError, match="Target.fx: a field of schema version 2 in a version 1 payload"):
         Target.decode(_pack({**_wire(Target(seq=1)), "fx": 1.0}), "k")
     with pytest.raises(MessageError, match="'link_back' is of schema version 2"):
