@@ -20,7 +20,8 @@ defaults of models that do not name theirs.
 Output under ``--out``: ``trials.jsonl`` (one line per finished trial and
 model, appended and flushed at once: a crash loses at most the trial in
 flight; ``--resume`` skips what is there, and refuses a run whose
-``run.json`` names other settings, experts' weights or thresholds), ``tracks/``, ``results.json``,
+``run.json`` names other settings, experts' weights or thresholds), ``tracks/``,
+``diagnosis/`` (each frame's verdict against the sim's truth: :mod:`experiments.landing.diagnosis`), ``results.json``,
 ``report.md``, ``figures/`` and, with ``--record``, ``recordings/`` (one MCAP
 per trial and model). Failures enter the statistics as large
 errors (see :mod:`experiments.analysis.stats`).
@@ -43,19 +44,22 @@ from tqdm import tqdm
 
 from common.launch import Stack, compose_env, free_port, load_compose
 from common.keys import EXPERTS
-from common.messages import WEATHERS, ResetRequest
+from common.messages import MODES as CLOCKS, WEATHERS, ResetRequest
 from experiments.analysis import stats
 from common.argtypes import (floats, int_range, interval, join_negative_values, namespace, non_negative,
-                             non_negative_int, positive_int)
+                             non_negative_int, number, positive_int, unit_interval)
 from experiments.training.make_dataset import TRIAL_SEEDS_END
 from experiments.landing.runner import MODELS, LandingRunner, ModelConfig, result_dict
 from services.fusion.core import SMOOTHINGS
 from services.fusion.gates import GATES
+from world.scene import HELD_OUT_STYLES, PAD_STYLES
 
 log = logging.getLogger("trials")
 
 COMPOSE = Path(__file__).resolve().parents[2] / "compose.yaml"
 CITY_STREAM = 1  # the random stream (beside --seed) that draws each trial's city with --scene-seeds
+OCCLUSION_STREAM = 2  # ... and each trial's covered share of the pad with --occlusion A,B
+OCCLUSION_DEFAULT = "0.1,0.3"  # --occlusion without a value: each trial covers U(0.1, 0.3) of the pad
 
 
 def parse_models(text: str, gate: str, smoothing: str) -> list[ModelConfig]:
@@ -78,9 +82,15 @@ def parse_models(text: str, gate: str, smoothing: str) -> list[ModelConfig]:
     return out
 
 
-def draw_starts(n: int, seed: int, x0, y0, z0s, scene_seeds=None) -> list[dict]:
+def slug(model_name: str) -> str:
+    """A model's name as a namespace chunk and file name (``dual:tracked`` -> ``dual-tracked``)."""
+    return model_name.replace(":", "-").replace("=", "-")
+
+
+def draw_starts(n: int, seed: int, x0, y0, z0s, scene_seeds=None, occlusion=None) -> list[dict]:
     """The trials' starts: drawn once, shared by every model. With ``scene_seeds`` (A, B) each trial
-    also draws its city from A..B, from a stream of its own: the other draws stay those of ``seed``."""
+    also draws its city from A..B, with ``occlusion`` (A, B) its covered share of the pad from U(A, B),
+    each from a stream of its own: the other draws stay those of ``seed``."""
     rng = np.random.default_rng(seed)
     zs = list(z0s) * (n // len(z0s)) + list(rng.choice(z0s, n % len(z0s), replace=False))
     rng.shuffle(zs)
@@ -91,6 +101,10 @@ def draw_starts(n: int, seed: int, x0, y0, z0s, scene_seeds=None) -> list[dict]:
         cities = np.random.default_rng([seed, CITY_STREAM]).integers(scene_seeds[0], scene_seeds[1] + 1, n)
         for s, city in zip(starts, cities):
             s["scene_seed"] = int(city)
+    if occlusion is not None:
+        shares = np.random.default_rng([seed, OCCLUSION_STREAM]).uniform(occlusion[0], occlusion[1], n)
+        for s, share in zip(starts, shares):
+            s["occlusion"] = round(float(share), 4)
     return starts
 
 
@@ -98,7 +112,9 @@ def request(a, start: dict) -> ResetRequest:
     return ResetRequest(trial=start["trial"], x=start["x"], y=start["y"], z=start["z"], yaw=start["yaw"],
                         scene_seed=start.get("scene_seed", a.scene_seed), helipad_x=a.helipad[0], helipad_y=a.helipad[1], wind_mps=a.wind,
                         wind_dir_deg=start["wind_dir_deg"], gust_mps=a.gust, weather=a.weather,
-                        time_limit_s=a.time_limit_s)
+                        time_limit_s=a.time_limit_s, mode=a.clock, camera_hz=a.camera_hz, pad_style=a.pad_style,
+                        twin_pad=a.twin_pad, occlusion=start.get("occlusion", 0.0), frame_drop=a.frame_drop,
+                        camera_latency_ms=a.camera_latency_ms)
 
 
 def done_keys(path: Path) -> set[tuple[str, str]]:
@@ -123,7 +139,7 @@ def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, r
 
     def worker(w: int) -> None:
         try:
-            with LandingRunner(model, namespace=f"{a.namespace}/{model.name}/w{w}", log_path=out / "services.log",
+            with LandingRunner(model, namespace=f"{a.namespace}/{slug(model.name)}/w{w}", log_path=out / "services.log",
                                router_port=router_port) as runner:
                 while not failed.is_set():
                     try:
@@ -156,13 +172,15 @@ def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) ->
     """One trial flown by ``runner``: its trials.jsonl row (its track written beside)."""
     video = a.video is not None and s["index"] == a.video
     frames_dir = out / "frames" / model.name / s["trial"] if video else None
-    mcap = out / "recordings" / f"{s['trial']}_{model.name}.mcap" if a.record else None
+    mcap = out / "recordings" / f"{s['trial']}_{slug(model.name)}.mcap" if a.record else None
     r = runner.fly(request(a, s), record_frames=frames_dir, record_mcap=mcap)
     row = result_dict(r, with_track=False)
-    track_file = Path("tracks") / f"{model.name}_{s['trial']}.json"
+    track_file = Path("tracks") / f"{slug(model.name)}_{s['trial']}.json"
     (out / track_file).write_text(json.dumps(r.track))
+    (out / "diagnosis").mkdir(exist_ok=True)
+    (out / "diagnosis" / f"{slug(model.name)}_{s['trial']}.json").write_text(json.dumps(r.diagnosis))
     row.update(index=s["index"], z0=s["z"], scene_seed=s.get("scene_seed", a.scene_seed), helipad=list(a.helipad),
-               track_file=str(track_file),
+               track_file=str(track_file), **({"occlusion": s["occlusion"]} if "occlusion" in s else {}),
                stat_error_m=stats.stat_error({**row, "error_m": r.error_m}))
     return row
 
@@ -173,8 +191,15 @@ def config_of(a, models) -> dict:
             **({"scene_seeds": a.scene_seeds} if a.scene_seeds is not None else {}),
             "y0": a.y0, "z0": a.z0, "wind_mps": a.wind, "gust_mps": a.gust, "weather": a.weather,
             "gate": a.gate, "smoothing": a.smoothing, "time_limit_s": a.time_limit_s,
-            "failure_penalty_m": stats.FAILURE_PENALTY_M, "camera_hz": 10.0, "mode": "lockstep",
-            "parallel": a.parallel}
+            "failure_penalty_m": stats.FAILURE_PENALTY_M, "camera_hz": a.camera_hz, "mode": a.clock,
+            "parallel": a.parallel, **world_options(a)}
+
+
+def world_options(a) -> dict:
+    """The benchmark's world options that differ from the plain world (none: the paper's run.json as it was)."""
+    given = {"pad_style": a.pad_style, "twin_pad": a.twin_pad, "occlusion": a.occlusion, "frame_drop": a.frame_drop,
+             "camera_latency_ms": a.camera_latency_ms}
+    return {k: v for k, v in given.items() if v not in ("", False, None, 0.0)}
 
 
 def run_record(a, models, compose: Path = COMPOSE) -> dict:
@@ -237,6 +262,17 @@ def print_table(results: dict) -> None:
     print(f"  wall time {results['wall_time_s']:.0f} s")
 
 
+def parse_occlusion(text: str | None) -> list[float] | None:
+    """``--occlusion``'s value: a share or a range A,B, within 0..0.5 -> [lo, hi] (None: no occlusion)."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    values = floats(len(parts), "--occlusion")(text) if len(parts) in (1, 2) else None
+    if values is None or not all(0.0 <= v <= 0.5 for v in values) or values[0] > values[-1]:
+        raise argparse.ArgumentTypeError(f"--occlusion: expected a share or a range A,B within 0..0.5, got {text!r}")
+    return [values[0], values[-1]]
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.trials", description=__doc__.splitlines()[0])
     p.add_argument("--models", default="dual,near,far", help="comma-separated models or NAME=MODE[:GATE[:SMOOTHING]]")
@@ -255,6 +291,25 @@ def parse_args(argv=None):
     p.add_argument("--wind", type=non_negative("--wind"), default=0.0, help="steady wind, m/s (random direction)")
     p.add_argument("--gust", type=non_negative("--gust"), default=0.0, help="turbulence intensity, m/s")
     p.add_argument("--weather", choices=WEATHERS, default="clear")
+    p.add_argument("--pad-style", choices=PAD_STYLES + HELD_OUT_STYLES, default="",
+                   help=f"force the pad's style (default: each city's own); {', '.join(HELD_OUT_STYLES)} are never "
+                        "in any training set")
+    p.add_argument("--twin-pad", action="store_true",
+                   help="a second genuine pad (same style and size) 30-70 m from the target; touching down on it is "
+                        "the outcome decoy_landing")
+    p.add_argument("--occlusion", nargs="?", const=OCCLUSION_DEFAULT, default=None, metavar="SHARE|A,B",
+                   help="cover part of the pad (a vehicle or crate): a share of its area, or each trial draws one "
+                        f"from U(A,B); without a value {OCCLUSION_DEFAULT}; within 0..0.5")
+    p.add_argument("--frame-drop", type=unit_interval("--frame-drop"), default=0.0, metavar="P",
+                   help="the camera loses each frame with probability P")
+    p.add_argument("--camera-latency-ms", type=number("--camera-latency-ms", float, 0.0, 2000.0), default=0.0,
+                   metavar="L", help="frames reach the experts L ms late (real time); lock-step renders the pose "
+                                     "of L ms earlier")
+    p.add_argument("--clock", choices=CLOCKS, default="lockstep",
+                   help="lockstep: the sim waits for each frame's command (results do not depend on the host); "
+                        "realtime: wall-clock rate, latency enters the results")
+    p.add_argument("--camera-hz", type=number("--camera-hz", float, 0.5, 100.0), default=10.0, metavar="H",
+                   help="camera rate, Hz")
     p.add_argument("--gate", choices=GATES, default="paper", help="default gate of the models")
     p.add_argument("--smoothing", choices=SMOOTHINGS, default="ma5", help="default smoothing of the models")
     p.add_argument("--time-limit-s", type=non_negative("--time-limit-s"), default=300.0)
@@ -270,6 +325,7 @@ def parse_args(argv=None):
     try:
         a.models_cfg = parse_models(a.models, a.gate, a.smoothing)
         a.z0 = floats(len(a.z0.split(",")), "--z0")(a.z0)
+        a.occlusion = parse_occlusion(a.occlusion)
     except argparse.ArgumentTypeError as e:
         p.error(str(e))
     if any(z <= 0 for z in a.z0):
@@ -289,7 +345,7 @@ def main(a) -> dict:
         raise SystemExit(f"--out: {out / 'trials.jsonl'} exists; pass --resume to continue it or choose another --out")
     (out / "tracks").mkdir(parents=True, exist_ok=True)
     check_run_record(out, run_record(a, a.models_cfg))
-    starts = draw_starts(a.trials, a.seed, a.x0, a.y0, a.z0, a.scene_seeds)
+    starts = draw_starts(a.trials, a.seed, a.x0, a.y0, a.z0, a.scene_seeds, a.occlusion)
     (out / "starts.json").write_text(json.dumps(starts, indent=1))
     t0 = time.monotonic()
     total = len(starts) * len(a.models_cfg)

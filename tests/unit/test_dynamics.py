@@ -213,6 +213,26 @@ def test_wind_pushes_downwind_before_the_integrator_catches_up(dyn):
     assert s.y_m > 0.05 and abs(s.x_m) < 0.02  # blows towards +y (north)
 
 
+def test_strongest_benchmark_wind_saturates_the_autopilot_without_divergence(dyn):
+    """12 m/s with 2 m/s gusts (the benchmark's hardest wind): flying 12 m/s into it and then
+    downwind, the autopilot leans to its limit and no further, holds altitude, and stays finite."""
+    dyn.reset(0.0, 0.0, 80.0, 0.0, ground_height_fn=flat, wind_mps=12.0, wind_dir_deg=30.0, gust_mps=2.0, seed=3)
+    hold = fly(dyn, (0.0, 0.0, 0.0, 0.0), 30.0)
+    assert max(math.hypot(s.x_m, s.y_m) for s in hold) < 6.0  # blown off a few metres, then held
+    assert max(abs(s.z_m - 80.0) for s in hold) < 2.5
+    dyn.reset(0.0, 0.0, 80.0, 0.0, ground_height_fn=flat, wind_mps=12.0, wind_dir_deg=180.0,
+              gust_mps=2.0, seed=4)
+    states = fly(dyn, (12.0, 0.0, 0.0, 0.0), 15.0) + fly(dyn, (-12.0, 0.0, 0.0, 0.0), 15.0)
+    for s in hold + states:
+        assert all(math.isfinite(getattr(s, k)) for k in FLOAT_FIELDS)
+    assert max(tilt_deg(s) for s in hold + states) < 25.0 + 3.0
+    assert max(abs(s.z_m - 80.0) for s in states) < 4.0  # at full tilt thrust is short: it sags, and recovers
+    assert max(math.hypot(s.vx_mps, s.vy_mps) for s in states) < 12.0 + 1.5
+    late_up, late_down = states[len(states) // 2 - 20:len(states) // 2], states[-20:]
+    assert sum(s.vx_mps for s in late_up) / 20 > 8.0      # it makes way against the wind
+    assert sum(s.vx_mps for s in late_down) / 20 < -8.0   # and turns back
+
+
 def test_tilt_limit_holds_on_large_commands(dyn):
     dyn.reset(0.0, 0.0, 80.0, 0.3, ground_height_fn=flat)
     states = fly(dyn, (12.0, -5.0, 0.0, 0.0), 8.0) + fly(dyn, (-12.0, 5.0, 0.0, 1.5), 4.0)

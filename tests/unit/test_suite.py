@@ -11,10 +11,13 @@ def test_a_scenario_becomes_the_trials_options_it_names():
     s = parse_suite({"trials": 3, "seed": 4, "models": ["dual", "dual:tracked"],
                      "scenarios": {"nominal": {"models": ["dual", "near"]}, "wind8": {"wind": 8, "gust": 2.0},
                                    "high": {"z0": "120,150", "trials": 2}}})
-    assert s.scenarios["nominal"].argv() == ["--models", "dual,near", "--trials", "3", "--seed", "4"]
+    cities = ["--scene-seeds", "0,9999"]  # by default each trial draws a city no expert trained on
+    assert s.scenarios["nominal"].argv() == ["--models", "dual,near", "--trials", "3", "--seed", "4", *cities]
     assert s.scenarios["wind8"].argv() == ["--models", "dual,dual:tracked=dual:tracked", "--trials", "3", "--seed",
-                                           "4", "--wind", "8", "--gust", "2"]
+                                           "4", *cities, "--wind", "8", "--gust", "2"]
     assert s.scenarios["high"].argv()[3] == "2" and s.scenarios["high"].argv()[-2:] == ["--z0", "120,150"]
+    one_city = parse_suite({"scenarios": {"x": {"scene_seed": 5}}}).scenarios["x"].argv()
+    assert "--scene-seeds" not in one_city and one_city[-2:] == ["--scene-seed", "5"]
     assert s.models() == ["dual", "near", "dual:tracked"]
 
 
@@ -96,3 +99,64 @@ def test_scene_seeds_outside_the_trial_cities_are_refused(capsys):
             parse_args(["--scene-seeds", text])
         assert "--scene-seeds" in capsys.readouterr().err
     assert parse_args(["--scene-seeds", "0,9999"]).scene_seeds == [0, 9999]
+
+
+def test_occlusion_draws_each_trials_share_from_its_own_stream():
+    from experiments.landing.trials import draw_starts, parse_args
+
+    args = (30, 2, [-95.0, -65.0], [60.0, 90.0], [70.0, 110.0])
+    plain, covered = draw_starts(*args), draw_starts(*args, occlusion=[0.1, 0.3])
+    assert [{k: v for k, v in s.items() if k != "occlusion"} for s in covered] == plain
+    shares = [s["occlusion"] for s in covered]
+    assert all(0.1 <= v <= 0.3 for v in shares) and max(shares) - min(shares) > 0.1
+    assert parse_args(["--occlusion"]).occlusion == [0.1, 0.3]  # the 10-30 %
+    assert parse_args(["--occlusion", "0.2"]).occlusion == [0.2, 0.2]
+    assert parse_args([]).occlusion is None
+
+
+def test_the_world_options_reach_the_sims_reset_request():
+    from experiments.landing.trials import draw_starts, parse_args, request
+
+    a = parse_args(["--twin-pad", "--occlusion", "0.15,0.25", "--pad-style", "hospital", "--frame-drop", "0.2",
+                    "--camera-latency-ms", "150", "--clock", "realtime", "--camera-hz", "20"])
+    start = draw_starts(1, 0, a.x0, a.y0, a.z0, occlusion=a.occlusion)[0]
+    req = request(a, start)
+    assert (req.twin_pad, req.pad_style, req.frame_drop, req.camera_latency_ms, req.mode, req.camera_hz) == \
+        (True, "hospital", 0.2, 150.0, "realtime", 20.0)
+    assert 0.15 <= req.occlusion <= 0.25
+    plain = request(parse_args([]), draw_starts(1, 0, a.x0, a.y0, a.z0)[0])
+    assert (plain.twin_pad, plain.pad_style, plain.occlusion, plain.frame_drop, plain.camera_latency_ms,
+            plain.mode, plain.camera_hz) == (False, "", 0.0, 0.0, 0.0, "lockstep", 10.0)
+
+
+def test_without_world_options_the_run_record_is_the_papers():
+    from experiments.landing.trials import config_of, parse_args
+
+    a = parse_args([])
+    assert not {"pad_style", "twin_pad", "occlusion", "frame_drop", "camera_latency_ms"} & set(config_of(a, a.models_cfg))
+    b = parse_args(["--twin-pad", "--frame-drop", "0.5"])
+    assert config_of(b, b.models_cfg)["twin_pad"] is True and config_of(b, b.models_cfg)["frame_drop"] == 0.5
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["--occlusion", "0.6"], "--occlusion"), (["--occlusion", "0.3,0.1"], "--occlusion"),
+    (["--frame-drop", "1.5"], "--frame-drop"), (["--frame-drop", "nan"], "--frame-drop"),
+    (["--camera-latency-ms", "-5"], "--camera-latency-ms"), (["--camera-hz", "0"], "--camera-hz"),
+    (["--clock", "fast"], "--clock"), (["--pad-style", "star"], "--pad-style"),
+])
+def test_bad_world_options_are_one_line_naming_the_option(argv, option, capsys):
+    from experiments.landing.trials import parse_args
+
+    with pytest.raises(SystemExit):
+        parse_args(argv)
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert option in err
+
+
+def test_a_model_string_is_a_valid_namespace_and_file_name():
+    from common.keys import validate_namespace
+    from experiments.landing.trials import slug
+
+    for name in ("dual", "dual:tracked", "dual:confidence", "x=dual:tracked:kalman"):
+        validate_namespace(f"trials/{slug(name)}/w0")
+        assert "/" not in slug(name) and ":" not in slug(name)
