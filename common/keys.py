@@ -9,6 +9,7 @@ share one Zenoh network without crosstalk.
 | ``{ns}/sim/frame``                | sim                  | Frame            |
 | ``{ns}/sim/state``                | sim                  | VehicleState     |
 | ``{ns}/sim/event``                | sim                  | Event            |
+| ``{ns}/sim/truth``                | sim                  | Truth (evaluation only) |
 | ``{ns}/sim/reset``  (queryable)   | sim                  | ResetRequest/Reply |
 | ``{ns}/expert/far/detections``    | far_expert           | Detections       |
 | ``{ns}/expert/near/detections``   | near_expert          | Detections       |
@@ -102,6 +103,10 @@ class Keys:
     @property
     def event(self) -> str:
         return f"{self.ns}/sim/event"
+
+    @property
+    def truth(self) -> str:
+        return f"{self.ns}/sim/truth"
 
     @property
     def reset(self) -> str:

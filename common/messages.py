@@ -45,7 +45,8 @@ SCHEMA_HISTORY = {
     2: "Detections and Target: the frame's intrinsics fx, fy, cx, cy; Event kinds source_end, source_lost, "
        "source_back (services.camera), link_lost, link_back (services.mavlink_bridge)",
     3: "ResetRequest: the robustness benchmark's pad_style, twin_pad, occlusion, frame_drop and camera_latency_ms; "
-       "Event kind decoy_landing (a touchdown on the twin pad)",
+       "Event kind decoy_landing (a touchdown on the twin pad); the message Truth (the sim's ground truth of each "
+       "frame, for evaluation)",
 }
 MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
 
@@ -83,7 +84,7 @@ class Message:
 
     def schema_version(self) -> int:
         """The lowest schema version holding every field this message sets (not at its default)."""
-        v = 1
+        v = _TYPE_SINCE.get(type(self), 1)
         for name, since in _SINCE.get(type(self), {}).items():
             if since > v and getattr(self, name) != _DEFAULTS[type(self)][name]:
                 v = since
@@ -100,8 +101,9 @@ class Message:
         v = d.get("v")
         if type(v) is not int:
             raise MessageError(key, f"{cls.KIND}: missing or non-integer schema version 'v'")
-        if v > SCHEMA_VERSION or v < 1:
-            raise MessageError(key, f"{cls.KIND}: schema version {v} not supported (this code knows 1..{SCHEMA_VERSION})")
+        if v > SCHEMA_VERSION or v < _TYPE_SINCE.get(cls, 1):
+            raise MessageError(key, f"{cls.KIND}: schema version {v} not supported (this code knows "
+                                    f"{_TYPE_SINCE.get(cls, 1)}..{SCHEMA_VERSION})")
         kwargs = {}
         for f in dataclasses.fields(cls):
             if f.name not in d:
@@ -199,6 +201,21 @@ def _intrinsics(key: str, msg: "Message") -> None:
 def _box(key: str, where: str, box: list[float], n: int) -> None:
     if box and len(box) != n:
         raise MessageError(key, f"{where}: expected {n} numbers or none, got {len(box)}")
+
+
+@dataclass
+class Truth(Message):
+    """The sim's ground truth of one rendered frame (same seq and trial): where the pad and the twin pad
+    lie in the image, ``[u_px, v_px, w_px, h_px]`` clipped to the frame, or empty when out of view.
+    For evaluation only (the benchmark's diagnosis, an oracle gate): no service steers by it."""
+
+    pad_box: list[float] = field(default_factory=list)
+    twin_box: list[float] = field(default_factory=list)
+    KIND: ClassVar[str] = "Truth"
+
+    def validate(self, key: str) -> None:
+        _box(key, "Truth.pad_box", self.pad_box, 4)
+        _box(key, "Truth.twin_box", self.twin_box, 4)
 
 
 @dataclass
@@ -463,6 +480,7 @@ _OPTIONAL[Target] = _INTRINSICS
 _BENCHMARK = ("pad_style", "twin_pad", "occlusion", "frame_drop", "camera_latency_ms")
 _SINCE: dict[type, dict[str, int]] = {Detections: {k: 2 for k in _INTRINSICS}, Target: {k: 2 for k in _INTRINSICS},
                                       ResetRequest: {k: 3 for k in _BENCHMARK}}
+_TYPE_SINCE = {Truth: 3}  # message types added after version 1
 _KIND_SINCE = {**{k: 2 for k in ("source_end", "source_lost", "source_back", "link_lost", "link_back")},
                "decoy_landing": 3}
 _DEFAULTS = {cls: {f.name: f.default for f in dataclasses.fields(cls)} for cls in _SINCE}

@@ -20,15 +20,16 @@ import numpy as np
 from common.keys import Keys
 from common.launch import Stack, free_port, make_sink
 from common.keys import EXPERTS
-from common.messages import (Detections, Event, Frame, MessageError, ResetReply, ResetRequest, Target, VehicleState,
-                             VelocityCommand)
+from common.messages import (Detections, Event, Frame, MessageError, ResetReply, ResetRequest, Target, Truth,
+                             VehicleState, VelocityCommand)
+from experiments.landing import diagnosis
 from common.session import harness_login, make_config, open_session
 from services.fusion.core import MODES
 
 log = logging.getLogger("runner")
 
 MODELS = MODES  # fusion's modes are the models a trial compares
-TERMINAL = ("touchdown", "crash", "timeout", "abort")
+TERMINAL = ("touchdown", "crash", "timeout", "abort", "decoy_landing")
 SETTLE_S = 2.0  # after the terminal Event, how long the last frame's state and command may still take, s
 RECORD_LINGER_S = 0.5  # after a recorded trial's end, so that its last messages reach the recorder too, s
 SERVICES = {"dual": ["sim", "far_expert", "near_expert", "fusion", "controller"],
@@ -54,7 +55,7 @@ class TrialResult:
     trial: str
     model: str
     start: list[float]
-    outcome: str = "hang"  # touchdown | crash | timeout | abort | hang
+    outcome: str = "hang"  # touchdown | crash | timeout | abort | decoy_landing | hang
     success: bool = False
     touchdown: list[float] | None = None  # x, y, z where it ended, m
     error_m: float = float("nan")  # horizontal distance to the pad where it ended, m
@@ -67,6 +68,7 @@ class TrialResult:
     track: list = field(default_factory=list)  # [t, x, y, z, agl, phase, expert]
     phases: list = field(default_factory=list)  # [t, phase] on each change
     events: list = field(default_factory=list)
+    diagnosis: dict = field(default_factory=dict)  # experiments.landing.diagnosis.summarize of the frames
 
 
 class _Recorder:
@@ -83,6 +85,36 @@ class _Recorder:
         self.last_cmd_seq = self.last_target_seq = -1  # the newest command's and Target's seq
         self.result_event: Event | None = None
         self.r_track, self.r_phases, self.r_events, self.selections = [], [], [], {}
+        # The diagnosis: each frame's truth, the experts' boxes and the gate's raw box, by seq.
+        self.truth: dict[int, Truth] = {}
+        self.boxes: dict[int, dict[str, list]] = {}
+        self.chosen: dict[int, list] = {}
+
+    def _after_end(self, seq: int) -> bool:
+        end = self.result_event
+        return end is not None and seq > end.seq
+
+    def on_truth(self, t: Truth) -> None:
+        if t.trial == self.trial:
+            with self.lock:
+                if not self._after_end(t.seq):
+                    self.truth[t.seq] = t
+
+    def on_detections(self, det: Detections) -> None:
+        if det.trial == self.trial:
+            with self.lock:
+                if not self._after_end(det.seq):
+                    self.boxes.setdefault(det.seq, {})[det.expert] = det.boxes
+
+    def diagnosis(self) -> dict:
+        """Each frame's verdict against the sim's truth (experiments.landing.diagnosis)."""
+        with self.lock:
+            letters, on_twin = [], 0
+            for seq in sorted(self.truth):
+                t, chosen = self.truth[seq], self.chosen.get(seq, [])
+                letters.append(diagnosis.verdict(t.pad_box, self.boxes.get(seq, {}), chosen))
+                on_twin += diagnosis.on_box(chosen, t.twin_box)
+            return diagnosis.summarize("".join(letters), on_twin)
 
     def on_state(self, st: VehicleState) -> None:
         if st.trial == self.trial:
@@ -102,6 +134,7 @@ class _Recorder:
                     return  # after a controller's abort fusion decides on: not part of the trial
                 self.last_target_seq = max(self.last_target_seq, tg.seq)
                 self.expert_by_seq[tg.seq] = tg.expert
+                self.chosen[tg.seq] = tg.raw_box
                 self.selections[tg.expert] = self.selections.get(tg.expert, 0) + 1
 
     def on_cmd(self, cmd: VelocityCommand) -> None:
@@ -238,7 +271,10 @@ class LandingRunner:
                      self.session.declare_subscriber(k.target, route(Target, "on_target")),
                      self.session.declare_subscriber(k.cmd, route(VelocityCommand, "on_cmd")),
                      self.session.declare_subscriber(k.event, route(Event, "on_event")),
-                     self.session.declare_subscriber(k.controller_event, route(Event, "on_event"))]
+                     self.session.declare_subscriber(k.controller_event, route(Event, "on_event")),
+                     self.session.declare_subscriber(k.truth, route(Truth, "on_truth")),
+                     *[self.session.declare_subscriber(k.detections(e), route(Detections, "on_detections"))
+                       for e in EXPERTS]]
         # Only a recorded trial pays for frames and detections reaching the harness.
         self._frame_subs = [(k.frame, route(Frame, "on_frame", "frames")),
                             *[(k.detections(e), route(Detections, "on_detections", "frames")) for e in EXPERTS],
@@ -301,7 +337,8 @@ class LandingRunner:
             self.frames = None
         res = TrialResult(trial=req.trial, model=self.model.name, start=[req.x, req.y, req.z, req.yaw],
                           wall_time_s=round(time.monotonic() - t0, 2), track=rec.r_track, phases=rec.r_phases,
-                          events=rec.r_events, selections=rec.selections, frames=len(rec.r_track))
+                          events=rec.r_events, selections=rec.selections, frames=len(rec.r_track),
+                          diagnosis=rec.diagnosis())
         ev = rec.result_event
         if finished and ev is not None:
             res.outcome, res.reason, res.sim_time_s = ev.kind, ev.reason, round(ev.t, 2)
@@ -344,6 +381,7 @@ class LandingRunner:
 
 def result_dict(r: TrialResult, with_track: bool = True) -> dict:
     d = asdict(r)
-    if not with_track:
+    if not with_track:  # the per-frame records: files of their own beside trials.jsonl
         d.pop("track")
+        d.pop("diagnosis")
     return d

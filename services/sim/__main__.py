@@ -3,7 +3,8 @@
     python -m services.sim [--connect tcp/HOST:PORT] [--namespace NS] [options]
 
 Reads ``{ns}/controller/cmd`` and answers the ``{ns}/sim/reset`` queryable;
-publishes ``{ns}/sim/state`` then ``{ns}/sim/frame`` for every step, and
+publishes ``{ns}/sim/state``, ``{ns}/sim/truth`` (where the pad is in the frame: for evaluation) then
+``{ns}/sim/frame`` for every step, and
 ``{ns}/sim/event`` (reset, touchdown, crash, timeout, cmd_timeout).
 
 Lock-step (the default for experiments): frame k is published, and the sim
@@ -57,6 +58,7 @@ class SimNode:
         self.pub_frame = session.declare_publisher(keys.frame, congestion_control=block)
         self.pub_state = session.declare_publisher(keys.state, congestion_control=block)
         self.pub_event = session.declare_publisher(keys.event, congestion_control=block)
+        self.pub_truth = session.declare_publisher(keys.truth)  # evaluation only: nothing waits on it
         self.cmds: queue.Queue[VelocityCommand] = queue.Queue()
         self.sub_cmd = session.declare_subscriber(keys.cmd, self._on_cmd)
         self.resets = session.declare_queryable(keys.reset)
@@ -112,6 +114,7 @@ class SimNode:
         self.pub_state.put(st.encode())
         if frame is None:
             return False
+        self.pub_truth.put(self.core.truth.encode())
         delay_s = self.core.req.camera_latency_ms / 1000.0 if self.core.req.mode == "realtime" else 0.0
         if delay_s > 0:
             self.delayed.put(time.monotonic() + delay_s, frame.encode())

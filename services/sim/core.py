@@ -32,9 +32,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.messages import Event, Frame, MessageError, ResetRequest, VehicleState, VelocityCommand
+from common.messages import Event, Frame, MessageError, ResetRequest, Truth, VehicleState, VelocityCommand
 from common.params import check, param
-from world.camera import WEATHER_PRESETS, CameraModel, Renderer
+from world.camera import WEATHER_PRESETS, CameraModel, Renderer, pad_box
 from services.sim.dynamics import Dynamics, DynamicsConfig
 from world.scene import HELD_OUT_STYLES, PAD_STYLES, SceneConfig, make_scene
 
@@ -80,6 +80,7 @@ class SimCore:
         self.seq = 0
         self.done = True
         self.rng = np.random.default_rng(0)
+        self.truth: Truth | None = None  # of the last rendered frame
 
     def reset(self, req: ResetRequest, key: str = "reset") -> None:
         """Start the trial ``req``; raises MessageError naming a bad field, leaving the core as it was."""
@@ -145,13 +146,24 @@ class SimCore:
             del self.poses[:-(int(math.ceil(req.camera_latency_ms / 1000.0 * req.camera_hz)) + 2)]  # what is needed
         if req.frame_drop > 0 and self.drop_rng.random() < req.frame_drop:
             self.dropped += 1
+            self.truth = None
             return st, None
         if req.camera_latency_ms > 0 and req.mode == "lockstep":
             pose = pose_at(self.poses, self.t - req.camera_latency_ms / 1000.0)
         img = self.renderer.render(pose, self.weather, self.rng)
+        self.truth = self.truth_of(pose)
         frame = Frame.from_image(img, encoding=self.cfg.encoding, seq=self.seq, t=self.t, trial=req.trial,
                                  fx=self.cam.fx, fy=self.cam.fy, cx=self.cam.cx, cy=self.cam.cy)
         return st, frame
+
+    def truth_of(self, pose: tuple) -> Truth:
+        """Where the pad and the twin pad lie in the frame rendered from ``pose`` (for evaluation)."""
+        scene = self.renderer.scene
+        pad = pad_box(scene.pad, pose, self.cam)
+        twin = pad_box(scene.twin, pose, self.cam) if scene.twin is not None else None
+        return Truth(seq=self.seq, t=self.t, trial=self.req.trial,
+                     pad_box=[round(float(v), 2) for v in pad] if pad else [],
+                     twin_box=[round(float(v), 2) for v in twin] if twin else [])
 
     def advance(self, cmd: VelocityCommand | None) -> list[Event]:
         """Fly one camera period with ``cmd`` (None: hover) and return what happened."""

@@ -420,3 +420,19 @@ def test_garbage_jpeg_raises_only_message_error_from_image(data, w, h):
     frame = Frame.decode(Frame(width=w, height=h, encoding="jpeg", data=data).encode(), "cam")
     with pytest.raises(MessageError, match=r"^cam: Frame\.data"):
         frame.image("cam")
+
+
+def test_truth_is_a_schema_3_message_and_refuses_older_payloads():
+    import msgpack
+
+    from common.messages import Truth
+
+    t = Truth(seq=4, trial="x", pad_box=[1.0, 2.0, 3.0, 4.0], stamp_ns=5)
+    back = Truth.decode(t.encode(), "k")
+    assert back == t and back.v == 3
+    old = msgpack.unpackb(t.encode())
+    old["v"] = 2
+    with pytest.raises(MessageError, match="schema version 2 not supported"):
+        Truth.decode(msgpack.packb(old), "k")
+    with pytest.raises(MessageError, match="Truth.pad_box"):
+        Truth.decode(Truth(pad_box=[1.0, 2.0]).encode(), "k")

@@ -93,3 +93,24 @@ def test_a_touchdown_on_the_twin_pad_is_a_decoy_landing():
 def test_bad_benchmark_fields_are_refused_naming_the_field(field, value):
     with pytest.raises(MessageError, match=f"ResetRequest.{field}"):
         SimCore().reset(start(**{field: value}))
+
+
+def test_truth_says_where_the_pad_and_the_twin_are_in_each_frame():
+    core = SimCore()
+    core.reset(ResetRequest(trial="truth", x=PAD[0], y=PAD[1], z=100.0, scene_seed=SEED, twin_pad=True))
+    _, frame = core.observe()
+    t = core.truth
+    assert (t.seq, t.trial) == (frame.seq, frame.trial)
+    u, v, w, h = t.pad_box
+    assert abs(u - core.cam.cx) < 3 and abs(v - core.cam.cy) < 3 and w > 4  # straight over it: the centre
+    assert len(t.twin_box) == 4 and math.hypot(t.twin_box[0] - u, t.twin_box[1] - v) > 20  # in view, elsewhere
+    core.reset(start(twin_pad=False))
+    core.observe()
+    assert core.truth.twin_box == [] and len(core.truth.pad_box) == 4
+    away = SimCore()
+    away.reset(ResetRequest(trial="away", x=PAD[0] + 150.0, y=PAD[1], z=30.0, scene_seed=SEED))
+    away.observe()
+    assert away.truth.pad_box == []  # out of view
+    dropped = SimCore()
+    steps = fly(dropped, start(frame_drop=1.0), 3)
+    assert all(f is None for _, f in steps) and dropped.truth is None  # no frame, no truth

@@ -1,0 +1,63 @@
+"""Why a landing went wrong: each frame's ground truth (the sim's :class:`common.messages.Truth`)
+against the experts' boxes and the gate's choice.
+
+Each frame with a Truth gets one verdict letter:
+
+| letter | verdict | meaning |
+|---|---|---|
+| ``o`` | out_of_view | the pad is not in the frame |
+| ``h`` | hit | the gate's box lies on the pad (its centre inside the pad's box) |
+| ``w`` | wrong_pick | an expert had a box on the pad, the gate chose another one (or none) |
+| ``m`` | miss | no expert had a box on the pad |
+
+``on_twin`` counts the frames whose chosen box lies on the twin pad. A failed
+trial's cause (:func:`cause`) is read from those counts:
+
+1. the pad never in view: ``start``;
+2. a touchdown on the twin pad, or a tracking that failed (hits under
+   ``TRACKED_SHARE`` of the frames with the pad in view): ``gate`` when the
+   wrong picks outnumber the misses, else ``detector``;
+3. otherwise the pad was tracked and the vehicle still failed: ``latency``
+   when the trial had camera latency or ran in real time, else ``controller``
+   (the controller or its authority against the wind).
+"""
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+VERDICTS = {"o": "out_of_view", "h": "hit", "w": "wrong_pick", "m": "miss"}
+CAUSES = {"start": "the pad never in view", "detector": "detector miss", "gate": "gate picked the wrong box",
+          "controller": "controller or wind authority", "latency": "latency (tracked, but too late)"}
+TRACKED_SHARE = 0.8  # hits among the frames with the pad in view above which the vision side is not to blame
+
+
+def on_box(box: Sequence[float], truth: Sequence[float]) -> bool:
+    """Whether ``box``'s centre lies inside the ``truth`` box (both ``[u, v, w, h]``, px)."""
+    if len(box) < 4 or len(truth) < 4:
+        return False
+    return abs(box[0] - truth[0]) <= truth[2] / 2 and abs(box[1] - truth[1]) <= truth[3] / 2
+
+
+def verdict(pad_box: Sequence[float], boxes: Mapping[str, Sequence[Sequence[float]]], chosen: Sequence[float]) -> str:
+    """One frame's letter (module docstring): ``boxes`` per expert, ``chosen`` the gate's raw box (or empty)."""
+    if not pad_box:
+        return "o"
+    if on_box(chosen, pad_box):
+        return "h"
+    return "w" if any(on_box(b, pad_box) for bs in boxes.values() for b in bs) else "m"
+
+
+def summarize(letters: str, on_twin: int) -> dict:
+    """A trial's diagnosis: the frames' letters and their counts."""
+    counts = {name: letters.count(letter) for letter, name in VERDICTS.items()}
+    return {"frames": letters, **counts, "on_twin": on_twin}
+
+
+def cause(outcome: str, diag: Mapping, latency: bool = False) -> str:
+    """The key in :data:`CAUSES` of a failed trial (rules in the module docstring)."""
+    seen = diag.get("hit", 0) + diag.get("wrong_pick", 0) + diag.get("miss", 0)
+    if seen == 0:
+        return "start"
+    if outcome == "decoy_landing" or diag.get("hit", 0) < TRACKED_SHARE * seen:
+        return "gate" if diag.get("wrong_pick", 0) > diag.get("miss", 0) else "detector"
+    return "latency" if latency else "controller"
