@@ -12,13 +12,16 @@ Per model (the keys of results.json's ``scenarios.NAME.models.MODEL``):
 | ``decoy_landings`` | touchdowns on or within the radius of a second pad (outcome ``decoy_landing``) |
 | ``aborts``, ``timeouts``, ``crashes`` | failures by outcome (``hang`` counts as a timeout) |
 | ``mean_time_to_land_s`` | mean sim time of the successes, s (None without any) |
+| ``failure_causes`` | failed trials by cause (:mod:`experiments.landing.diagnosis`), from :func:`add_causes` |
 
 Against dual: the paired two-sided Wilcoxon signed-rank p of the statistical
 errors (:func:`experiments.analysis.stats.wilcoxon_p`), by trial.
 """
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -74,3 +77,27 @@ def scenario_numbers(rows: Iterable[dict], models: Sequence[str], baseline: str 
                 _, x, y = stats.paired_errors(by[baseline], by[m])
                 out["wilcoxon_vs_dual"][m] = stats.wilcoxon_p(x, y)
     return out
+
+
+def failure_cause(row: dict, scenario_dir: Path, settings: dict) -> str:
+    """The cause (:data:`experiments.landing.diagnosis.CAUSES` key) of one failed trial, from its diagnosis file;
+    ``unknown`` when the trial has none (flown before the sim published its truth)."""
+    from experiments.landing.diagnosis import cause
+    from experiments.landing.trials import slug
+
+    path = scenario_dir / "diagnosis" / f"{slug(row['model'])}_{row['trial']}.json"
+    if not path.exists():
+        return "unknown"
+    latency = float(settings.get("camera_latency_ms", 0) or 0) > 0 or settings.get("clock") == "realtime"
+    return cause(row.get("outcome", ""), json.loads(path.read_text()), latency)
+
+
+def add_causes(numbers: dict, rows: Iterable[dict], scenario_dir: Path, settings: dict) -> None:
+    """Add ``failure_causes`` ({cause: count}) to each model's numbers of one scenario."""
+    for m, nums in numbers["models"].items():
+        causes: dict[str, int] = {}
+        for r in rows:
+            if r["model"] == m and not stats.is_success(r):
+                c = failure_cause(r, scenario_dir, settings)
+                causes[c] = causes.get(c, 0) + 1
+        nums["failure_causes"] = dict(sorted(causes.items()))

@@ -9,7 +9,9 @@
 
 A scenario's keys (besides ``models`` and ``trials``) are ``experiments.trials``
 long options with ``_`` for ``-``, valued as on the command line (a number,
-``true`` for a flag, or the same text, e.g. ``z0: "120,150"``). A model is
+``true`` for a flag, or the same text, e.g. ``z0: "120,150"``). Without
+``scene_seed`` or ``scene_seeds`` a scenario draws each trial's city from
+0..9999 (cities no expert trained on). A model is
 written as ``MODE[:GATE[:SMOOTHING]]``; its string is its name in the results.
 
 Everything is checked before anything flies: unknown keys, keys the trials
@@ -30,6 +32,7 @@ import yaml
 SCENARIO_KEYS = ("scene_seeds", "scene_seed", "x0", "y0", "z0", "helipad", "wind", "gust", "weather", "frame_drop",
                  "camera_latency_ms", "twin_pad", "occlusion", "pad_style", "clock", "camera_hz", "time_limit_s")
 TOP_KEYS = ("trials", "seed", "models", "scenarios", "defaults")
+DEFAULT_CITIES = "0,9999"  # a scenario without scene_seed(s) draws each trial's city from these (never trained on)
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")  # a scenario name is a folder name
 
 
@@ -130,6 +133,8 @@ def parse_suite(data, source: str = "suite", check=None) -> Suite:
         bad = sorted(set(settings) - set(SCENARIO_KEYS) - {"models", "trials"})
         if bad:
             raise SuiteError(f"{where}: unknown key(s) {bad}; a scenario takes models, trials and {list(SCENARIO_KEYS)}")
+        if "scene_seed" not in settings and "scene_seeds" not in settings:
+            settings["scene_seeds"] = DEFAULT_CITIES
         sc = Scenario(name, {k: v for k, v in settings.items() if k not in ("models", "trials")},
                       _models(f"{where}: models", settings.get("models", list(models))),
                       _positive_int(f"{where}: trials", settings.get("trials", trials)), seed)
