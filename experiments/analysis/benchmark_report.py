@@ -115,10 +115,8 @@ def write(out: Path, res: dict, rows: Mapping[str, list[dict]]) -> None:
 
 def heatmap(path: Path, res: dict, models: list[str]) -> None:
     """Success rate and mean error (paper's rule), scenario x model; blank where a model did not fly."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     names = list(res["scenarios"])
     rate = np.full((len(names), len(models)), np.nan)
@@ -128,7 +126,9 @@ def heatmap(path: Path, res: dict, models: list[str]) -> None:
             d = res["scenarios"][name]["models"].get(m)
             if d and d["n"]:
                 rate[i, j], err[i, j] = d["success_rate"], d["mean_error_m"]
-    fig, axes = plt.subplots(1, 2, figsize=(4 + 2.4 * len(models), 1.2 + 0.42 * len(names)))
+    fig = Figure(figsize=(4 + 2.4 * len(models), 1.2 + 0.42 * len(names)))
+    FigureCanvasAgg(fig)  # never pyplot: no global backend or figure registry (safe in tests and threads)
+    axes = fig.subplots(1, 2)
     for ax, data, title, fmt, cmap, vmax in ((axes[0], rate, "success rate", "{:.0%}", "RdYlGn", 1.0),
                                              (axes[1], err, "mean error, m (failure = 10 m)", "{:.2f}", "RdYlGn_r",
                                               stats.FAILURE_PENALTY_M)):
@@ -141,4 +141,3 @@ def heatmap(path: Path, res: dict, models: list[str]) -> None:
                 ax.text(j, i, fmt.format(v), ha="center", va="center", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
