@@ -10,7 +10,18 @@ Each frame with a Truth gets one verdict letter:
 | ``w`` | wrong_pick | an expert had a box on the pad, the gate chose another one (or none) |
 | ``m`` | miss | no expert had a box on the pad |
 
-``on_twin`` counts the frames whose chosen box lies on the twin pad. A failed
+``on_twin`` counts the frames whose chosen box lies on the twin pad.
+
+Against the oracle (the expert whose best box lies nearest the true pad centre,
+the upper bound of any gate between the experts), on the frames with the pad in
+view and a box from some expert: ``gate.agreement`` is the share where the gate
+chose the oracle's expert, ``gate.regret_px`` the mean of the chosen box's
+centre error minus the oracle's (px; frames where the gate chose a box).
+``per_frame`` keeps what a learned gate trains on: ``[seq, truth box, chosen
+expert, chosen raw box, best box of each of ``experts``]`` (boxes ``[u, v, w, h]``,
+best boxes with their confidence; empty where there is none).
+
+A failed
 trial's cause (:func:`cause`) is read from those counts:
 
 1. the pad never in view: ``start``;
@@ -23,6 +34,7 @@ trial's cause (:func:`cause`) is read from those counts:
 """
 from __future__ import annotations
 
+import math
 from typing import Mapping, Sequence
 
 VERDICTS = {"o": "out_of_view", "h": "hit", "w": "wrong_pick", "m": "miss"}
@@ -47,10 +59,40 @@ def verdict(pad_box: Sequence[float], boxes: Mapping[str, Sequence[Sequence[floa
     return "w" if any(on_box(b, pad_box) for bs in boxes.values() for b in bs) else "m"
 
 
-def summarize(letters: str, on_twin: int) -> dict:
-    """A trial's diagnosis: the frames' letters and their counts."""
+def centre_error(box: Sequence[float], truth: Sequence[float]) -> float:
+    """Distance between the centres of ``box`` and ``truth``, px."""
+    return math.hypot(box[0] - truth[0], box[1] - truth[1])
+
+
+def oracle(pad_box: Sequence[float], best: Mapping[str, Sequence[float]]) -> str | None:
+    """The expert whose best box lies nearest the pad's centre (None: no box, or the pad out of view)."""
+    boxes = {e: b for e, b in best.items() if b}
+    if not pad_box or not boxes:
+        return None
+    return min(sorted(boxes), key=lambda e: centre_error(boxes[e], pad_box))
+
+
+def gate_metrics(per_frame: Sequence[Sequence], experts: Sequence[str]) -> dict:
+    """``{"frames", "agreement", "regret_px"}`` of the ``per_frame`` records (module docstring)."""
+    agree, regrets, n = 0, [], 0
+    for _, truth, chosen, chosen_box, *bests in per_frame:
+        best = dict(zip(experts, bests))
+        pick = oracle(truth, best)
+        if pick is None:
+            continue
+        n += 1
+        agree += chosen == pick
+        if chosen_box:
+            regrets.append(centre_error(chosen_box, truth) - centre_error(best[pick], truth))
+    return {"frames": n, "agreement": round(agree / n, 4) if n else None,
+            "regret_px": round(sum(regrets) / len(regrets), 3) if regrets else None}
+
+
+def summarize(letters: str, on_twin: int, per_frame: Sequence[Sequence] = (), experts: Sequence[str] = ()) -> dict:
+    """A trial's diagnosis: the frames' letters, their counts and the gate against the oracle."""
     counts = {name: letters.count(letter) for letter, name in VERDICTS.items()}
-    return {"frames": letters, **counts, "on_twin": on_twin}
+    return {"frames": letters, **counts, "on_twin": on_twin, "gate": gate_metrics(per_frame, experts),
+            "experts": list(experts), "per_frame": [list(r) for r in per_frame]}
 
 
 def cause(outcome: str, diag: Mapping, latency: bool = False) -> str:

@@ -89,6 +89,7 @@ class _Recorder:
         self.truth: dict[int, Truth] = {}
         self.boxes: dict[int, dict[str, list]] = {}
         self.chosen: dict[int, list] = {}
+        self.chosen_expert: dict[int, str] = {}
 
     def _after_end(self, seq: int) -> bool:
         end = self.result_event
@@ -109,12 +110,16 @@ class _Recorder:
     def diagnosis(self) -> dict:
         """Each frame's verdict against the sim's truth (experiments.landing.diagnosis)."""
         with self.lock:
-            letters, on_twin = [], 0
+            letters, on_twin, per_frame = [], 0, []
             for seq in sorted(self.truth):
                 t, chosen = self.truth[seq], self.chosen.get(seq, [])
-                letters.append(diagnosis.verdict(t.pad_box, self.boxes.get(seq, {}), chosen))
+                boxes = self.boxes.get(seq, {})
+                letters.append(diagnosis.verdict(t.pad_box, boxes, chosen))
                 on_twin += diagnosis.on_box(chosen, t.twin_box)
-            return diagnosis.summarize("".join(letters), on_twin)
+                best = [max(boxes[e], key=lambda b: b[4]) if boxes.get(e) else [] for e in EXPERTS]
+                per_frame.append([seq, t.pad_box, self.chosen_expert.get(seq, "none"), chosen,
+                                  *[[round(v, 2) for v in b] for b in best]])
+            return diagnosis.summarize("".join(letters), on_twin, per_frame, EXPERTS)
 
     def on_state(self, st: VehicleState) -> None:
         if st.trial == self.trial:
@@ -135,6 +140,7 @@ class _Recorder:
                 self.last_target_seq = max(self.last_target_seq, tg.seq)
                 self.expert_by_seq[tg.seq] = tg.expert
                 self.chosen[tg.seq] = tg.raw_box
+                self.chosen_expert[tg.seq] = tg.expert
                 self.selections[tg.expert] = self.selections.get(tg.expert, 0) + 1
 
     def on_cmd(self, cmd: VelocityCommand) -> None:

@@ -181,6 +181,7 @@ def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) ->
     (out / "diagnosis" / f"{slug(model.name)}_{s['trial']}.json").write_text(json.dumps(r.diagnosis))
     row.update(index=s["index"], z0=s["z"], scene_seed=s.get("scene_seed", a.scene_seed), helipad=list(a.helipad),
                track_file=str(track_file), **({"occlusion": s["occlusion"]} if "occlusion" in s else {}),
+               gate_agreement=r.diagnosis["gate"]["agreement"], gate_regret_px=r.diagnosis["gate"]["regret_px"],
                stat_error_m=stats.stat_error({**row, "error_m": r.error_m}))
     return row
 

@@ -77,6 +77,7 @@ def test_the_quick_suite_runs_end_to_end(whole):
         assert len(diag["frames"]) > 50, f"{name}: no truth reached the harness"
         if rows[0]["success"]:
             assert diag["hit"] > 0.5 * len(diag["frames"]), f"{name}: a landing that tracked nothing? {diag}"
+            assert rows[0]["gate_agreement"] > 0.5 and rows[0]["gate_regret_px"] is not None
         print(f"\n  {name}: {rows[0]['outcome']} {rows[0]['error_m']:.2f} m, city {rows[0]['scene_seed']}, "
               f"{rows[0]['wall_time_s']} s wall, frames h/w/m/o {diag['hit']}/{diag['wrong_pick']}/{diag['miss']}/"
               f"{diag['out_of_view']}")

@@ -26,3 +26,21 @@ def test_a_failed_trials_cause_comes_from_its_frames():
     assert cause("decoy_landing", summarize("h" * 90 + "w" * 10, 40)) == "gate"  # even when mostly tracked
     assert cause("timeout", summarize("o" * 50, 0)) == "start"
     assert set(CAUSES) == {"start", "detector", "gate", "controller", "latency"}
+
+
+def test_the_gate_is_measured_against_the_oracle():
+    from experiments.landing.diagnosis import gate_metrics, oracle
+
+    pad = [200.0, 200.0, 40.0, 40.0]
+    far, near = [230.0, 200.0, 30.0, 30.0, 0.9], [204.0, 203.0, 30.0, 30.0, 0.7]
+    assert oracle(pad, {"far": far, "near": near}) == "near" and oracle([], {"far": far}) is None
+    frames = [[0, pad, "near", near[:4], far, near],   # agrees, no regret
+              [1, pad, "far", far[:4], far, near],     # the confidently wrong expert: 30 - 5 px of regret
+              [2, [], "far", far[:4], far, near],      # pad out of view: not counted
+              [3, pad, "none", [], far, []]]           # chose nothing: disagrees, no regret
+    g = gate_metrics(frames, ["far", "near"])
+    assert g["frames"] == 3 and g["agreement"] == round(1 / 3, 4)
+    assert g["regret_px"] == round((0.0 + 30.0 - 5.0) / 2, 3)
+    assert gate_metrics([], ["far", "near"]) == {"frames": 0, "agreement": None, "regret_px": None}
+    d = summarize("hh", 0, frames[:2], ["far", "near"])
+    assert d["gate"]["frames"] == 2 and d["per_frame"][1][2] == "far"

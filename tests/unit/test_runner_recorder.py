@@ -51,3 +51,21 @@ def test_a_controller_abort_settles_only_once_its_frame_and_command_are_in():
     sim = _Recorder("u")
     sim.on_event(Event(kind="touchdown", seq=9, trial="u", source="sim"))
     assert sim.settled()  # the sim's own Event: nothing to wait for
+
+
+def test_the_recorder_diagnoses_each_frame_against_the_sims_truth():
+    from common.messages import Detections, Target, Truth
+
+    rec = _Recorder("t")
+    pad = [224.0, 224.0, 40.0, 40.0]
+    for k in range(3):
+        rec.on_truth(Truth(seq=k, trial="t", pad_box=pad if k < 2 else []))
+        rec.on_detections(Detections(seq=k, trial="t", expert="far", boxes=[[60.0, 60.0, 20.0, 20.0, 0.9]]))
+        rec.on_detections(Detections(seq=k, trial="t", expert="near", boxes=[[226.0, 222.0, 38.0, 38.0, 0.6]]))
+    rec.on_target(Target(seq=0, trial="t", expert="near", raw_box=[226.0, 222.0, 38.0, 38.0]))
+    rec.on_target(Target(seq=1, trial="t", expert="far", raw_box=[60.0, 60.0, 20.0, 20.0]))
+    rec.on_truth(Truth(seq=9, trial="other", pad_box=pad))  # another trial's: not this one's
+    d = rec.diagnosis()
+    assert d["frames"] == "hwo" and d["gate"]["frames"] == 2 and d["gate"]["agreement"] == 0.5
+    assert d["per_frame"][0][:4] == [0, pad, "near", [226.0, 222.0, 38.0, 38.0]]
+    assert d["experts"] == ["far", "near"] and d["per_frame"][2][2] == "none"
