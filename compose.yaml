@@ -69,7 +69,8 @@ services:
       ZENOH_USER: far_expert
       ZENOH_PASSWORD: demo-far_expert-change-me
       EXPERT_WEIGHTS: weights/far.pt   # baked into the image
-      EXPERT_BACKEND: torch            # torch, or onnxruntime: the exported weights/far.onnx, no torch loaded
+      EXPERT_BACKEND: onnxruntime      # or torch; onnxruntime runs the exported weights/far.onnx (same boxes within
+                                       # 1e-4 px, the same landings, a faster loop; no torch loaded)
       EXPERT_CONF: "0.5"               # confidence threshold, 0..1 (chosen on validation scenes: weights/MODEL_CARD.md)
       EXPERT_NMS_IOU: "0.5"            # NMS IoU threshold, 0..1
       EXPERT_THREADS: "1"              # torch intra-op threads (two experts share 2 cores)
@@ -88,7 +89,7 @@ services:
       ZENOH_USER: near_expert
       ZENOH_PASSWORD: demo-near_expert-change-me
       EXPERT_WEIGHTS: weights/near.pt
-      EXPERT_BACKEND: torch            # torch, or onnxruntime (weights/near.onnx)
+      EXPERT_BACKEND: onnxruntime      # or torch (weights/near.pt itself)
       EXPERT_CONF: "0.5"
       EXPERT_NMS_IOU: "0.5"
       EXPERT_THREADS: "1"

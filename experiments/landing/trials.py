@@ -214,9 +214,14 @@ def run_record(a, models, compose: Path = COMPOSE) -> dict:
         env = compose_env(services[name])
         path = compose.parent / env.get("EXPERT_WEIGHTS", "")
         experts[name] = {"weights": env.get("EXPERT_WEIGHTS"), "conf": env.get("EXPERT_CONF"),
-                         "nms_iou": env.get("EXPERT_NMS_IOU"),
-                         "sha256": hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None}
+                         "nms_iou": env.get("EXPERT_NMS_IOU"), "sha256": _sha256(path)}
+        if env.get("EXPERT_BACKEND", "torch") != "torch":  # what runs then is the exported file beside the weights
+            experts[name].update(backend=env["EXPERT_BACKEND"], exported_sha256=_sha256(path.with_suffix(".onnx")))
     return json.loads(json.dumps({"config": config, "experts": experts}))  # as run.json reads back
+
+
+def _sha256(path: Path) -> str | None:
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
 
 
 def check_run_record(out: Path, record: dict) -> None:
@@ -231,8 +236,9 @@ def check_run_record(out: Path, record: dict) -> None:
     old = json.loads(path.read_text())
     changed = [k for k in sorted(set(old.get("config", {})) | set(record["config"]))
                if old.get("config", {}).get(k) != record["config"].get(k)]
-    changed += [f"{name} {k}" for name in sorted(record["experts"]) for k in ("weights", "sha256", "conf", "nms_iou")
-                if old.get("experts", {}).get(name, {}).get(k) != record["experts"][name][k]]
+    changed += [f"{name} {k}" for name in sorted(record["experts"])
+                for k in ("weights", "sha256", "conf", "nms_iou", "backend", "exported_sha256")
+                if old.get("experts", {}).get(name, {}).get(k) != record["experts"][name].get(k)]
     if changed:
         raise SystemExit(f"--resume: {out} was flown with other settings ({', '.join(changed)} changed; see "
                          f"{path}); choose another --out, or delete {out} to fly it again")
