@@ -25,6 +25,7 @@ from common.messages import (Detections, Event, Frame, MessageError, ResetReply,
 from experiments.landing import diagnosis
 from common.session import harness_login, make_config, open_session
 from services.fusion.core import MODES
+from services.fusion.gates import HARNESS_ENV
 
 log = logging.getLogger("runner")
 
@@ -239,7 +240,7 @@ class LandingRunner:
         self.model = model
         self.namespace = namespace or f"trials/{model.name}"
         self.keys = Keys(self.namespace)
-        env = {**model.env(), **(extra_env or {})}
+        env = {**model.env(), HARNESS_ENV: "1", **(extra_env or {})}
         self._log_file = open(log_path, "a") if log_path else None
         # Runners sharing a router (and a log file, appended line by line) name their namespace.
         prefix = f"{self.namespace} " if router_port is not None else ""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
 
@@ -21,10 +22,11 @@ import zenoh
 
 from common import params
 from common.keys import EXPERTS, Keys
-from common.messages import MAX_BOX_FRAMES, Detections, Event, Target, box_within_reach
+from common.messages import MAX_BOX_FRAMES, Detections, Event, Target, Truth, box_within_reach
 from common.service import Inbox, payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
 from services.fusion.core import Fusion, FusionConfig
+from services.fusion.gates import HARNESS_ENV, HARNESS_ONLY
 
 log = logging.getLogger("fusion")
 
@@ -60,7 +62,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def config_from(args: argparse.Namespace) -> FusionConfig:
-    return params.build(FusionConfig, args, ENV_PREFIX)
+    cfg = params.build(FusionConfig, args, ENV_PREFIX)
+    if cfg.gate in HARNESS_ONLY and os.environ.get(HARNESS_ENV) != "1":
+        raise ValueError(f"--gate {cfg.gate}: reads the sim's truth, so only the trials harness may run it "
+                         f"(it sets {HARNESS_ENV}=1); never a deployable gate")
+    return cfg
 
 
 # -- the shell -----------------------------------------------------------------------
@@ -82,6 +88,8 @@ class FusionService:
         self._token = session.liveliness().declare_token(keys.alive("fusion"))
         self._subs = [session.declare_subscriber(keys.detections(e), self._on_detections) for e in EXPERTS]
         self._subs.append(session.declare_subscriber(keys.event, self._on_event))
+        if cfg.gate == "oracle":  # the sim's truth: only the harness-only oracle gate reads it
+            self._subs.append(session.declare_subscriber(keys.truth, self._on_truth))
         self._subs.append(session.liveliness().declare_subscriber(keys.alive_any, self._on_liveliness, history=True))
         self._query_liveliness(session)
 
@@ -123,6 +131,12 @@ class FusionService:
             return
         with self._lock:
             self._publish(self.core.on_detections(det, time.monotonic()))
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        truth = self.inbox.decode(Truth, payload_bytes(sample), str(sample.key_expr))
+        if truth is not None:
+            with self._lock:
+                self.core.on_truth(truth)
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         ev = self.inbox.decode(Event, payload_bytes(sample), str(sample.key_expr))

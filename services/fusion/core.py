@@ -32,15 +32,16 @@ from typing import Iterable
 import numpy as np
 
 from common.keys import EXPERTS
-from common.messages import Detections, Event, Target
+from common.messages import Detections, Event, Target, Truth
 from common.params import check, nested, param
 from common.trial_gate import TrialGate
 from services.fusion.gates import (GATES, Candidate, TrackedGate, TrackParams, confidence_gate,
-                                   l1_distance, paper_gate)
+                                   l1_distance, oracle_gate, paper_gate)
 
 log = logging.getLogger("fusion")
 
 MODES = ("dual", "near", "far")
+TRUTH_KEPT = 64  # frames of truth the oracle gate holds while their detections are on the way
 SMOOTHINGS = ("ma5", "kalman", "none")
 
 
@@ -60,7 +61,8 @@ class FusionConfig:
     mode: str = param("dual", "dual: gate between both experts; near/far: that expert alone (the paper's baselines)",
                       choices=MODES, option="--fusion-mode", aliases=("--expert-mode",), dest="fusion_mode")
     gate: str = param("paper", "paper: argmin L1 distance to the centre; confidence; tracked: Kalman track with a "
-                               "chi-square gate", choices=GATES)
+                               "chi-square gate; oracle: nearest the sim's true pad (trials harness only)",
+                      choices=GATES)
     smoothing: str = param("ma5", "ma5: moving average over --window frames; kalman; none", choices=SMOOTHINGS)
     window: int = param(5, "moving-average length N (paper: 5)", "frames", lo=1)
     # Lock-step wants patience (a loaded far expert may take 250 ms, and deciding without it would make runs
@@ -211,6 +213,7 @@ class Fusion:
 
     def _clear(self) -> None:
         self._pending: dict[int, _Pending] = {}
+        self._truth: dict[int, list[float]] = {}  # the oracle gate's: the true pad box by seq
         self._last_t: float | None = None  # frame time of the last decided seq, s
         self._last_expert = "none"
         self._misses = 0
@@ -250,6 +253,14 @@ class Fusion:
         return set(self.cfg.experts) & self._alive
 
     # -- inputs ------------------------------------------------------------------
+
+    def on_truth(self, truth: Truth) -> None:
+        """The sim's truth of a frame (the oracle gate's input; other gates ignore it)."""
+        if self.cfg.gate != "oracle" or truth.trial != self.trial or self.gate.seq_fault(truth.trial, truth.seq):
+            return
+        self._truth[truth.seq] = truth.pad_box
+        while len(self._truth) > TRUTH_KEPT:
+            self._truth.pop(min(self._truth))
 
     def on_detections(self, det: Detections, now_s: float) -> list["Target"]:
         """Take one expert's detections; return the Targets this decides."""
@@ -321,7 +332,13 @@ class Fusion:
             every.extend(Candidate.from_row(e, row) for row in det.boxes)
         return best, every
 
-    def _gate(self, best: dict[str, Candidate], every: list[Candidate], dt: float, t: float) -> Candidate | None:
+    def _gate(self, best: dict[str, Candidate], every: list[Candidate], dt: float, t: float,
+              seq: int = -1) -> Candidate | None:
+        if self.cfg.gate == "oracle":
+            if seq not in self._truth:
+                self._count_once("no_truth", f"seq {seq}: no truth from the sim; the oracle chose nothing")
+                return None
+            return oracle_gate(best, self._truth.pop(seq))
         if self._tracked is not None:
             return self._tracked.step(every, best, dt, t, self.cx, self.cy)
         if self.cfg.gate == "confidence":
@@ -331,7 +348,7 @@ class Fusion:
     def _decide(self, p: _Pending) -> Target:
         dt = self._frame_dt(p.t)
         best, every = self._candidates(p)
-        chosen = self._gate(best, every, dt, p.t)
+        chosen = self._gate(best, every, dt, p.t, p.seq)
         self.gate.accept(p.seq)
         self._last_t = p.t
         target = Target(seq=p.seq, t=p.t, trial=self.trial, mode=self.cfg.mode,

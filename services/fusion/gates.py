@@ -13,6 +13,9 @@ Boxes are ``(u, v, w, h)`` in camera-frame pixels, ``(u, v)`` the centre,
 | ``tracked``  | a constant-velocity Kalman track of the pad in the image; every   |
 |              | box of every expert in use is a candidate, accepted only inside a |
 |              | chi-square gate on the innovation (beyond the paper)              |
+| ``oracle``   | the expert whose best box lies nearest the true pad centre (the   |
+|              | sim's Truth): the upper bound of any gate between the experts.    |
+|              | Harness only: nothing deployed has the truth                      |
 """
 from __future__ import annotations
 
@@ -24,7 +27,9 @@ import numpy as np
 
 from common.params import check, param
 
-GATES = ("paper", "confidence", "tracked")
+GATES = ("paper", "confidence", "tracked", "oracle")
+HARNESS_ONLY = ("oracle",)  # gates that read the sim's truth: refused outside the trials harness
+HARNESS_ENV = "AAV_HARNESS"  # "1" in the services the trials harness starts (experiments.landing.runner)
 
 # Chi-square quantiles of the innovation gate, 4 degrees of freedom (u, v, w/h, h).
 CHI2_4DOF_99 = 13.277
@@ -66,6 +71,20 @@ def paper_gate(cands: Mapping[str, Candidate], cx: float, cy: float) -> Candidat
     best_d = math.inf
     for c in cands.values():
         d = l1_distance(c, cx, cy)
+        if d < best_d:
+            best, best_d = c, d
+    return best
+
+
+def oracle_gate(cands: Mapping[str, Candidate], pad_box: Sequence[float]) -> Candidate | None:
+    """The candidate whose centre lies nearest the true pad centre ``pad_box[:2]`` (px); None when the
+    pad is out of view (every box is then a false one) or there is no candidate. Ties: the first listed."""
+    if len(pad_box) < 2:
+        return None
+    best: Candidate | None = None
+    best_d = math.inf
+    for c in cands.values():
+        d = math.hypot(c.u - pad_box[0], c.v - pad_box[1])
         if d < best_d:
             best, best_d = c, d
     return best
