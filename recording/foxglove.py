@@ -29,7 +29,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from scipy.spatial.transform import Rotation
 
 from common.messages import Detections, Frame, Target, VehicleState
-from world.camera import rotation_world_body
+from common.geometry import rotation_world_body
 
 MAX_T_S = 1e9  # largest simulation time shown as a timestamp, s
 WORLD, VEHICLE, CAMERA = "world", "vehicle", "camera"  # frame ids

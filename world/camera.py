@@ -22,12 +22,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from common.geometry import rotation_world_body, world_to_camera  # noqa: F401 (the renderer's, and re-exported)
 from world.scene import Scene
 
 SHIFT = 4  # fractional bits of the fixed-point vertices handed to OpenCV
 _ONE = 1 << SHIFT
 _NEAR = 0.02  # near clipping plane, m
-_R_CAM_BODY = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
 @dataclass(frozen=True)
@@ -91,21 +91,6 @@ WEATHER_PRESETS = {
 }
 LIGHT_RGB = (90, 255, 110)  # TLOF perimeter lights are green (ICAO Annex 14 vol. II)
 LIGHT_RADIUS_M = 0.12  # a light's glowing disc, m
-
-
-def rotation_world_body(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    ry = np.array([[cp, 0, -sp], [0, 1, 0], [sp, 0, cp]])  # Ry(-pitch): nose-up positive
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    return rz @ ry @ rx
-
-
-def world_to_camera(points: np.ndarray, pose) -> np.ndarray:
-    """(N,3) world points -> (N,3) camera coordinates for pose (x,y,z,roll,pitch,yaw)."""
-    x, y, z, roll, pitch, yaw = pose
-    r_cw = _R_CAM_BODY @ rotation_world_body(roll, pitch, yaw).T
-    return (points - np.array([x, y, z])) @ r_cw.T
 
 
 def project(points: np.ndarray, pose, cam: CameraModel) -> np.ndarray:
