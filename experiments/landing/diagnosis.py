@@ -12,14 +12,14 @@ Each frame with a Truth gets one verdict letter:
 
 ``on_twin`` counts the frames whose chosen box lies on the twin pad.
 
-Against the oracle (the expert whose best box lies nearest the true pad centre,
-the upper bound of any gate between the experts), on the frames with the pad in
-view and a box from some expert: ``gate.agreement`` is the share where the gate
-chose the oracle's expert, ``gate.regret_px`` the mean of the chosen box's
-centre error minus the oracle's (px; frames where the gate chose a box).
+Against the oracle (of every box of every expert, the one nearest the true pad
+centre: the upper bound of any gate), on the frames with the pad in view and a
+box from some expert: ``gate.agreement`` is the share where the gate chose the
+oracle box's expert, ``gate.regret_px`` the mean of the chosen box's centre
+error minus the oracle box's (px, >= 0; frames where the gate chose a box).
 ``per_frame`` keeps what a learned gate trains on: ``[seq, truth box, chosen
-expert, chosen raw box, best box of each of ``experts``]`` (boxes ``[u, v, w, h]``,
-best boxes with their confidence; empty where there is none).
+expert, chosen raw box, the boxes of each of ``experts``]`` (``[u, v, w, h]``; an
+expert's boxes ``[u, v, w, h, conf]``, its first ``BOXES_KEPT`` by confidence).
 
 A failed
 trial's cause (:func:`cause`) is read from those counts:
@@ -40,6 +40,7 @@ from typing import Mapping, Sequence
 VERDICTS = {"o": "out_of_view", "h": "hit", "w": "wrong_pick", "m": "miss"}
 CAUSES = {"start": "the pad never in view", "detector": "detector miss", "gate": "gate picked the wrong box",
           "controller": "controller or wind authority", "latency": "latency (tracked, but too late)"}
+BOXES_KEPT = 5  # boxes per expert and frame kept in per_frame, highest confidence first
 TRACKED_SHARE = 0.8  # hits among the frames with the pad in view above which the vision side is not to blame
 
 
@@ -64,26 +65,27 @@ def centre_error(box: Sequence[float], truth: Sequence[float]) -> float:
     return math.hypot(box[0] - truth[0], box[1] - truth[1])
 
 
-def oracle(pad_box: Sequence[float], best: Mapping[str, Sequence[float]]) -> str | None:
-    """The expert whose best box lies nearest the pad's centre (None: no box, or the pad out of view)."""
-    boxes = {e: b for e, b in best.items() if b}
-    if not pad_box or not boxes:
+def oracle(pad_box: Sequence[float], boxes: Mapping[str, Sequence[Sequence[float]]]) -> tuple[str, list] | None:
+    """Of every expert's boxes, (expert, box) of the one nearest the pad's centre (None: no box, or the pad
+    out of view). Ties go to the expert first in name order."""
+    every = [(centre_error(b, pad_box), e, list(b)) for e in sorted(boxes) for b in boxes[e]] if pad_box else []
+    if not every:
         return None
-    return min(sorted(boxes), key=lambda e: centre_error(boxes[e], pad_box))
+    _, e, b = min(every, key=lambda x: x[0])
+    return e, b
 
 
 def gate_metrics(per_frame: Sequence[Sequence], experts: Sequence[str]) -> dict:
     """``{"frames", "agreement", "regret_px"}`` of the ``per_frame`` records (module docstring)."""
     agree, regrets, n = 0, [], 0
-    for _, truth, chosen, chosen_box, *bests in per_frame:
-        best = dict(zip(experts, bests))
-        pick = oracle(truth, best)
+    for _, truth, chosen, chosen_box, *boxes in per_frame:
+        pick = oracle(truth, dict(zip(experts, boxes)))
         if pick is None:
             continue
         n += 1
-        agree += chosen == pick
+        agree += chosen == pick[0]
         if chosen_box:
-            regrets.append(centre_error(chosen_box, truth) - centre_error(best[pick], truth))
+            regrets.append(centre_error(chosen_box, truth) - centre_error(pick[1], truth))
     return {"frames": n, "agreement": round(agree / n, 4) if n else None,
             "regret_px": round(sum(regrets) / len(regrets), 3) if regrets else None}
 

@@ -33,11 +33,14 @@ def test_the_gate_is_measured_against_the_oracle():
 
     pad = [200.0, 200.0, 40.0, 40.0]
     far, near = [230.0, 200.0, 30.0, 30.0, 0.9], [204.0, 203.0, 30.0, 30.0, 0.7]
-    assert oracle(pad, {"far": far, "near": near}) == "near" and oracle([], {"far": far}) is None
-    frames = [[0, pad, "near", near[:4], far, near],   # agrees, no regret
-              [1, pad, "far", far[:4], far, near],     # the confidently wrong expert: 30 - 5 px of regret
-              [2, [], "far", far[:4], far, near],      # pad out of view: not counted
-              [3, pad, "none", [], far, []]]           # chose nothing: disagrees, no regret
+    far_weak = [201.0, 200.0, 30.0, 30.0, 0.3]  # the far expert's second box, right on the pad
+    assert oracle(pad, {"far": [far], "near": [near]}) == ("near", near)
+    assert oracle(pad, {"far": [far, far_weak], "near": [near]}) == ("far", far_weak)  # any box, not only the best
+    assert oracle([], {"far": [far]}) is None and oracle(pad, {"far": [], "near": []}) is None
+    frames = [[0, pad, "near", near[:4], [far], [near]],   # agrees, no regret
+              [1, pad, "far", far[:4], [far], [near]],     # the confidently wrong expert: 30 - 5 px of regret
+              [2, [], "far", far[:4], [far], [near]],      # pad out of view: not counted
+              [3, pad, "none", [], [far], []]]             # chose nothing: disagrees, no regret
     g = gate_metrics(frames, ["far", "near"])
     assert g["frames"] == 3 and g["agreement"] == round(1 / 3, 4)
     assert g["regret_px"] == round((0.0 + 30.0 - 5.0) / 2, 3)

@@ -14,11 +14,12 @@ CX = CY = 224.0
 def test_the_oracle_picks_the_box_on_the_pad_where_the_paper_picks_the_centre():
     decoy = Candidate("far", 226.0, 222.0, 30.0, 30.0, 0.9)   # a decoy at the image centre
     pad = Candidate("near", 300.0, 180.0, 40.0, 40.0, 0.6)    # the real pad, off centre
-    cands = {"far": decoy, "near": pad}
-    assert paper_gate(cands, CX, CY) is decoy
-    assert oracle_gate(cands, [302.0, 178.0, 42.0, 42.0]) is pad
-    assert oracle_gate(cands, []) is None  # the pad out of view: every box is a false one
-    assert oracle_gate({}, [302.0, 178.0, 42.0, 42.0]) is None
+    assert paper_gate({"far": decoy, "near": pad}, CX, CY) is decoy
+    assert oracle_gate([decoy, pad], [302.0, 178.0, 42.0, 42.0]) is pad
+    assert oracle_gate([decoy, pad], []) is None  # the pad out of view: every box is a false one
+    assert oracle_gate([], [302.0, 178.0, 42.0, 42.0]) is None
+    second = Candidate("far", 301.0, 179.0, 40.0, 40.0, 0.3)  # the far expert's weaker box, on the pad
+    assert oracle_gate([decoy, pad, second], [302.0, 178.0, 42.0, 42.0]) is second  # any box, not only the best
 
 
 def frame(core, seq, truth_box, far, near):

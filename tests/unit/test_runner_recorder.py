@@ -67,5 +67,6 @@ def test_the_recorder_diagnoses_each_frame_against_the_sims_truth():
     rec.on_truth(Truth(seq=9, trial="other", pad_box=pad))  # another trial's: not this one's
     d = rec.diagnosis()
     assert d["frames"] == "hwo" and d["gate"]["frames"] == 2 and d["gate"]["agreement"] == 0.5
-    assert d["per_frame"][0][:4] == [0, pad, "near", [226.0, 222.0, 38.0, 38.0]]
+    assert d["per_frame"][0] == [0, pad, "near", [226.0, 222.0, 38.0, 38.0], [[60.0, 60.0, 20.0, 20.0, 0.9]],
+                                 [[226.0, 222.0, 38.0, 38.0, 0.6]]]
     assert d["experts"] == ["far", "near"] and d["per_frame"][2][2] == "none"
