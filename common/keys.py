@@ -11,6 +11,7 @@ share one Zenoh network without crosstalk.
 | ``{ns}/sim/event``                | sim                  | Event            |
 | ``{ns}/sim/truth``                | sim                  | Truth (evaluation only) |
 | ``{ns}/sim/reset``  (queryable)   | sim                  | ResetRequest/Reply |
+| ``{ns}/mission/pad_prior``        | harness (a mission)  | PadPrior         |
 | ``{ns}/expert/far/detections``    | far_expert           | Detections       |
 | ``{ns}/expert/near/detections``   | near_expert          | Detections       |
 | ``{ns}/fusion/target``            | fusion               | Target           |
@@ -107,6 +108,10 @@ class Keys:
     @property
     def truth(self) -> str:
         return f"{self.ns}/sim/truth"
+
+    @property
+    def pad_prior(self) -> str:
+        return f"{self.ns}/mission/pad_prior"
 
     @property
     def reset(self) -> str:

@@ -46,7 +46,7 @@ SCHEMA_HISTORY = {
        "source_back (services.camera), link_lost, link_back (services.mavlink_bridge)",
     3: "ResetRequest: the robustness benchmark's pad_style, twin_pad, occlusion, frame_drop and camera_latency_ms; "
        "Event kind decoy_landing (a touchdown on the twin pad); the message Truth (the sim's ground truth of each "
-       "frame, for evaluation)",
+       "frame, for evaluation); the message PadPrior (a mission's surveyed pad position)",
 }
 MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
 
@@ -216,6 +216,26 @@ class Truth(Message):
     def validate(self, key: str) -> None:
         _box(key, "Truth.pad_box", self.pad_box, 4)
         _box(key, "Truth.twin_box", self.twin_box, 4)
+
+
+@dataclass
+class PadPrior(Message):
+    """Where a mission believes its pad is: world frame x, y and roof height z, m, with the
+    standard deviation of that belief per horizontal axis, m (a survey and GNSS/INS error).
+    Read by fusion's ``prior`` gate for the trial named in ``trial`` ("" = every trial)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    sigma_m: float = 5.0
+    KIND: ClassVar[str] = "PadPrior"
+
+    def validate(self, key: str) -> None:
+        for name in ("x", "y", "z"):
+            if not abs(getattr(self, name)) <= 1e5:  # written so that NaN fails too
+                raise MessageError(key, f"PadPrior.{name}: {getattr(self, name)} is out of range (|value| <= 1e5)")
+        if not 0.0 < self.sigma_m <= 1000.0:
+            raise MessageError(key, f"PadPrior.sigma_m: {self.sigma_m} outside (0, 1000] m")
 
 
 @dataclass
@@ -480,7 +500,7 @@ _OPTIONAL[Target] = _INTRINSICS
 _BENCHMARK = ("pad_style", "twin_pad", "occlusion", "frame_drop", "camera_latency_ms")
 _SINCE: dict[type, dict[str, int]] = {Detections: {k: 2 for k in _INTRINSICS}, Target: {k: 2 for k in _INTRINSICS},
                                       ResetRequest: {k: 3 for k in _BENCHMARK}}
-_TYPE_SINCE = {Truth: 3}  # message types added after version 1
+_TYPE_SINCE = {Truth: 3, PadPrior: 3}  # message types added after version 1
 _KIND_SINCE = {**{k: 2 for k in ("source_end", "source_lost", "source_back", "link_lost", "link_back")},
                "decoy_landing": 3}
 _DEFAULTS = {cls: {f.name: f.default for f in dataclasses.fields(cls)} for cls in _SINCE}

@@ -20,8 +20,8 @@ import numpy as np
 from common.keys import Keys
 from common.launch import Stack, free_port, make_sink
 from common.keys import EXPERTS
-from common.messages import (Detections, Event, Frame, MessageError, ResetReply, ResetRequest, Target, Truth,
-                             VehicleState, VelocityCommand)
+from common.messages import (Detections, Event, Frame, MessageError, PadPrior, ResetReply, ResetRequest, Target,
+                             Truth, VehicleState, VelocityCommand)
 from experiments.landing import diagnosis
 from common.session import harness_login, make_config, open_session
 from services.fusion.core import MODES
@@ -117,9 +117,9 @@ class _Recorder:
                 boxes = self.boxes.get(seq, {})
                 letters.append(diagnosis.verdict(t.pad_box, boxes, chosen))
                 on_twin += diagnosis.on_box(chosen, t.twin_box)
-                best = [max(boxes[e], key=lambda b: b[4]) if boxes.get(e) else [] for e in EXPERTS]
+                kept = [sorted(boxes.get(e, []), key=lambda b: -b[4])[:diagnosis.BOXES_KEPT] for e in EXPERTS]
                 per_frame.append([seq, t.pad_box, self.chosen_expert.get(seq, "none"), chosen,
-                                  *[[round(v, 2) for v in b] for b in best]])
+                                  *[[[round(v, 2) for v in b] for b in bs] for bs in kept]])
             return diagnosis.summarize("".join(letters), on_twin, per_frame, EXPERTS)
 
     def on_state(self, st: VehicleState) -> None:
@@ -312,10 +312,11 @@ class LandingRunner:
         raise RuntimeError(f"no answer from the sim on {self.keys.reset} within {timeout_s} s")
 
     def fly(self, req: ResetRequest, wall_timeout_s: float = 900.0, record_frames: Path | None = None,
-            record_mcap: Path | None = None) -> TrialResult:
+            record_mcap: Path | None = None, prior: PadPrior | None = None) -> TrialResult:
         """Fly one trial to its end (or ``wall_timeout_s``) and return what happened.
         With ``record_frames`` (a directory), its frames are kept for a video;
-        with ``record_mcap`` (a file), services.recorder records the trial's namespace there."""
+        with ``record_mcap`` (a file), services.recorder records the trial's namespace there;
+        ``prior`` (the mission's prior of the pad, for the prior gate) is sent before the reset."""
         rec = _Recorder(req.trial)
         self.rec = rec
         subs = []
@@ -324,6 +325,8 @@ class LandingRunner:
             subs = [self.session.declare_subscriber(key, cb) for key, cb in self._frame_subs]
         mcap = self._recorder(req, Path(record_mcap)) if record_mcap is not None else None
         t0 = time.monotonic()
+        if prior is not None:
+            self.session.put(self.keys.pad_prior, prior.encode())
         try:
             reply = self.reset(req)
             if not reply.ok:

@@ -29,6 +29,7 @@ errors (see :mod:`experiments.analysis.stats`).
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import logging
@@ -44,7 +45,7 @@ from tqdm import tqdm
 
 from common.launch import Stack, compose_env, free_port, load_compose
 from common.keys import EXPERTS
-from common.messages import MODES as CLOCKS, WEATHERS, ResetRequest
+from common.messages import MODES as CLOCKS, WEATHERS, PadPrior, ResetRequest
 from experiments.analysis import stats
 from common.argtypes import (floats, int_range, interval, join_negative_values, namespace, non_negative,
                              non_negative_int, number, positive_int, unit_interval)
@@ -59,6 +60,7 @@ log = logging.getLogger("trials")
 COMPOSE = Path(__file__).resolve().parents[2] / "compose.yaml"
 CITY_STREAM = 1  # the random stream (beside --seed) that draws each trial's city with --scene-seeds
 OCCLUSION_STREAM = 2  # ... and each trial's covered share of the pad with --occlusion A,B
+PRIOR_STREAM = 3  # ... and each trial's error of the pad's prior with --pad-prior-sigma-m
 OCCLUSION_DEFAULT = "0.1,0.3"  # --occlusion without a value: each trial covers U(0.1, 0.3) of the pad
 
 
@@ -87,7 +89,7 @@ def slug(model_name: str) -> str:
     return model_name.replace(":", "-").replace("=", "-")
 
 
-def draw_starts(n: int, seed: int, x0, y0, z0s, scene_seeds=None, occlusion=None) -> list[dict]:
+def draw_starts(n: int, seed: int, x0, y0, z0s, scene_seeds=None, occlusion=None, prior_sigma_m=0.0) -> list[dict]:
     """The trials' starts: drawn once, shared by every model. With ``scene_seeds`` (A, B) each trial
     also draws its city from A..B, with ``occlusion`` (A, B) its covered share of the pad from U(A, B),
     each from a stream of its own: the other draws stay those of ``seed``."""
@@ -105,7 +107,28 @@ def draw_starts(n: int, seed: int, x0, y0, z0s, scene_seeds=None, occlusion=None
         shares = np.random.default_rng([seed, OCCLUSION_STREAM]).uniform(occlusion[0], occlusion[1], n)
         for s, share in zip(starts, shares):
             s["occlusion"] = round(float(share), 4)
+    if prior_sigma_m > 0:
+        errors = np.random.default_rng([seed, PRIOR_STREAM]).normal(0.0, prior_sigma_m, (n, 2))
+        for s, (dx, dy) in zip(starts, errors):
+            s["prior_error_m"] = [round(float(dx), 3), round(float(dy), 3)]
     return starts
+
+
+def pad_prior(a, start: dict) -> PadPrior | None:
+    """The trial's prior of the pad (for the prior gate): the pad's true position plus the drawn error."""
+    if not a.pad_prior_sigma_m:
+        return None
+    dx, dy = start["prior_error_m"]
+    roof = _pad_roof_m(start.get("scene_seed", a.scene_seed), tuple(a.helipad))
+    return PadPrior(trial=start["trial"], x=a.helipad[0] + dx, y=a.helipad[1] + dy, z=roof, sigma_m=a.pad_prior_sigma_m)
+
+
+@functools.lru_cache(maxsize=64)
+def _pad_roof_m(scene_seed: int, helipad: tuple) -> float:
+    """The pad's roof height in its city, m (a surveyed pad's height is known well)."""
+    from world.scene import make_scene
+
+    return float(make_scene(scene_seed, helipad).pad.z)
 
 
 def request(a, start: dict) -> ResetRequest:
@@ -173,7 +196,7 @@ def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) ->
     video = a.video is not None and s["index"] == a.video
     frames_dir = out / "frames" / model.name / s["trial"] if video else None
     mcap = out / "recordings" / f"{s['trial']}_{slug(model.name)}.mcap" if a.record else None
-    r = runner.fly(request(a, s), record_frames=frames_dir, record_mcap=mcap)
+    r = runner.fly(request(a, s), record_frames=frames_dir, record_mcap=mcap, prior=pad_prior(a, s))
     row = result_dict(r, with_track=False)
     track_file = Path("tracks") / f"{slug(model.name)}_{s['trial']}.json"
     (out / track_file).write_text(json.dumps(r.track))
@@ -181,6 +204,7 @@ def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) ->
     (out / "diagnosis" / f"{slug(model.name)}_{s['trial']}.json").write_text(json.dumps(r.diagnosis))
     row.update(index=s["index"], z0=s["z"], scene_seed=s.get("scene_seed", a.scene_seed), helipad=list(a.helipad),
                track_file=str(track_file), **({"occlusion": s["occlusion"]} if "occlusion" in s else {}),
+               **({"prior_error_m": s["prior_error_m"]} if "prior_error_m" in s else {}),
                gate_agreement=r.diagnosis["gate"]["agreement"], gate_regret_px=r.diagnosis["gate"]["regret_px"],
                stat_error_m=stats.stat_error({**row, "error_m": r.error_m}))
     return row
@@ -199,7 +223,7 @@ def config_of(a, models) -> dict:
 def world_options(a) -> dict:
     """The benchmark's world options that differ from the plain world (none: the paper's run.json as it was)."""
     given = {"pad_style": a.pad_style, "twin_pad": a.twin_pad, "occlusion": a.occlusion, "frame_drop": a.frame_drop,
-             "camera_latency_ms": a.camera_latency_ms}
+             "camera_latency_ms": a.camera_latency_ms, "pad_prior_sigma_m": a.pad_prior_sigma_m}
     return {k: v for k, v in given.items() if v not in ("", False, None, 0.0)}
 
 
@@ -312,6 +336,9 @@ def parse_args(argv=None):
     p.add_argument("--camera-latency-ms", type=number("--camera-latency-ms", float, 0.0, 2000.0), default=0.0,
                    metavar="L", help="frames reach the experts L ms late (real time); lock-step renders the pose "
                                      "of L ms earlier")
+    p.add_argument("--pad-prior-sigma-m", type=number("--pad-prior-sigma-m", float, 0.0, 100.0), default=0.0,
+                   metavar="S", help="the mission's prior of the pad (for the prior gate): its true position plus an "
+                                     "error drawn per trial and axis from N(0, S), m; 0 = no prior sent")
     p.add_argument("--clock", choices=CLOCKS, default="lockstep",
                    help="lockstep: the sim waits for each frame's command (results do not depend on the host); "
                         "realtime: wall-clock rate, latency enters the results")
@@ -352,7 +379,7 @@ def main(a) -> dict:
         raise SystemExit(f"--out: {out / 'trials.jsonl'} exists; pass --resume to continue it or choose another --out")
     (out / "tracks").mkdir(parents=True, exist_ok=True)
     check_run_record(out, run_record(a, a.models_cfg))
-    starts = draw_starts(a.trials, a.seed, a.x0, a.y0, a.z0, a.scene_seeds, a.occlusion)
+    starts = draw_starts(a.trials, a.seed, a.x0, a.y0, a.z0, a.scene_seeds, a.occlusion, a.pad_prior_sigma_m)
     (out / "starts.json").write_text(json.dumps(starts, indent=1))
     t0 = time.monotonic()
     total = len(starts) * len(a.models_cfg)

@@ -1,10 +1,12 @@
 """Fusion service: both experts' detections in, one Target per frame out.
 
-    python -m services.fusion [--fusion-mode dual|near|far] [--gate paper|confidence|tracked]
+    python -m services.fusion [--fusion-mode dual|near|far] [--gate paper|confidence|tracked|prior|oracle]
                               [--smoothing ma5|kalman|none] [--window N] [--deadline-s S] [options]
                               [--connect ...] [--namespace ...]
 
-Subscribes ``{ns}/expert/{far,near}/detections`` and ``{ns}/sim/event``,
+Subscribes ``{ns}/expert/{far,near}/detections`` and ``{ns}/sim/event``
+(with ``--gate prior`` also ``{ns}/sim/state`` and ``{ns}/mission/pad_prior``;
+with the harness-only ``--gate oracle`` ``{ns}/sim/truth``),
 publishes ``{ns}/fusion/target``, holds the liveliness token
 ``{ns}/alive/fusion`` and watches ``{ns}/alive/{far,near}_expert`` so that a
 frame never waits for an expert that is gone. The logic is
@@ -22,7 +24,8 @@ import zenoh
 
 from common import params
 from common.keys import EXPERTS, Keys
-from common.messages import MAX_BOX_FRAMES, Detections, Event, Target, Truth, box_within_reach
+from common.messages import (MAX_BOX_FRAMES, Detections, Event, PadPrior, Target, Truth, VehicleState,
+                             box_within_reach)
 from common.service import Inbox, payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
 from services.fusion.core import Fusion, FusionConfig
@@ -90,6 +93,9 @@ class FusionService:
         self._subs.append(session.declare_subscriber(keys.event, self._on_event))
         if cfg.gate == "oracle":  # the sim's truth: only the harness-only oracle gate reads it
             self._subs.append(session.declare_subscriber(keys.truth, self._on_truth))
+        if cfg.gate == "prior":  # the pose projects the mission's prior of the pad into each frame
+            self._subs.append(session.declare_subscriber(keys.state, self._on_state))
+            self._subs.append(session.declare_subscriber(keys.pad_prior, self._on_prior))
         self._subs.append(session.liveliness().declare_subscriber(keys.alive_any, self._on_liveliness, history=True))
         self._query_liveliness(session)
 
@@ -131,6 +137,20 @@ class FusionService:
             return
         with self._lock:
             self._publish(self.core.on_detections(det, time.monotonic()))
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        st = self.inbox.decode(VehicleState, payload_bytes(sample), str(sample.key_expr))
+        if st is not None:
+            with self._lock:
+                self.core.on_state(st)
+
+    def _on_prior(self, sample: zenoh.Sample) -> None:
+        prior = self.inbox.decode(PadPrior, payload_bytes(sample), str(sample.key_expr))
+        if prior is not None:
+            with self._lock:
+                self.core.on_prior(prior)
+            log.info("pad prior for trial %r: (%.1f, %.1f, %.1f) m, sigma %.1f m", prior.trial, prior.x, prior.y,
+                     prior.z, prior.sigma_m)
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         truth = self.inbox.decode(Truth, payload_bytes(sample), str(sample.key_expr))

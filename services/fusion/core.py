@@ -32,16 +32,18 @@ from typing import Iterable
 import numpy as np
 
 from common.keys import EXPERTS
-from common.messages import Detections, Event, Target, Truth
+from common.geometry import pixel_of
+from common.messages import Detections, Event, PadPrior, Target, Truth, VehicleState
 from common.params import check, nested, param
 from common.trial_gate import TrialGate
 from services.fusion.gates import (GATES, Candidate, TrackedGate, TrackParams, confidence_gate,
-                                   l1_distance, oracle_gate, paper_gate)
+                                   l1_distance, oracle_gate, paper_gate, prior_pick)
 
 log = logging.getLogger("fusion")
 
 MODES = ("dual", "near", "far")
-TRUTH_KEPT = 64  # frames of truth the oracle gate holds while their detections are on the way
+TRUTH_KEPT = 64  # frames of truth (or poses) the oracle (prior) gate holds while their detections are on the way
+PRIORS_KEPT = 16  # trials' priors kept (a trial's arrives before its reset)
 SMOOTHINGS = ("ma5", "kalman", "none")
 
 
@@ -83,11 +85,31 @@ class FusionConfig:
                                       above=0.0)
     kalman_accel_std_px_s2: float = param(80.0, "Kalman smoother: white-noise acceleration of each coordinate "
                                                 "(typically 10..500)", "px/s^2", above=0.0)
-    # Tracked gate (gate = "tracked"): noise model, chi-square gate and timeout.
+    # Tracked gate (gate = "tracked" or "prior"): noise model, chi-square gate and timeout.
     track: TrackParams = nested(TrackParams, "track")
+    # Prior gate (gate = "prior"): where the mission believes the pad is.
+    pad_prior: str = param("", "X,Y,Z: the mission's surveyed pad position, world frame (x east, y north, z the "
+                               "roof's height), for gate=prior; a trial's PadPrior on {ns}/mission/pad_prior "
+                               "overrides it", "m")
+    prior_sigma_m: float = param(5.0, "standard deviation of --pad-prior per horizontal axis", "m", above=0.0)
+    prior_k_sigma: float = param(3.5, "a track starts only on a box within this many sigma of the prior's "
+                                      "projection (plus half the box)", lo=0.5, hi=10.0)
 
     def __post_init__(self) -> None:
         check(self)
+        self.prior()  # a malformed --pad-prior fails here, naming itself
+
+    def prior(self) -> PadPrior | None:
+        """``pad_prior`` as a PadPrior (None when not given)."""
+        if not self.pad_prior:
+            return None
+        try:
+            x, y, z = (float(v) for v in self.pad_prior.split(","))
+        except ValueError:
+            raise ValueError(f"--pad-prior: expected X,Y,Z in m, got {self.pad_prior!r}") from None
+        prior = PadPrior(x=x, y=y, z=z, sigma_m=self.prior_sigma_m)
+        prior.validate("--pad-prior")  # a MessageError is a ValueError: one line naming the field
+        return prior
 
     @property
     def experts(self) -> tuple[str, ...]:
@@ -202,7 +224,8 @@ class Fusion:
         # The trial, the trials left behind and the last decided seq (seqs start at 0: -1 is never newer).
         self.gate = TrialGate(log, self.counts, ended_kind="old_trial", seq_floor=-1)
         self._smoother = make_smoother(cfg)
-        self._tracked = TrackedGate(cfg.track) if cfg.gate == "tracked" else None
+        self._tracked = TrackedGate(cfg.track) if cfg.gate in ("tracked", "prior") else None
+        self._priors: dict[str, PadPrior] = {"": cfg.prior()} if cfg.prior() else {}  # by trial ("" = any)
         self._clear()
 
     # -- trial state -----------------------------------------------------------
@@ -214,6 +237,7 @@ class Fusion:
     def _clear(self) -> None:
         self._pending: dict[int, _Pending] = {}
         self._truth: dict[int, list[float]] = {}  # the oracle gate's: the true pad box by seq
+        self._poses: dict[int, tuple] = {}  # the prior gate's: the vehicle pose by seq
         self._last_t: float | None = None  # frame time of the last decided seq, s
         self._last_expert = "none"
         self._misses = 0
@@ -253,6 +277,35 @@ class Fusion:
         return set(self.cfg.experts) & self._alive
 
     # -- inputs ------------------------------------------------------------------
+
+    def on_prior(self, prior: PadPrior) -> None:
+        """A mission's prior of the pad for ``prior.trial`` ("" = every trial without its own)."""
+        self._priors[prior.trial] = prior
+        while len(self._priors) > PRIORS_KEPT:
+            self._priors.pop(next(k for k in self._priors if k))
+
+    def on_state(self, st: VehicleState) -> None:
+        """The vehicle's pose of a frame (the prior gate projects the prior with it; others ignore it)."""
+        if self.cfg.gate != "prior" or st.trial != self.trial or self.gate.seq_fault(st.trial, st.seq):
+            return
+        self._poses[st.seq] = (st.x, st.y, st.z, st.roll, st.pitch, st.yaw)
+        while len(self._poses) > TRUTH_KEPT:
+            self._poses.pop(min(self._poses))
+
+    def prior_pixel(self, seq: int, intrinsics: dict) -> tuple[float, float, float] | None:
+        """Where this trial's prior projects in frame ``seq``: (u, v, radius px), or None when unknown."""
+        prior = self._priors.get(self.trial) or self._priors.get("")
+        pose = self._poses.pop(seq, None)
+        if prior is None or pose is None:
+            return None
+        fx = intrinsics.get("fx") or self.cx  # unknown intrinsics: the sim's 90 deg camera
+        fy = intrinsics.get("fy") or self.cy
+        at = pixel_of((prior.x, prior.y, prior.z), pose, fx, fy, intrinsics.get("cx") or self.cx,
+                      intrinsics.get("cy") or self.cy)
+        if at is None:
+            return None
+        u, v, depth = at
+        return u, v, self.cfg.prior_k_sigma * prior.sigma_m * fx / depth
 
     def on_truth(self, truth: Truth) -> None:
         """The sim's truth of a frame (the oracle gate's input; other gates ignore it)."""
@@ -333,12 +386,18 @@ class Fusion:
         return best, every
 
     def _gate(self, best: dict[str, Candidate], every: list[Candidate], dt: float, t: float,
-              seq: int = -1) -> Candidate | None:
+              seq: int = -1, intrinsics: dict | None = None) -> Candidate | None:
+        if self.cfg.gate == "prior":
+            at = self.prior_pixel(seq, intrinsics or {})
+            if at is None:
+                self._count_once("no_prior", f"seq {seq}: no prior of the pad or no pose; no new track started")
+                return self._tracked.step(every, best, dt, t, self.cx, self.cy, starter=lambda: None)
+            return self._tracked.step(every, best, dt, t, self.cx, self.cy, starter=lambda: prior_pick(every, *at))
         if self.cfg.gate == "oracle":
             if seq not in self._truth:
                 self._count_once("no_truth", f"seq {seq}: no truth from the sim; the oracle chose nothing")
                 return None
-            return oracle_gate(best, self._truth.pop(seq))
+            return oracle_gate(every, self._truth.pop(seq))
         if self._tracked is not None:
             return self._tracked.step(every, best, dt, t, self.cx, self.cy)
         if self.cfg.gate == "confidence":
@@ -348,7 +407,7 @@ class Fusion:
     def _decide(self, p: _Pending) -> Target:
         dt = self._frame_dt(p.t)
         best, every = self._candidates(p)
-        chosen = self._gate(best, every, dt, p.t, p.seq)
+        chosen = self._gate(best, every, dt, p.t, p.seq, _intrinsics(p))
         self.gate.accept(p.seq)
         self._last_t = p.t
         target = Target(seq=p.seq, t=p.t, trial=self.trial, mode=self.cfg.mode,

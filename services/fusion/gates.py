@@ -13,8 +13,12 @@ Boxes are ``(u, v, w, h)`` in camera-frame pixels, ``(u, v)`` the centre,
 | ``tracked``  | a constant-velocity Kalman track of the pad in the image; every   |
 |              | box of every expert in use is a candidate, accepted only inside a |
 |              | chi-square gate on the innovation (beyond the paper)              |
-| ``oracle``   | the expert whose best box lies nearest the true pad centre (the   |
-|              | sim's Truth): the upper bound of any gate between the experts.    |
+| ``prior``    | ``tracked``, but a track starts only on the box nearest where the |
+|              | mission's prior of the pad (surveyed position, sigma) projects    |
+|              | into the image, within ``k`` sigma: a twin pad or decoy elsewhere |
+|              | is never locked on; once locked the track follows the pad         |
+| ``oracle``   | of every box of every expert, the one nearest the true pad centre |
+|              | (the sim's Truth): the upper bound of any gate.                   |
 |              | Harness only: nothing deployed has the truth                      |
 """
 from __future__ import annotations
@@ -27,7 +31,7 @@ import numpy as np
 
 from common.params import check, param
 
-GATES = ("paper", "confidence", "tracked", "oracle")
+GATES = ("paper", "confidence", "tracked", "prior", "oracle")
 HARNESS_ONLY = ("oracle",)  # gates that read the sim's truth: refused outside the trials harness
 HARNESS_ENV = "AAV_HARNESS"  # "1" in the services the trials harness starts (experiments.landing.runner)
 
@@ -76,16 +80,28 @@ def paper_gate(cands: Mapping[str, Candidate], cx: float, cy: float) -> Candidat
     return best
 
 
-def oracle_gate(cands: Mapping[str, Candidate], pad_box: Sequence[float]) -> Candidate | None:
-    """The candidate whose centre lies nearest the true pad centre ``pad_box[:2]`` (px); None when the
-    pad is out of view (every box is then a false one) or there is no candidate. Ties: the first listed."""
+def oracle_gate(cands: Sequence[Candidate], pad_box: Sequence[float]) -> Candidate | None:
+    """Of ``cands`` (every box of every expert), the one whose centre lies nearest the true pad centre
+    ``pad_box[:2]`` (px); None when the pad is out of view (every box is then a false one) or there is no
+    candidate. Ties: the first listed."""
     if len(pad_box) < 2:
         return None
     best: Candidate | None = None
     best_d = math.inf
-    for c in cands.values():
+    for c in cands:
         d = math.hypot(c.u - pad_box[0], c.v - pad_box[1])
         if d < best_d:
+            best, best_d = c, d
+    return best
+
+
+def prior_pick(cands: Sequence[Candidate], u: float, v: float, radius_px: float) -> Candidate | None:
+    """The candidate whose centre lies nearest (u, v), if within ``radius_px`` plus half its own size (px)."""
+    best: Candidate | None = None
+    best_d = math.inf
+    for c in cands:
+        d = math.hypot(c.u - u, c.v - v)
+        if d <= radius_px + max(c.w, c.h) / 2 and d < best_d:
             best, best_d = c, d
     return best
 
@@ -248,12 +264,13 @@ class TrackedGate:
         self.track = None
 
     def step(self, all_cands: Sequence[Candidate], best: Mapping[str, Candidate],
-             dt: float, t: float, cx: float, cy: float) -> Candidate | None:
+             dt: float, t: float, cx: float, cy: float, starter=None) -> Candidate | None:
         """Choose this frame's box (or None) and update the track.
 
         ``all_cands``: every box of the experts in use; ``best``: their best
         boxes (for the paper's gate when starting a track); ``dt``: s since
-        the previous frame; ``t``: frame time, s.
+        the previous frame; ``t``: frame time, s; ``starter()``: the box to
+        start a track on (default: the paper's gate on ``best``).
         """
         if self.track is not None:
             self.track.predict(dt)
@@ -264,7 +281,7 @@ class TrackedGate:
                 return None
             self.track = None
             self.drops += 1
-        start = paper_gate(best, cx, cy)
+        start = starter() if starter is not None else paper_gate(best, cx, cy)
         if start is not None and start.h > 0:
             self.track = BoxTrack(self.params, start, t)
         return start

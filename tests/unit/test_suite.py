@@ -160,3 +160,21 @@ def test_a_model_string_is_a_valid_namespace_and_file_name():
     for name in ("dual", "dual:tracked", "dual:confidence", "x=dual:tracked:kalman"):
         validate_namespace(f"trials/{slug(name)}/w0")
         assert "/" not in slug(name) and ":" not in slug(name)
+
+
+def test_the_pad_prior_is_the_pad_plus_an_error_drawn_per_trial():
+    from experiments.landing.trials import draw_starts, pad_prior, parse_args
+
+    a = parse_args(["--pad-prior-sigma-m", "5", "--trials", "40", "--scene-seed", "3"])
+    starts = draw_starts(40, 0, a.x0, a.y0, a.z0, prior_sigma_m=5.0)
+    plain = draw_starts(40, 0, a.x0, a.y0, a.z0)
+    assert [{k: v for k, v in s.items() if k != "prior_error_m"} for s in starts] == plain  # nothing else moves
+    import numpy as np
+
+    errors = np.array([s["prior_error_m"] for s in starts])
+    assert 3.0 < errors.std() < 7.0 and abs(errors.mean()) < 2.5
+    p = pad_prior(a, starts[0])
+    assert (p.trial, p.sigma_m) == ("t000", 5.0)
+    assert (p.x, p.y) == pytest.approx((a.helipad[0] + errors[0, 0], a.helipad[1] + errors[0, 1]))
+    assert 5.0 < p.z < 40.0  # the pad's roof in city 3
+    assert pad_prior(parse_args([]), plain[0]) is None
