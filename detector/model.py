@@ -17,7 +17,6 @@ the cell centres, ``((x + 0.5) * s_i, (y + 0.5) * s_i)`` px.
 """
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 
@@ -260,11 +259,6 @@ def fuse_for_inference(model: Detector, channels_last: bool = True) -> Detector:
     if channels_last:
         model.to(memory_format=torch.channels_last)
     return model
-
-
-def fused_copy(model: Detector, channels_last: bool = True) -> Detector:
-    """A fused eval copy, leaving ``model`` (e.g. one being trained) untouched."""
-    return fuse_for_inference(copy.deepcopy(model), channels_last)
 
 
 # --------------------------------------------------------------------------- decoding

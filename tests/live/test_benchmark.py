@@ -18,19 +18,28 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import pytest
 
 from experiments.analysis import robustness, stats
 from tests.conftest import ROOT
-from tests.live.test_trials import _tail, harness_env, kill_tagged, lines, tag, tagged_pids  # noqa: F401 (fixture)
+from tests.live.test_trials import _tail, harness_env, kill_tagged, lines
 
 QUICK = ROOT / "experiments" / "suites" / "quick.yaml"
 SCENARIOS = ("nominal", "wind8", "drop20", "twin")
 RUN_S = 900.0  # wall bound on the quick suite at one trial per scenario (four stacks, four landings)
 KEYS = ("n", "success_rate", "success_ci95", "mean_error_m", "median_error_m", "p95_error_m", "max_error_m",
         "decoy_landings", "aborts", "timeouts", "crashes", "mean_time_to_land_s", "mean_success_error_m")
+
+
+@pytest.fixture
+def tag():
+    """Marks this test's processes (the benchmark's and its stacks'); whatever is left is stopped after."""
+    t = uuid.uuid4().hex
+    yield t
+    kill_tagged(t)
 
 
 def bench(out: Path, tag: str, log: Path, *extra: str, timeout_s: float = RUN_S) -> subprocess.CompletedProcess:
@@ -43,8 +52,6 @@ def bench(out: Path, tag: str, log: Path, *extra: str, timeout_s: float = RUN_S)
 @pytest.fixture(scope="module")
 def whole(tmp_path_factory):
     """The quick suite flown uninterrupted: its output folder."""
-    import uuid
-
     t = uuid.uuid4().hex
     base = tmp_path_factory.mktemp("bench")
     out, log = base / "whole", base / "whole.log"

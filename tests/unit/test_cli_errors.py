@@ -13,9 +13,6 @@ two subprocesses check that torch is not imported on the way to the error.
 from __future__ import annotations
 
 import importlib
-import re
-import subprocess
-import sys
 
 import pytest
 import zenoh

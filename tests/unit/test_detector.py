@@ -1,6 +1,8 @@
 """Tests of the pure-PyTorch helipad detector: model, assigner, loss, post-processing, weights, Expert."""
 from __future__ import annotations
 
+import copy
+
 import cv2
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from detector.expert import (
 )
 from detector.loss import DetectionLoss, TaskAlignedAssigner, box_iou, targets_to_padded
 from detector.model import (
-    STRIDES, DetectorConfig, build_model, decode_outputs, fused_copy, make_anchors,
+    STRIDES, DetectorConfig, build_model, decode_outputs, fuse_for_inference, make_anchors,
 )
 from detector.postprocess import postprocess
 
@@ -92,7 +94,7 @@ def test_bn_fusion_keeps_outputs(channels_last):
     x = torch.rand(1, 3, 128, 160)
     with torch.inference_mode():
         ref = model(x)
-        fused = fused_copy(model, channels_last=channels_last)
+        fused = fuse_for_inference(copy.deepcopy(model), channels_last=channels_last)
         if channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         out = fused(x)
