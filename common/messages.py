@@ -38,7 +38,7 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 SCHEMA_HISTORY = {
     1: "the header and every field not listed under a later version (Detections gained frame_stamp_ns and "
        "received_ns within version 1: optional there)",
@@ -47,6 +47,8 @@ SCHEMA_HISTORY = {
     3: "ResetRequest: the robustness benchmark's pad_style, twin_pad, occlusion, frame_drop and camera_latency_ms; "
        "Event kind decoy_landing (a touchdown on the twin pad); the message Truth (the sim's ground truth of each "
        "frame, for evaluation); the message PadPrior (a mission's surveyed pad position)",
+    4: "Detections: sigma_px, each box centre's standard deviation from the DFL head; Target: sigma_px of the "
+       "chosen box",
 }
 MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
 
@@ -333,6 +335,8 @@ class Detections(Message):
     fy: float = 0.0
     cx: float = 0.0
     cy: float = 0.0
+    # Each box's centre standard deviation, px, from the DFL head's side distributions (empty = not sent).
+    sigma_px: list[float] = field(default_factory=list)
     KIND: ClassVar[str] = "Detections"
 
     def validate(self, key: str) -> None:
@@ -342,6 +346,10 @@ class Detections(Message):
                 raise MessageError(key, f"Detections.boxes[{i}]: expected 5 numbers (u, v, w, h, conf), got {len(row)}")
             if row[2] < 0 or row[3] < 0 or not 0.0 <= row[4] <= 1.0:
                 raise MessageError(key, f"Detections.boxes[{i}]: negative size or confidence outside 0..1")
+        if self.sigma_px and len(self.sigma_px) != len(self.boxes):
+            raise MessageError(key, f"Detections.sigma_px: {len(self.sigma_px)} values for {len(self.boxes)} boxes")
+        if not all(0.0 <= s <= 1e4 for s in self.sigma_px):  # written so that NaN fails too
+            raise MessageError(key, "Detections.sigma_px: each must be in 0..1e4 px")
 
     def best(self) -> list[float] | None:
         """The highest-confidence box, or None."""
@@ -378,11 +386,14 @@ class Target(Message):
     fy: float = 0.0
     cx: float = 0.0
     cy: float = 0.0
+    sigma_px: float = 0.0  # the chosen box centre's standard deviation from its expert's DFL head (0 = unknown)
     KIND: ClassVar[str] = "Target"
 
     def validate(self, key: str) -> None:
         _intrinsics(key, self)
         _box(key, "Target.raw_box", self.raw_box, 4)
+        if not 0.0 <= self.sigma_px <= 1e4:  # written so that NaN fails too
+            raise MessageError(key, f"Target.sigma_px: {self.sigma_px} outside 0..1e4 px")
         _box(key, "Target.box", self.box, 4)
         if self.valid and len(self.box) != 4:
             raise MessageError(key, "Target: valid but no smoothed box")
@@ -494,13 +505,15 @@ class ResetReply(Message):
 # field of a ResetRequest, whose defaults are the paper's trial settings.
 _OPTIONAL[ResetRequest] = tuple(f.name for f in dataclasses.fields(ResetRequest))
 _INTRINSICS = ("fx", "fy", "cx", "cy")
-_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS)  # schema 1 gained them later
-_OPTIONAL[Target] = _INTRINSICS
+_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS, "sigma_px")  # schema 1 gained the first
+_OPTIONAL[Target] = (*_INTRINSICS, "sigma_px")
 # The schema version that introduced each later field (SCHEMA_HISTORY), and each later Event kind.
 _BENCHMARK = ("pad_style", "twin_pad", "occlusion", "frame_drop", "camera_latency_ms")
-_SINCE: dict[type, dict[str, int]] = {Detections: {k: 2 for k in _INTRINSICS}, Target: {k: 2 for k in _INTRINSICS},
+_SINCE: dict[type, dict[str, int]] = {Detections: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4},
+                                      Target: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4},
                                       ResetRequest: {k: 3 for k in _BENCHMARK}}
 _TYPE_SINCE = {Truth: 3, PadPrior: 3}  # message types added after version 1
 _KIND_SINCE = {**{k: 2 for k in ("source_end", "source_lost", "source_back", "link_lost", "link_back")},
                "decoy_landing": 3}
-_DEFAULTS = {cls: {f.name: f.default for f in dataclasses.fields(cls)} for cls in _SINCE}
+_DEFAULTS = {cls: {f.name: f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+                   for f in dataclasses.fields(cls)} for cls in _SINCE}

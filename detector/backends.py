@@ -85,12 +85,13 @@ class ExportedExpert:
         self.conf_threshold, self.nms_iou = float(conf_threshold), float(nms_iou)
         self.meta = {"exported": self.path, "weights": str(weights), "quantization": self.info.quantization}
 
-    def detect(self, image_rgb: np.ndarray) -> np.ndarray:
-        """Helipad boxes ``(N, 5)`` [u, v, w, h, conf] in frame px, conf descending (as Expert.detect)."""
+    def detect(self, image_rgb: np.ndarray, with_sigma: bool = False) -> np.ndarray:
+        """Helipad boxes ``(N, 5)`` [u, v, w, h, conf] (``(N, 6)`` with the centre's sigma) in frame px,
+        conf descending (as Expert.detect)."""
         validate_frame(image_rgb)
         levels = self.net(preprocess_nchw(image_rgb, self.input_size))
         boxes = decode(levels, reg_max=self.info.reg_max, strides=self.info.strides,
-                       conf_threshold=self.conf_threshold, nms_iou=self.nms_iou)
+                       conf_threshold=self.conf_threshold, nms_iou=self.nms_iou, with_sigma=with_sigma)
         return scale_boxes(boxes, self.input_size, image_rgb.shape[:2])
 
 

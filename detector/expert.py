@@ -232,11 +232,13 @@ class Expert:
         log.warning("expert has no weights: using a randomly initialised model (%s)", cfg)
         return fuse_for_inference(build_model(cfg)), cfg
 
-    def detect(self, image_rgb: np.ndarray) -> np.ndarray:
+    def detect(self, image_rgb: np.ndarray, with_sigma: bool = False) -> np.ndarray:
         """Helipad boxes in one camera frame.
 
         Args:
             image_rgb: ``(H, W, 3)`` RGB uint8 frame (default 448x448).
+            with_sigma: add a sixth column, the box centre's standard deviation from the
+                DFL head's distributions, frame px (:func:`detector.inference.centre_sigma`).
         Returns:
             float32 ``(N, 5)`` rows ``[u, v, w, h, conf]``: box centre (u, v) and
             size (w, h) in frame px, confidence 0..1, sorted by conf descending.
@@ -247,7 +249,7 @@ class Expert:
             outputs = self.net(x)
         boxes = postprocess(
             outputs, reg_max=self.cfg.reg_max, strides=self.model.strides,
-            conf_threshold=self.conf_threshold, nms_iou=self.nms_iou,
+            conf_threshold=self.conf_threshold, nms_iou=self.nms_iou, with_sigma=with_sigma,
         )[0]
         return scale_boxes(boxes, self.input_size, image_rgb.shape[:2])
 

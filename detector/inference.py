@@ -47,11 +47,25 @@ def preprocess_nchw(image_rgb: np.ndarray, input_size: int) -> np.ndarray:
 
 
 def scale_boxes(boxes: np.ndarray, input_size: int, frame_hw: tuple[int, int]) -> np.ndarray:
-    """``(N, 5)`` [u, v, w, h, conf] from network-input px to frame px (in place, returned)."""
+    """``(N, 5)`` [u, v, w, h, conf] (or ``(N, 6)`` with sigma) from network-input px to frame px
+    (in place, returned)."""
     sy, sx = frame_hw[0] / input_size, frame_hw[1] / input_size
     boxes[:, [0, 2]] *= sx
     boxes[:, [1, 3]] *= sy
+    if boxes.shape[1] > 5:
+        boxes[:, 5] *= np.float32(math.sqrt(sx * sy))
     return boxes
+
+
+def centre_sigma(probs: np.ndarray, stride: np.ndarray) -> np.ndarray:
+    """``(n,)`` the box centre's standard deviation, px, from each side's DFL distribution ``probs``
+    ``(n, 4, reg_max)``: u = (x1 + x2) / 2 has variance (var_l + var_r) / 4 (sides independent), v likewise;
+    the mean of the two: ``sqrt((var_l + var_t + var_r + var_b) / 8) * stride``. The head predicts it with
+    every box: an uncertainty at no extra network cost."""
+    bins = np.arange(probs.shape[-1], dtype=np.float32)
+    mean = probs @ bins
+    var = probs @ (bins * bins) - mean * mean
+    return np.sqrt(np.maximum(var, 0.0).sum(-1) / 8.0) * stride[:, 0]
 
 
 def logit(p: float) -> float:
@@ -100,13 +114,15 @@ def decode(
     nms_iou: float = 0.5,
     max_candidates: int = MAX_CANDIDATES,
     max_det: int = MAX_DETECTIONS,
+    with_sigma: bool = False,
 ) -> np.ndarray:
     """Detections of one image from its raw head outputs (the layout of detector.model's docstring).
 
     Args:
         levels: per-level float32 arrays ``(1, 4*reg_max + nc, H/s, W/s)``, finest first.
+        with_sigma: add a sixth column, the centre's standard deviation (:func:`centre_sigma`), px.
     Returns:
-        float32 ``(N, 5)`` ``[u, v, w, h, conf]`` in input px, sorted by conf descending.
+        float32 ``(N, 5)`` ``[u, v, w, h, conf]`` (``(N, 6)`` with sigma) in input px, by conf descending.
     """
     nb = 4 * reg_max
     flat = [lv[0].reshape(lv.shape[1], -1) for lv in levels]  # (C, H*W) views: no copy of the big maps
@@ -117,9 +133,13 @@ def decode(
         idx = idx[np.argsort(-best[idx], kind="stable")[:max_candidates]]
     dist, points, stride = _gather(flat, levels, starts, idx, nb, strides)
     conf = (1.0 / (1.0 + np.exp(-best[idx]))).astype(np.float32)
-    xyxy = _dfl_xyxy(dist, reg_max, stride, points)
+    probs = _dfl_probs(dist, reg_max)
+    xyxy = _dfl_xyxy(probs, reg_max, stride, points)
     keep = nms_xyxy(xyxy, conf, nms_iou, max_det)
-    return xyxy_to_uvwh(xyxy[keep], conf[keep])
+    out = xyxy_to_uvwh(xyxy[keep], conf[keep])
+    if with_sigma:
+        out = np.concatenate([out, centre_sigma(probs[keep], stride[keep])[:, None].astype(np.float32)], 1)
+    return out
 
 
 def _gather(flat, levels, starts, idx, nb: int, strides) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -138,9 +158,14 @@ def _gather(flat, levels, starts, idx, nb: int, strides) -> tuple[np.ndarray, np
     return dist, points, stride
 
 
-def _dfl_xyxy(dist: np.ndarray, reg_max: int, stride: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Corner boxes ``(n, 4)`` px: the expected bin of each side's softmax, times the stride, around the point."""
+def _dfl_probs(dist: np.ndarray, reg_max: int) -> np.ndarray:
+    """``(n, 4, reg_max)`` each side's softmax over its distance bins."""
     d = dist.reshape(-1, 4, reg_max)
     e = np.exp(d - d.max(-1, keepdims=True))
-    ltrb = (e / e.sum(-1, keepdims=True)) @ np.arange(reg_max, dtype=np.float32) * stride
+    return e / e.sum(-1, keepdims=True)
+
+
+def _dfl_xyxy(probs: np.ndarray, reg_max: int, stride: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Corner boxes ``(n, 4)`` px: the expected bin of each side's softmax, times the stride, around the point."""
+    ltrb = probs @ np.arange(reg_max, dtype=np.float32) * stride
     return np.concatenate((points - ltrb[:, :2], points + ltrb[:, 2:]), 1)

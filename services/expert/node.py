@@ -76,13 +76,15 @@ class ExpertCore:
         with the frame's stamp so that transport is measured where frames are used."""
         img = frame.image(key)
         t0 = time.perf_counter()
-        boxes = self.detector.detect(img)
+        boxes = np.asarray(self.detector.detect(img, with_sigma=True), dtype=np.float64)
         ms = (time.perf_counter() - t0) * 1000.0
-        rows = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+        rows = boxes.reshape(len(boxes), -1) if boxes.size else np.zeros((0, 6))
         rows[:, 4] = np.clip(rows[:, 4], 0.0, 1.0)
+        sigma = [round(s, 3) for s in rows[:, 5].tolist()] if rows.shape[1] > 5 else []
         self.gate.follow(frame.trial)
         self.gate.accept(frame.seq)
-        return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows.tolist(),
+        return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows[:, :5].tolist(),
+                          sigma_px=sigma,
                           inference_ms=ms, input_size=int(self.detector.input_size),
                           frame_stamp_ns=frame.stamp_ns, received_ns=received_ns,
                           fx=frame.fx, fy=frame.fy, cx=frame.cx, cy=frame.cy)
@@ -183,7 +185,7 @@ def warm_up(detector, calls: int = 2) -> None:
     t0 = time.perf_counter()
     blank = np.zeros((448, 448, 3), np.uint8)
     for _ in range(calls):
-        detector.detect(blank)
+        detector.detect(blank, with_sigma=True)
     log.info("warmed up in %.1f s (%d detections on a blank frame)", time.perf_counter() - t0, calls)
 
 

@@ -381,8 +381,9 @@ class Fusion:
             det = p.dets.get(e)
             if det is None or not det.boxes:
                 continue
-            best[e] = Candidate.from_row(e, det.best())
-            every.extend(Candidate.from_row(e, row) for row in det.boxes)
+            sigmas = det.sigma_px or [0.0] * len(det.boxes)
+            every.extend(Candidate.from_row(e, row, s) for row, s in zip(det.boxes, sigmas))
+            best[e] = max((c for c in every if c.expert == e), key=lambda c: c.conf)  # Detections.best()
         return best, every
 
     def _gate(self, best: dict[str, Candidate], every: list[Candidate], dt: float, t: float,
@@ -427,6 +428,7 @@ class Fusion:
         target.raw_box = chosen.box
         target.box = self._smoother.update(chosen.box, dt)
         target.conf = chosen.conf
+        target.sigma_px = chosen.sigma
         target.valid = True
         return target
 

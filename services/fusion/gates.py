@@ -49,11 +49,12 @@ class Candidate:
     w: float
     h: float
     conf: float
+    sigma: float = 0.0  # the centre's standard deviation from the expert's DFL head, px (0 = unknown)
 
     @classmethod
-    def from_row(cls, expert: str, row: Sequence[float]) -> "Candidate":
-        """From a Detections row ``[u, v, w, h, conf]``."""
-        return cls(expert, float(row[0]), float(row[1]), float(row[2]), float(row[3]), float(row[4]))
+    def from_row(cls, expert: str, row: Sequence[float], sigma: float = 0.0) -> "Candidate":
+        """From a Detections row ``[u, v, w, h, conf]`` (and its sigma_px)."""
+        return cls(expert, float(row[0]), float(row[1]), float(row[2]), float(row[3]), float(row[4]), float(sigma))
 
     @property
     def box(self) -> list[float]:

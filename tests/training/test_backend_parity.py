@@ -35,19 +35,20 @@ def test_onnxruntime_gives_torchs_boxes_on_validation_frames(frames, expert, con
     pt = ROOT / "weights" / f"{expert}.pt"
     ref, det = (load_expert(pt, b, conf_threshold=conf) for b in ("torch", "onnxruntime"))
     assert det.backend == "onnxruntime", "the exported file was refused"
-    worst_px = worst_conf = 0.0
+    worst_px = worst_conf = worst_sigma = 0.0
     total = 0
     for i, img in enumerate(frames[expert]):
-        want, got = ref.detect(img), det.detect(img)
+        want, got = ref.detect(img, with_sigma=True), det.detect(img, with_sigma=True)
         assert got.shape == want.shape, f"frame {i}: {len(got)} boxes on onnxruntime, {len(want)} on torch"
         if len(want):
             worst_px = max(worst_px, float(np.abs(got[:, :4] - want[:, :4]).max()))
             worst_conf = max(worst_conf, float(np.abs(got[:, 4] - want[:, 4]).max()))
+            worst_sigma = max(worst_sigma, float(np.abs(got[:, 5] - want[:, 5]).max()))  # the DFL spread
         total += len(want)
     print(f"\n{expert} onnxruntime conf {conf}: {total} boxes on {len(frames[expert])} frames, worst "
-          f"|d box| {worst_px:.2e} px, |d conf| {worst_conf:.2e}")
+          f"|d box| {worst_px:.2e} px, |d conf| {worst_conf:.2e}, |d sigma| {worst_sigma:.2e} px")
     assert total >= len(frames[expert]) // 2, "too few boxes for the comparison to mean anything"
-    assert worst_px <= MAX_BOX_DIFF_PX and worst_conf <= MAX_CONF_DIFF
+    assert worst_px <= MAX_BOX_DIFF_PX and worst_conf <= MAX_CONF_DIFF and worst_sigma <= MAX_BOX_DIFF_PX
 
 
 @pytest.mark.parametrize("expert", ["far", "near"])

@@ -372,3 +372,26 @@ def test_init_from_loads_a_weights_file_into_a_trainable_model(tmp_path, tiny_mo
         assert torch.equal(a, b), k
     with pytest.raises(WeightsError, match="architecture"):
         init_from(path, build_model(replace(TINY, box_channels=TINY.box_channels + 16)))
+
+
+def test_the_centre_sigma_is_the_spread_of_the_dfl_distributions():
+    from detector.inference import centre_sigma
+
+    reg_max = 16
+    sharp = np.zeros((1, 4, reg_max), np.float32)
+    sharp[..., 5] = 1.0  # every side certain
+    flat = np.full((1, 4, reg_max), 1.0 / reg_max, np.float32)  # every side uniform over 0..15 bins
+    two = np.zeros((1, 4, reg_max), np.float32)
+    two[..., 4] = two[..., 6] = 0.5  # each side 4 or 6 bins: variance 1 bin^2
+    stride = np.array([[8.0], [8.0], [8.0]], np.float32)
+    got = centre_sigma(np.concatenate([sharp, flat, two]), stride)
+    uniform_var = (reg_max ** 2 - 1) / 12.0
+    assert got == pytest.approx([0.0, np.sqrt(4 * uniform_var / 8) * 8, np.sqrt(4 * 1.0 / 8) * 8], rel=1e-5)
+
+
+def test_detect_with_sigma_adds_a_column_and_keeps_the_boxes():
+    expert = Expert(input_size=128, model=build_model(TINY), conf_threshold=0.0)
+    img = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
+    plain, with_sigma = expert.detect(img), expert.detect(img, with_sigma=True)
+    assert with_sigma.shape == (len(plain), 6) and len(plain) > 0
+    assert np.array_equal(with_sigma[:, :5], plain) and (with_sigma[:, 5] >= 0).all()

@@ -341,3 +341,21 @@ def test_late_detections_of_an_ended_trial_do_not_restart_it():
     assert frame(f, 1, far=[(300, 224, 20, 20)], trial="B").box[0] == 300.0
     f.on_event(Event(kind="reset", trial="A"))                          # an explicit reset may rerun A
     assert f.trial == "A" and frame(f, 0, far=[(50, 224, 20, 20)], trial="A").box[0] == 50.0
+
+
+def test_the_target_carries_the_chosen_boxs_uncertainty():
+    from common.messages import Detections, Event
+    from services.fusion.core import Fusion, FusionConfig
+
+    core = Fusion(FusionConfig(smoothing="none"))
+    core.set_expected(["far", "near"])
+    core.on_event(Event(kind="reset", trial="t"))
+    core.on_detections(Detections(seq=0, trial="t", expert="far", boxes=[[300.0, 300.0, 20, 20, 0.9]],
+                                  sigma_px=[3.5]), 0.0)
+    (tg,) = core.on_detections(Detections(seq=0, trial="t", expert="near",
+                                          boxes=[[60.0, 60.0, 20, 20, 0.4], [230.0, 220.0, 30, 30, 0.8]],
+                                          sigma_px=[9.0, 1.25]), 0.0)
+    assert (tg.expert, tg.raw_box, tg.sigma_px) == ("near", [230.0, 220.0, 30.0, 30.0], 1.25)
+    (old,) = core.on_detections(Detections(seq=1, trial="t", expert="near", boxes=[[224.0, 224.0, 9, 9, 0.9]]), 0.0) \
+        or core.poll(10.0)
+    assert old.sigma_px == 0.0  # an expert that sends none: unknown

@@ -56,10 +56,10 @@ SAMPLES: dict[type, Message] = {
                                pitch=-0.02, yaw=3.0, agl=70.0, on_ground=False),
     Detections: Detections(**_header(), expert="far", boxes=[[224.0, 200.5, 30.0, 31.0, 0.9],
                                                               [10.0, 20.0, 5.0, 6.0, 0.25]],
-                           inference_ms=41.5, input_size=832),
+                           inference_ms=41.5, input_size=832, sigma_px=[1.5, 4.25]),
     Target: Target(**_header(), mode="dual", expert="near", raw_box=[220.0, 230.0, 40.0, 41.0],
                    box=[221.0, 229.0, 39.5, 40.5], conf=0.8, distances_px={"far": 12.5, "near": 4.0},
-                   valid=True),
+                   valid=True, sigma_px=1.25),
     VelocityCommand: VelocityCommand(**_header(), vx=0.3, vy=-0.4, vz=-2.0, yaw_rate=0.1, phase="descend"),
     Event: Event(**_header(), kind="touchdown", x=-79.0, y=76.0, z=20.15, vz=-0.8, error_m=1.41,
                  reason="touchdown at 0.80 m/s descent", source="sim"),
@@ -108,7 +108,7 @@ def test_encode_fills_version_and_wall_clock_stamp():
 
 
 def test_the_version_says_which_optional_fields_a_payload_carries():
-    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 3
+    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 4
     old = _wire(Detections(seq=1, expert="far", frame_stamp_ns=5))
     assert old["v"] == 1 and "fx" not in old and old["frame_stamp_ns"] == 5  # readable by version-1 code
     new = _wire(Detections(seq=1, expert="far", fx=224.0, fy=224.0, cx=224.0, cy=224.0))
@@ -117,6 +117,10 @@ def test_the_version_says_which_optional_fields_a_payload_carries():
     assert _wire(Event(kind="link_lost"))["v"] == 2 and _wire(Event(kind="touchdown"))["v"] == 1
     assert _wire(Event(kind="decoy_landing"))["v"] == 3
     assert _wire(ResetRequest(trial="t"))["v"] == 1 and _wire(ResetRequest(trial="t", twin_pad=True))["v"] == 3
+    sigma = _wire(Detections(seq=1, expert="far", boxes=[[1, 2, 3, 4, 0.5]], sigma_px=[1.5]))
+    assert sigma["v"] == 4 and sigma["sigma_px"] == [1.5]
+    assert "sigma_px" not in _wire(Detections(seq=1, expert="far", boxes=[[1, 2, 3, 4, 0.5]]))
+    assert _wire(Target(seq=1, sigma_px=2.0))["v"] == 4
 
 
 def test_old_and_new_payloads_decode_both_ways():
@@ -129,8 +133,8 @@ def test_old_and_new_payloads_decode_both_ways():
     assert set(_wire(det)) == set(v1)  # re-encoded: the same fields, the same version
     t2 = Target.decode(Target(seq=4, fx=100.0, fy=100.0, cx=50.0, cy=50.0).encode(), "k")
     assert t2.v == 2 and t2.fx == 100.0
-    with pytest.raises(MessageError, match="schema version 4 not supported"):
-        Target.decode(_pack({**_wire(Target(seq=1)), "v": 4}), "k")
+    with pytest.raises(MessageError, match="schema version 5 not supported"):
+        Target.decode(_pack({**_wire(Target(seq=1)), "v": 5}), "k")
     with pytest.raises(MessageError, match="ResetRequest.frame_drop: a field of schema version 3"):
         ResetRequest.decode(_pack({**_wire(ResetRequest(trial="t")), "frame_drop": 0.2}), "k")
     with pytest.raises(MessageError, match="Target.fx: a field of schema version 2 in a version 1 payload"):
@@ -385,7 +389,7 @@ def test_too_many_boxes_is_named(extra):
     d = _wire(SAMPLES[Detections]) | {"boxes": [[1.0, 2.0, 3.0, 4.0, 0.5]] * (MAX_BOXES + extra)}
     with pytest.raises(MessageError, match=rf"^k: Detections\.boxes: {MAX_BOXES + extra} rows, at most {MAX_BOXES}"):
         Detections.decode(_pack(d), "k")
-    d["boxes"] = d["boxes"][:MAX_BOXES]
+    d["boxes"], d["sigma_px"] = d["boxes"][:MAX_BOXES], [1.0] * MAX_BOXES
     assert len(Detections.decode(_pack(d), "k").boxes) == MAX_BOXES  # the limit itself is fine
 
 
@@ -436,3 +440,13 @@ def test_truth_is_a_schema_3_message_and_refuses_older_payloads():
         Truth.decode(msgpack.packb(old), "k")
     with pytest.raises(MessageError, match="Truth.pad_box"):
         Truth.decode(Truth(pad_box=[1.0, 2.0]).encode(), "k")
+
+
+@pytest.mark.parametrize("kwargs, phrase", [
+    ({"boxes": [[1, 2, 3, 4, 0.5]], "sigma_px": [1.0, 2.0]}, "2 values for 1 boxes"),
+    ({"boxes": [[1, 2, 3, 4, 0.5]], "sigma_px": [float("nan")]}, "sigma_px"),
+    ({"boxes": [[1, 2, 3, 4, 0.5]], "sigma_px": [-1.0]}, "sigma_px"),
+])
+def test_bad_box_uncertainties_are_refused(kwargs, phrase):
+    with pytest.raises(MessageError, match=phrase):
+        Detections.decode(Detections(seq=1, expert="far", **kwargs).encode(), "k")
