@@ -43,7 +43,14 @@ already limit-cycles at 70-110 m with 22 deg of tilt; 0.015 lands.)
 as 1/height), a monotone function of ``e_z`` that is 1 at ``A = A_ref``. The
 descent rate is ``descent_min + descent_gain * (sqrt(A_ref/A) - 1)``, clipped
 to ``max_descent``: fast high up, slow near ``A_ref``, and scaled down to 0
-as the lateral error grows from ``align_tol`` to ``realign_tol``.
+as the lateral error grows from ``align_tol`` to ``realign_tol``. It also
+slows while the chosen box is uncertain: with ``r = sigma_px / sqrt(w h)``
+(the Target's centre standard deviation from the expert's DFL head, relative
+to the box side) the rate is scaled by 1 below ``sigma_slow_rel``, fading
+linearly to 0 (hold height) at ``sigma_stop_rel``; a Target without sigma
+(0) is not slowed. On validation frames boxes on the pad had r at most 0.07
+(near) and 0.11 (far), and r ranks the real centre error (Spearman 0.61 /
+0.40): only unsure boxes slow the descent.
 
 **States** (PX4 precland style: one ``_run_<state>`` per :class:`Phase`, one
 ``_switch_to`` checked against :data:`TRANSITIONS`):
@@ -137,6 +144,9 @@ class ControllerConfig:
     descent_gain_mps: float = param(0.7, "extra descent per unit of sqrt(A_ref/A) - 1 (= height/height_ref - 1) "
                                          "(typically 0.1..2)", "m/s", lo=0.0)
     max_descent_mps: float = param(4.0, "clip on the descent rate (typically 1..6)", "m/s", above=0.0)
+    sigma_slow_rel: float = param(0.12, "DESCEND slows once the box centre's sigma exceeds this fraction of the box "
+                                        "side (boxes on the pad: at most 0.11 on validation frames)", lo=0.0)
+    sigma_stop_rel: float = param(0.25, "... and holds height from this fraction on", above=0.0)
     final_descent_mps: float = param(0.9, "constant descent in FINAL (typically 0.3..1.5; touchdown above 3 m/s is "
                                           "a crash); <= max_descent_mps", "m/s", above=0.0)
     # alignment
@@ -182,6 +192,7 @@ class ControllerConfig:
             (self.kpx_max_mps_per_px > 0, "kpx_max_mps_per_px must be > 0"),
             (self.max_lateral_mps > 0 and self.max_descent_mps > 0, "max_lateral_mps and max_descent_mps must be > 0"),
             (0 < self.final_descent_mps <= self.max_descent_mps, "final_descent_mps must be in (0, max_descent_mps]"),
+            (self.sigma_slow_rel < self.sigma_stop_rel, "sigma_slow_rel must be below sigma_stop_rel"),
             (0 < self.align_tol < self.realign_tol, "need 0 < align_tol < realign_tol"),
             (self.align_frames >= 1 and self.acquire_frames >= 1, "frame counts must be >= 1"),
             (self.t_lost_s > 0 and self.acquire_timeout_s > 0, "t_lost_s and acquire_timeout_s must be > 0"),
@@ -203,6 +214,7 @@ class Measurement:
     size_px: float    # sqrt(w h), px
     area_px2: float   # A = w h, px^2
     width_px: int     # frame width, px
+    rel_sigma: float = 0.0  # the chosen box centre's standard deviation / size_px (0 = unknown)
 
     @property
     def norm_err(self) -> float:
@@ -230,7 +242,8 @@ def measure(target: Target | None) -> Measurement | None:
     u, v, w, h = target.box
     if not (w > 0 and h > 0 and box_within_reach(u, v, w, h, fw, fh)):
         return None
-    m = Measurement(fw / 2.0 - u, fh / 2.0 - v, math.sqrt(w * h), w * h, fw)
+    sigma = target.sigma_px if math.isfinite(target.sigma_px) and target.sigma_px > 0 else 0.0
+    m = Measurement(fw / 2.0 - u, fh / 2.0 - v, math.sqrt(w * h), w * h, fw, sigma / math.sqrt(w * h))
     return m if m.area_px2 > 0 and math.isfinite(m.norm_err) else None
 
 
@@ -427,7 +440,7 @@ class Controller:
         if m.area_px2 >= c.a_ref_px2:
             self._switch_to(FINAL, f"A = {m.area_px2:.0f} px^2 >= A_ref = {c.a_ref_px2:.0f}")
             return vx, vy, -c.final_descent_mps
-        return vx, vy, -self.descent_rate(m.area_px2) * self._align_factor(err)
+        return vx, vy, -self.descent_rate(m.area_px2) * self._align_factor(err) * self._certainty(m)
 
     def _run_final(self, m: Measurement | None) -> tuple[float, float, float]:
         c = self.cfg
@@ -515,6 +528,13 @@ class Controller:
         c = self.cfg
         ratio = math.sqrt(c.a_ref_px2 / area_px2)  # = height / height_ref
         return clip(c.descent_min_mps + c.descent_gain_mps * (ratio - 1.0), c.descent_min_mps, c.max_descent_mps)
+
+    def _certainty(self, m: Measurement) -> float:
+        """1 while the box's relative uncertainty is below sigma_slow_rel, fading to 0 at sigma_stop_rel."""
+        c = self.cfg
+        if m.rel_sigma <= 0.0:
+            return 1.0
+        return clip((c.sigma_stop_rel - m.rel_sigma) / (c.sigma_stop_rel - c.sigma_slow_rel), 0.0, 1.0)
 
     def _align_factor(self, err: float) -> float:
         """1 below align_tol, fading linearly to 0 at realign_tol."""

@@ -16,11 +16,11 @@ from services.controller.core import (ABORT, ACQUIRE, ALIGN, DESCEND, FINAL, LOS
 DT = 0.1  # one camera frame, s
 
 
-def target(u=224.0, v=224.0, w=40.0, h=40.0, seq=0, t=0.0, trial="", valid=True) -> Target:
+def target(u=224.0, v=224.0, w=40.0, h=40.0, seq=0, t=0.0, trial="", valid=True, sigma=0.0) -> Target:
     if not valid:
         return Target(seq=seq, t=t, trial=trial)
     return Target(seq=seq, t=t, trial=trial, expert="far", raw_box=[u, v, w, h], box=[u, v, w, h],
-                  conf=0.9, valid=True)
+                  conf=0.9, valid=True, sigma_px=sigma)
 
 
 class Run:
@@ -154,6 +154,21 @@ def test_acquire_align_descend_final():
     assert r.c.state == FINAL and cmd.vz == -cfg.final_descent_mps
     assert [(a, b) for _, a, b in r.c.transitions] == [(ACQUIRE, ALIGN), (ALIGN, DESCEND), (DESCEND, FINAL)]
     assert r.events == []
+
+
+def test_an_uncertain_box_slows_the_descent_and_a_very_uncertain_one_holds_height():
+    cfg = ControllerConfig()
+    r = Run(cfg)
+    r.to_descend(w=100.0, h=100.0)
+    sure = r.step(w=100.0, h=100.0, sigma=0.05 * 100.0).vz   # r = 0.05: as boxes on the pad are
+    unknown = r.step(w=100.0, h=100.0).vz                     # no sigma sent: not slowed
+    half = r.step(w=100.0, h=100.0, sigma=(cfg.sigma_slow_rel + cfg.sigma_stop_rel) / 2 * 100.0).vz
+    held = r.step(w=100.0, h=100.0, sigma=0.3 * 100.0).vz
+    full = -r.c.descent_rate(100.0 ** 2)
+    assert sure == unknown == pytest.approx(full) and half == pytest.approx(full / 2) and held == 0.0
+    assert r.c.state == DESCEND  # it waits for a surer box; it does not realign
+    with pytest.raises(ValueError, match="sigma_slow_rel"):
+        ControllerConfig(sigma_slow_rel=0.3, sigma_stop_rel=0.2)
 
 
 def test_descend_only_while_aligned_otherwise_realign():
