@@ -90,12 +90,12 @@ class FusionService:
         self._pub = session.declare_publisher(keys.target)
         self._token = session.liveliness().declare_token(keys.alive("fusion"))
         self._subs = [session.declare_subscriber(keys.detections(e), self._on_detections) for e in EXPERTS]
-        self._subs.append(session.declare_subscriber(keys.event, self._on_event))
+        self._subs.append(session.declare_subscriber(keys.event, self._feed(Event, self.core.on_event)))
         if cfg.gate == "oracle":  # the sim's truth: only the harness-only oracle gate reads it
-            self._subs.append(session.declare_subscriber(keys.truth, self._on_truth))
+            self._subs.append(session.declare_subscriber(keys.truth, self._feed(Truth, self.core.on_truth)))
         if cfg.gate == "prior":  # the pose projects the mission's prior of the pad into each frame
-            self._subs.append(session.declare_subscriber(keys.state, self._on_state))
-            self._subs.append(session.declare_subscriber(keys.pad_prior, self._on_prior))
+            self._subs.append(session.declare_subscriber(keys.state, self._feed(VehicleState, self.core.on_state)))
+            self._subs.append(session.declare_subscriber(keys.pad_prior, self._feed(PadPrior, self.core.on_prior)))
         self._subs.append(session.liveliness().declare_subscriber(keys.alive_any, self._on_liveliness, history=True))
         self._query_liveliness(session)
 
@@ -138,31 +138,15 @@ class FusionService:
         with self._lock:
             self._publish(self.core.on_detections(det, time.monotonic()))
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        st = self.inbox.decode(VehicleState, payload_bytes(sample), str(sample.key_expr))
-        if st is not None:
-            with self._lock:
-                self.core.on_state(st)
-
-    def _on_prior(self, sample: zenoh.Sample) -> None:
-        prior = self.inbox.decode(PadPrior, payload_bytes(sample), str(sample.key_expr))
-        if prior is not None:
-            with self._lock:
-                self.core.on_prior(prior)
-            log.info("pad prior for trial %r: (%.1f, %.1f, %.1f) m, sigma %.1f m", prior.trial, prior.x, prior.y,
-                     prior.z, prior.sigma_m)
-
-    def _on_truth(self, sample: zenoh.Sample) -> None:
-        truth = self.inbox.decode(Truth, payload_bytes(sample), str(sample.key_expr))
-        if truth is not None:
-            with self._lock:
-                self.core.on_truth(truth)
-
-    def _on_event(self, sample: zenoh.Sample) -> None:
-        ev = self.inbox.decode(Event, payload_bytes(sample), str(sample.key_expr))
-        if ev is not None:
-            with self._lock:
-                self.core.on_event(ev)
+    def _feed(self, cls, method):
+        """A subscriber callback: decode ``cls`` (a bad payload is counted and logged once) and hand it to
+        the core's ``method`` under the lock."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            msg = self.inbox.decode(cls, payload_bytes(sample), str(sample.key_expr))
+            if msg is not None:
+                with self._lock:
+                    method(msg)
+        return on_sample
 
     def poll(self) -> None:
         """Publish the frames whose deadline passed."""

@@ -281,6 +281,8 @@ class Fusion:
     def on_prior(self, prior: PadPrior) -> None:
         """A mission's prior of the pad for ``prior.trial`` ("" = every trial without its own)."""
         self._priors[prior.trial] = prior
+        log.info("pad prior for trial %r: (%.1f, %.1f, %.1f) m, sigma %.1f m", prior.trial, prior.x, prior.y,
+                 prior.z, prior.sigma_m)
         while len(self._priors) > PRIORS_KEPT:
             self._priors.pop(next(k for k in self._priors if k))
 
