@@ -146,12 +146,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--conf", type=number("--conf", float, 0.0, 1.0), default=0.5,
                    help="experts' confidence threshold 0..1 (default %(default)s, the services')")
     p.add_argument("--nms-iou", type=number("--nms-iou", float, 0.0, 1.0), default=0.5, help="NMS IoU 0..1")
-    p.add_argument("--backend", choices=BACKENDS, default="torch",
-                   help="the experts' inference backend (default %(default)s, compose.yaml's)")
+    p.add_argument("--backend", choices=BACKENDS, default=compose_backend(),
+                   help="the experts' inference backend (default %(default)s: compose.yaml's, which flew the "
+                        "recordings; another backend's boxes differ by up to 1e-4 px)")
     p.add_argument("--smoothing", choices=SMOOTHINGS, default="ma5", help="fusion's smoothing (default ma5)")
     p.add_argument("--window", type=number("--window", int, 1), default=5, help="moving-average length, frames, >= 1")
     p.add_argument("--namespace", default=None, help="the recorded namespace (default: the file's first)")
     return p.parse_args(argv)
+
+
+def compose_backend() -> str:
+    """The experts' backend as compose.yaml runs them (the far expert's; both are the same)."""
+    from common.launch import compose_env, load_compose
+
+    services = load_compose(Path(__file__).resolve().parents[2] / "compose.yaml")["services"]
+    return compose_env(services["far_expert"]).get("EXPERT_BACKEND", "torch")
 
 
 def load_experts(mode: str, a: argparse.Namespace) -> dict:

@@ -242,8 +242,9 @@ def measure(target: Target | None) -> Measurement | None:
     u, v, w, h = target.box
     if not (w > 0 and h > 0 and box_within_reach(u, v, w, h, fw, fh)):
         return None
-    sigma = target.sigma_px if math.isfinite(target.sigma_px) and target.sigma_px > 0 else 0.0
-    m = Measurement(fw / 2.0 - u, fh / 2.0 - v, math.sqrt(w * h), w * h, fw, sigma / math.sqrt(w * h))
+    side = math.sqrt(w * h)  # 0 when w * h underflows: refused below, never divided by
+    sigma = target.sigma_px if math.isfinite(target.sigma_px) and target.sigma_px > 0 and side > 0 else 0.0
+    m = Measurement(fw / 2.0 - u, fh / 2.0 - v, side, w * h, fw, sigma / side if sigma else 0.0)
     return m if m.area_px2 > 0 and math.isfinite(m.norm_err) else None
 
 

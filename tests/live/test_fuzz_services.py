@@ -42,7 +42,7 @@ import zenoh
 
 from common.keys import Keys
 from common.messages import (EVENT_KINDS, Detections, Event, Frame, Message, MessageError, ResetReply, ResetRequest,
-                             Target, VehicleState, VelocityCommand)
+                             PadPrior, Target, Truth, VehicleState, VelocityCommand)
 from services.controller.core import Controller
 from services.fusion.__main__ import impossible_box
 from services.sim.__main__ import impossible_command
@@ -343,6 +343,23 @@ def state_bases() -> list[VehicleState]:
 
 def state_faults(d, r: Draws) -> None:
     d[r.pick(("roll", "pitch", "agl", "on_ground"))] = r.pick((1e308, -1e308, 0, 1, "yes"))
+
+
+def truth_bases() -> list[Truth]:
+    return [Truth(seq=s, t=0.1 * s, trial=TRIAL, pad_box=[224.0, 224.0, 40.0 + s, 40.0 + s],
+                  twin_box=[] if s % 2 else [100.0, 80.0, 20.0, 20.0]) for s in range(4)]
+
+
+def truth_faults(d, r: Draws) -> None:
+    d[r.pick(("pad_box", "twin_box"))] = r.pick(([1.0, 2.0], [1e308, 0, 0, 0, 0], "box", [None] * 4))
+
+
+def prior_bases() -> list[PadPrior]:
+    return [PadPrior(trial=TRIAL, x=-80.0 + s, y=75.0, z=20.0, sigma_m=5.0) for s in range(3)]
+
+
+def prior_faults(d, r: Draws) -> None:
+    d[r.pick(("x", "z", "sigma_m"))] = r.pick((1e308, -1.0, 0.0, float("nan"), "here"))
 
 
 def command_bases() -> list[VelocityCommand]:

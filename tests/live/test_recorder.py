@@ -23,7 +23,7 @@ from mcap.reader import make_reader
 
 from common.keys import Keys
 from common.launch import free_port
-from common.messages import Detections, Event, Frame, Target, VehicleState, VelocityCommand
+from common.messages import Detections, Event, Frame, PadPrior, Target, Truth, VehicleState, VelocityCommand
 from common.session import make_config, open_session
 from recording.channels import message_types
 from services.recorder.core import IMAGE, annotations_topic
@@ -210,7 +210,8 @@ def fuzz_loads(keys: Keys, seed: int) -> dict[str, tuple[type, list[bytes]]]:
     r = fz.Draws(np.random.default_rng([fz.SEED, seed]))
     makers = {Frame: (fz.frame_bases(), fz.frame_faults), VehicleState: (fz.state_bases(), fz.state_faults),
               Target: (fz.target_bases(), fz.target_faults), VelocityCommand: (fz.command_bases(), fz.command_faults),
-              Event: (fz.event_bases(), fz.event_faults)}
+              Event: (fz.event_bases(), fz.event_faults), Truth: (fz.truth_bases(), fz.truth_faults),
+              PadPrior: (fz.prior_bases(), fz.prior_faults)}
     loads = {}
     for key, cls in message_types(keys).items():
         if cls is Detections:
@@ -235,6 +236,21 @@ def flood(client, loads: dict) -> dict[str, int]:
     return {key: sum(decodes(cls, p) is None for p in payloads) for key, (cls, payloads) in loads.items()}
 
 
+def wait_idle(pid: int, quiet_s: float = 1.0, limit_s: float = 60.0) -> None:
+    """Until process ``pid`` has used no CPU for ``quiet_s`` (it has worked through what was sent to it;
+    a fixed sleep was too short for a flood of 30,000 payloads on a loaded host), at most ``limit_s``."""
+    def cpu() -> int:
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])  # utime + stime, clock ticks
+
+    deadline, last, since = time.monotonic() + limit_s, cpu(), time.monotonic()
+    while time.monotonic() < deadline and time.monotonic() - since < quiet_s:
+        time.sleep(0.25)
+        now = cpu()
+        if now != last:
+            last, since = now, time.monotonic()
+
+
 def dropped_by_key(summary_line: str) -> dict[str, int]:
     inside = summary_line.split("dropped_bad=", 1)[1].split("(", 1)[1].split(")", 1)[0]
     return {k: int(v) for k, v in (item.rsplit("=", 1) for item in inside.split())} if inside != "none" else {}
@@ -246,7 +262,7 @@ def test_fuzz_on_every_key_is_dropped_and_counted_and_recording_goes_on(router, 
     proc, log = start_recorder(router, keys.ns, out, "--queue", "100000")
     expected = flood(client, loads)
     sent = publish(client, keys, range(3))
-    time.sleep(1.0)
+    wait_idle(proc.pid)
     text = stop(proc, log)
     line = [ln for ln in text.splitlines() if "recorder stopped" in ln][-1]
     assert dropped_by_key(line) == {k: n for k, n in expected.items() if n}, line

@@ -33,7 +33,8 @@ from common.keys import Keys
 from common.launch import free_port
 from common.session import make_config, open_session
 from tests.conftest import spawn, stop_process
-from tests.live.test_recorder import dropped_by_key, flood, fuzz_loads, publish, router_process, write_recording
+from tests.live.test_recorder import (dropped_by_key, flood, fuzz_loads, publish, router_process, wait_idle,
+                                      write_recording)
 
 READY_S = 20.0
 BROWSER_READY_S = 30.0
@@ -221,6 +222,7 @@ def test_fuzz_on_every_key_is_dropped_and_counted_and_the_page_still_gets_frames
             time.sleep(0.5)
             publish(client, keys, range(3))
             got = frames_received(ws, {0, 1, 2})
+            wait_idle(proc.pid)  # every payload of the flood worked through before the count is read
     finally:
         line = stop_viewer(proc, log)
     assert {0, 1, 2} <= got, (got, line)

@@ -387,3 +387,11 @@ def test_states_are_an_enum_with_an_explicit_transition_table():
         c._switch_to(FINAL, "a bug")
     c._switch_to(ALIGN, "valid")
     assert c.state is ALIGN and c.transitions == [(0.0, "acquire", "align")]
+
+
+def test_a_box_whose_area_underflows_is_no_target_even_with_a_sigma():
+    from services.controller.core import measure
+
+    assert measure(target(w=1e-200, h=1e-200, sigma=2.0)) is None  # w * h = 0: never divided by
+    assert measure(target(w=1e300, h=1e300, sigma=2.0)) is None
+    assert measure(target(w=50.0, h=50.0, sigma=5.0)).rel_sigma == pytest.approx(0.1)
