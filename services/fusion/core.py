@@ -88,8 +88,8 @@ class FusionConfig:
     # Tracked gate (gate = "tracked" or "prior"): noise model, chi-square gate and timeout.
     track: TrackParams = nested(TrackParams, "track")
     # Prior gate (gate = "prior"): where the mission believes the pad is.
-    pad_prior: str = param("", "X,Y,Z: the mission's surveyed pad position, world frame (x east, y north, z the "
-                               "roof's height), for gate=prior; a trial's PadPrior on {ns}/mission/pad_prior "
+    pad_prior: str = param("", "X,Y[,Z]: the mission's surveyed pad position, world frame (x east, y north, z the "
+                               "roof's height, default 0: the ground), for gate=prior; a trial's PadPrior on {ns}/mission/pad_prior "
                                "overrides it", "m")
     prior_sigma_m: float = param(5.0, "standard deviation of --pad-prior per horizontal axis", "m", above=0.0)
     prior_k_sigma: float = param(3.5, "a track starts only on a box within this many sigma of the prior's "
@@ -104,9 +104,12 @@ class FusionConfig:
         if not self.pad_prior:
             return None
         try:
-            x, y, z = (float(v) for v in self.pad_prior.split(","))
+            x, y, *z = (float(v) for v in self.pad_prior.split(","))
+            if len(z) > 1:
+                raise ValueError
         except ValueError:
-            raise ValueError(f"--pad-prior: expected X,Y,Z in m, got {self.pad_prior!r}") from None
+            raise ValueError(f"--pad-prior: expected X,Y[,Z] in m, got {self.pad_prior!r}") from None
+        z = z[0] if z else 0.0
         prior = PadPrior(x=x, y=y, z=z, sigma_m=self.prior_sigma_m)
         prior.validate("--pad-prior")  # a MessageError is a ValueError: one line naming the field
         return prior

@@ -80,7 +80,11 @@ def test_prior_pick_keeps_to_its_radius():
     assert prior_pick([near], 100.0, 100.0, 4.0) is None      # 10 px: beyond 4 + 5
 
 
-@pytest.mark.parametrize("text", ["1,2", "a,b,c", "1,2,nan"])
+def test_the_pad_prior_option_takes_x_y_and_an_optional_roof_height():
+    assert (FusionConfig(pad_prior="-80,75").prior().z, FusionConfig(pad_prior="-80,75,22").prior().z) == (0.0, 22.0)
+
+
+@pytest.mark.parametrize("text", ["1", "1,2,3,4", "a,b,c", "1,2,nan"])
 def test_a_bad_pad_prior_is_one_line(text):
     with pytest.raises(ValueError, match="--pad-prior") as e:
         FusionConfig(gate="prior", pad_prior=text)
