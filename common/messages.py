@@ -38,7 +38,7 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 SCHEMA_HISTORY = {
     1: "the header and every field not listed under a later version (Detections gained frame_stamp_ns and "
        "received_ns within version 1: optional there)",
@@ -49,6 +49,8 @@ SCHEMA_HISTORY = {
        "frame, for evaluation); the message PadPrior (a mission's surveyed pad position)",
     4: "Detections: sigma_px, each box centre's standard deviation from the DFL head; Target: sigma_px of the "
        "chosen box",
+    5: "Detections: conf_cal, each box's calibrated confidence (the probability that it is the pad, from the "
+       "expert's fit on validation frames, detector.calibration)",
 }
 MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
 
@@ -337,6 +339,8 @@ class Detections(Message):
     cy: float = 0.0
     # Each box's centre standard deviation, px, from the DFL head's side distributions (empty = not sent).
     sigma_px: list[float] = field(default_factory=list)
+    # Each box's calibrated confidence, 0..1: the probability that it is the pad (empty = not sent).
+    conf_cal: list[float] = field(default_factory=list)
     KIND: ClassVar[str] = "Detections"
 
     def validate(self, key: str) -> None:
@@ -350,6 +354,10 @@ class Detections(Message):
             raise MessageError(key, f"Detections.sigma_px: {len(self.sigma_px)} values for {len(self.boxes)} boxes")
         if not all(0.0 <= s <= 1e4 for s in self.sigma_px):  # written so that NaN fails too
             raise MessageError(key, "Detections.sigma_px: each must be in 0..1e4 px")
+        if self.conf_cal and len(self.conf_cal) != len(self.boxes):
+            raise MessageError(key, f"Detections.conf_cal: {len(self.conf_cal)} values for {len(self.boxes)} boxes")
+        if not all(0.0 <= p <= 1.0 for p in self.conf_cal):
+            raise MessageError(key, "Detections.conf_cal: each must be in 0..1")
 
     def best(self) -> list[float] | None:
         """The highest-confidence box, or None."""
@@ -505,11 +513,12 @@ class ResetReply(Message):
 # field of a ResetRequest, whose defaults are the paper's trial settings.
 _OPTIONAL[ResetRequest] = tuple(f.name for f in dataclasses.fields(ResetRequest))
 _INTRINSICS = ("fx", "fy", "cx", "cy")
-_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS, "sigma_px")  # schema 1 gained the first
+# Detections gained frame_stamp_ns and received_ns within schema 1; the others came later.
+_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS, "sigma_px", "conf_cal")
 _OPTIONAL[Target] = (*_INTRINSICS, "sigma_px")
 # The schema version that introduced each later field (SCHEMA_HISTORY), and each later Event kind.
 _BENCHMARK = ("pad_style", "twin_pad", "occlusion", "frame_drop", "camera_latency_ms")
-_SINCE: dict[type, dict[str, int]] = {Detections: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4},
+_SINCE: dict[type, dict[str, int]] = {Detections: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4, "conf_cal": 5},
                                       Target: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4},
                                       ResetRequest: {k: 3 for k in _BENCHMARK}}
 _TYPE_SINCE = {Truth: 3, PadPrior: 3}  # message types added after version 1

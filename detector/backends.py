@@ -84,6 +84,7 @@ class ExportedExpert:
         self.input_size = self.info.input_size
         self.conf_threshold, self.nms_iou = float(conf_threshold), float(nms_iou)
         self.meta = {"exported": self.path, "weights": str(weights), "quantization": self.info.quantization}
+        self.calibration = self.info.calibration
 
     def detect(self, image_rgb: np.ndarray, with_sigma: bool = False) -> np.ndarray:
         """Helipad boxes ``(N, 5)`` [u, v, w, h, conf] (``(N, 6)`` with the centre's sigma) in frame px,

@@ -22,6 +22,7 @@ from dataclasses import asdict, fields, replace
 import numpy as np
 import torch
 
+from detector.calibration import Calibration
 from detector.errors import WeightsError, one_line
 from detector.inference import EXPERT_INPUT_SIZE, resize, scale_boxes, validate_frame
 from detector.model import Detector, DetectorConfig, build_model, fuse_for_inference
@@ -214,8 +215,10 @@ class Expert:
             if input_size is not None and int(input_size) != file_size:
                 raise ValueError(f"{weights_path}: trained for input {file_size} px, but input_size={input_size}")
             input_size = file_size
+            self.calibration = calibration_of(self.meta, str(weights_path))
         else:
             self.model, self.cfg = self._model_without_file(model, cfg)
+            self.calibration = Calibration()  # identity: a model without a file has no fit
         if input_size is None or int(input_size) <= 0 or int(input_size) % 32:
             raise ValueError(f"input_size {input_size!r}: expected a positive multiple of 32 px")
         self.input_size = int(input_size)
@@ -252,6 +255,14 @@ class Expert:
             conf_threshold=self.conf_threshold, nms_iou=self.nms_iou, with_sigma=with_sigma,
         )[0]
         return scale_boxes(boxes, self.input_size, image_rgb.shape[:2])
+
+
+def calibration_of(meta: dict, source: str) -> Calibration:
+    """The confidence calibration in a weights file's meta (identity, logged, for an older file)."""
+    try:
+        return Calibration.from_meta(meta.get("calibration"), source)
+    except ValueError as e:
+        raise WeightsError(str(e)) from None
 
 
 def frozen(model: Detector, input_size: int):

@@ -17,15 +17,19 @@ layout). Its ONNX metadata (``metadata_props``, all strings):
 | num_classes   | class logits per anchor                                             |
 | strides       | px per head cell of each output, comma-separated (``8,16,32``)      |
 | quantization  | ``none``, or ``int8-static`` (calibrated on validation frames)      |
+| calibration   | optional: JSON of the weights file's ``meta["calibration"]`` (the   |
+|               | confidence calibration, :mod:`detector.calibration`); absent = none |
 
 No torch here: the exported backends must not load it.
 """
 from __future__ import annotations
 
 import hashlib
+import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from detector.calibration import Calibration
 from detector.errors import ExportedFileError, WeightsError
 
 EXPORT_FORMAT = "dual-expert-landing/detector-onnx"
@@ -44,6 +48,7 @@ class ExportInfo:
     num_classes: int
     strides: tuple[int, ...]
     quantization: str
+    calibration: Calibration = field(default_factory=Calibration)  # identity when the file carries none
 
     @property
     def output_names(self) -> list[str]:
@@ -65,9 +70,10 @@ def file_sha256(path) -> str:
 
 
 def metadata(expert: str, weights, input_size: int, reg_max: int, num_classes: int, strides: tuple[int, ...],
-             quantization: str = "none") -> dict[str, str]:
+             quantization: str = "none", calibration: dict | None = None) -> dict[str, str]:
     """The metadata an exported file carries (see the module docstring)."""
-    return {"format": EXPORT_FORMAT, "version": str(EXPORT_VERSION), "expert": expert,
+    extra = {"calibration": json.dumps(calibration, sort_keys=True)} if calibration else {}
+    return {**extra, "format": EXPORT_FORMAT, "version": str(EXPORT_VERSION), "expert": expert,
             "source_file": os.path.basename(str(weights)), "source_sha256": file_sha256(weights),
             "input_size": str(int(input_size)), "reg_max": str(int(reg_max)), "num_classes": str(int(num_classes)),
             "strides": ",".join(str(int(s)) for s in strides), "quantization": quantization}
@@ -100,7 +106,9 @@ def _parse(path, props: dict[str, str]) -> ExportInfo:
         info = ExportInfo(expert=props["expert"], input_size=int(props["input_size"]), reg_max=int(props["reg_max"]),
                           num_classes=int(props["num_classes"]),
                           strides=tuple(int(s) for s in props["strides"].split(",")),
-                          quantization=props.get("quantization", "none"))
+                          quantization=props.get("quantization", "none"),
+                          calibration=Calibration.from_meta(json.loads(props["calibration"]) if "calibration" in
+                                                            props else None, str(path)))
     except (KeyError, ValueError) as exc:
         raise ExportedFileError(f"{path}: metadata incomplete or malformed ({type(exc).__name__}: {exc})") from None
     if info.input_size <= 0 or info.input_size % 32 or info.reg_max < 1 or info.num_classes < 1 or not info.strides:

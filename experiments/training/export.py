@@ -6,7 +6,7 @@ Reads the weights file (default ``weights/<expert>.pt``), folds BatchNorm as
 the torch expert does, and writes the network, input ``images`` (1, 3, S, S)
 and the three raw head levels out, to ``--out`` (default beside the weights:
 ``weights/far.onnx``), with the metadata of :mod:`detector.exported` (the
-sha256 of the weights file, input size, reg_max, strides). Before writing it
+sha256 of the weights file, input size, reg_max, strides, and its confidence calibration). Before writing it
 runs the file with ONNX Runtime on a frame and refuses to write one whose
 head outputs differ from torch's by more than :data:`MAX_OUTPUT_DIFF`.
 ``--int8`` writes the statically quantised network instead (default
@@ -96,13 +96,14 @@ def _fused_model(expert: str, weights):
 
     from detector.expert import EXPERT_INPUT_SIZE, load_weights, preprocess
 
-    model, cfg, size, _ = load_weights(weights)
+    model, cfg, size, meta = load_weights(weights)
     if size != EXPERT_INPUT_SIZE[expert]:
         raise WeightsError(f"{weights}: input {size} px is not the {expert} expert's {EXPERT_INPUT_SIZE[expert]} px "
                            "(near and far swapped?)")
     model = model.to(memory_format=torch.contiguous_format)  # NCHW: ONNX's layout
     x = preprocess(validation_frames(expert, 1)[0], size).contiguous()
-    info = {"input_size": size, "reg_max": cfg.reg_max, "num_classes": cfg.num_classes, "strides": tuple(model.strides)}
+    info = {"input_size": size, "reg_max": cfg.reg_max, "num_classes": cfg.num_classes, "strides": tuple(model.strides),
+            "calibration": meta.get("calibration")}  # carried into the exported file: its experts apply it too
     return model, x, info
 
 

@@ -57,6 +57,9 @@ class ExpertCore:
 
     def __init__(self, name: str, detector):
         self.name, self.detector = name, detector
+        # Its weights file's confidence calibration (detector.calibration); none: conf_cal is not sent.
+        cal = getattr(detector, "calibration", None)
+        self.calibration = cal if cal is not None and not cal.identity else None
         # The trial and seq of the last frame processed; an expert keeps nothing per trial worth
         # protecting, so a late frame of an old trial is simply processed (no ended trials).
         self.gate = TrialGate(log, remember_ended=False)
@@ -81,10 +84,12 @@ class ExpertCore:
         rows = boxes.reshape(len(boxes), -1) if boxes.size else np.zeros((0, 6))
         rows[:, 4] = np.clip(rows[:, 4], 0.0, 1.0)
         sigma = [round(s, 3) for s in rows[:, 5].tolist()] if rows.shape[1] > 5 else []
+        cal = self.calibration
+        conf_cal = [round(p, 4) for p in cal.apply(rows[:, 4], rows[:, 2], rows[:, 3]).tolist()] if cal else []
         self.gate.follow(frame.trial)
         self.gate.accept(frame.seq)
         return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows[:, :5].tolist(),
-                          sigma_px=sigma,
+                          sigma_px=sigma, conf_cal=conf_cal,
                           inference_ms=ms, input_size=int(self.detector.input_size),
                           frame_stamp_ns=frame.stamp_ns, received_ns=received_ns,
                           fx=frame.fx, fy=frame.fy, cx=frame.cx, cy=frame.cy)
@@ -169,9 +174,10 @@ def main(expert: str, args: argparse.Namespace) -> None:
     with zs.open_session(conf, stop) as session:
         node = ExpertNode(session, keys, ExpertCore(expert, detector), args.frame_source)
         log.info("%s expert ready on %s (frames %s, input %d, conf %.2f, %d threads, policy %s, nice %d, cpus %s, "
-                 "weights %s, backend %s)", expert, keys.ns, node.frame_key, detector.input_size, args.conf,
-                 args.threads, args.policy, os.nice(0),
-                 ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights, detector.backend)
+                 "weights %s, backend %s, confidence %s)", expert, keys.ns, node.frame_key, detector.input_size,
+                 args.conf, args.threads, args.policy, os.nice(0),
+                 ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights, detector.backend,
+                 "calibrated" if node.core.calibration else "uncalibrated (no fit in the weights file)")
         node.run(stop)
         skipped = " ".join(f"{k}={n}" for k, n in sorted(node.core.counts.items())) or "none"
         log.info("%s expert stopped: %d frames processed, %d overwritten unseen, %d bad dropped, skipped: %s", expert,

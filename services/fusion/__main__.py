@@ -1,6 +1,6 @@
 """Fusion service: both experts' detections in, one Target per frame out.
 
-    python -m services.fusion [--fusion-mode dual|near|far] [--gate paper|confidence|tracked|prior|oracle]
+    python -m services.fusion [--fusion-mode dual|near|far] [--gate paper|confidence|uncertainty|tracked|prior|oracle]
                               [--smoothing ma5|kalman|none] [--window N] [--deadline-s S] [options]
                               [--connect ...] [--namespace ...]
 

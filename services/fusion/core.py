@@ -36,8 +36,8 @@ from common.geometry import pixel_of
 from common.messages import Detections, Event, PadPrior, Target, Truth, VehicleState
 from common.params import check, nested, param
 from common.trial_gate import TrialGate
-from services.fusion.gates import (GATES, Candidate, TrackedGate, TrackParams, confidence_gate,
-                                   l1_distance, oracle_gate, paper_gate, prior_pick)
+from services.fusion.gates import (GATES, Candidate, TrackedGate, TrackParams, UncertaintyParams, confidence_gate,
+                                   l1_distance, oracle_gate, paper_gate, prior_pick, uncertainty_gate)
 
 log = logging.getLogger("fusion")
 
@@ -62,8 +62,10 @@ class FusionConfig:
 
     mode: str = param("dual", "dual: gate between both experts; near/far: that expert alone (the paper's baselines)",
                       choices=MODES, option="--fusion-mode", aliases=("--expert-mode",), dest="fusion_mode")
-    gate: str = param("paper", "paper: argmin L1 distance to the centre; confidence; tracked: Kalman track with a "
-                               "chi-square gate; oracle: nearest the sim's true pad (trials harness only)",
+    gate: str = param("paper", "paper: argmin L1 distance to the centre; confidence; uncertainty: calibrated "
+                               "confidence and sigma, agreeing experts fused; tracked: Kalman track with a "
+                               "chi-square gate; prior: tracked, started near the mission's prior of the pad; "
+                               "oracle: nearest the sim's true pad (trials harness only)",
                       choices=GATES)
     smoothing: str = param("ma5", "ma5: moving average over --window frames; kalman; none", choices=SMOOTHINGS)
     window: int = param(5, "moving-average length N (paper: 5)", "frames", lo=1)
@@ -87,6 +89,8 @@ class FusionConfig:
                                                 "(typically 10..500)", "px/s^2", above=0.0)
     # Tracked gate (gate = "tracked" or "prior"): noise model, chi-square gate and timeout.
     track: TrackParams = nested(TrackParams, "track")
+    # Uncertainty gate (gate = "uncertainty"): what counts as a pad, and as agreement.
+    uncertainty: UncertaintyParams = nested(UncertaintyParams, "uncertainty")
     # Prior gate (gate = "prior"): where the mission believes the pad is.
     pad_prior: str = param("", "X,Y[,Z]: the mission's surveyed pad position, world frame (x east, y north, z the "
                                "roof's height, default 0: the ground), for gate=prior; a trial's PadPrior on {ns}/mission/pad_prior "
@@ -387,7 +391,8 @@ class Fusion:
             if det is None or not det.boxes:
                 continue
             sigmas = det.sigma_px or [0.0] * len(det.boxes)
-            every.extend(Candidate.from_row(e, row, s) for row, s in zip(det.boxes, sigmas))
+            cal = det.conf_cal or [-1.0] * len(det.boxes)
+            every.extend(Candidate.from_row(e, row, s, p) for row, s, p in zip(det.boxes, sigmas, cal))
             best[e] = max((c for c in every if c.expert == e), key=lambda c: c.conf)  # Detections.best()
         return best, every
 
@@ -408,6 +413,8 @@ class Fusion:
             return self._tracked.step(every, best, dt, t, self.cx, self.cy)
         if self.cfg.gate == "confidence":
             return confidence_gate(best)
+        if self.cfg.gate == "uncertainty":
+            return uncertainty_gate(every, self.cfg.uncertainty)
         return paper_gate(best, self.cx, self.cy)
 
     def _decide(self, p: _Pending) -> Target:

@@ -10,6 +10,11 @@ Boxes are ``(u, v, w, h)`` in camera-frame pixels, ``(u, v)`` the centre,
 | ``paper``    | each expert's best (highest-confidence) box is its candidate;     |
 |              | ``D_k = |u_k - c_x| + |v_k - c_y|``, ``k* = argmin_k D_k``        |
 | ``confidence`` | the candidate with the highest confidence (beyond the paper)    |
+| ``uncertainty`` | each expert's box of highest *calibrated* confidence; when    |
+|              | both experts' boxes agree within a chi-square bound on their      |
+|              | centre sigmas they are fused by inverse variance, else the one    |
+|              | more likely to be the pad wins (a confidently wrong expert at the |
+|              | edge of its scale loses to a calibrated one)                      |
 | ``tracked``  | a constant-velocity Kalman track of the pad in the image; every   |
 |              | box of every expert in use is a candidate, accepted only inside a |
 |              | chi-square gate on the innovation (beyond the paper)              |
@@ -31,12 +36,13 @@ import numpy as np
 
 from common.params import check, param
 
-GATES = ("paper", "confidence", "tracked", "prior", "oracle")
+GATES = ("paper", "confidence", "uncertainty", "tracked", "prior", "oracle")
 HARNESS_ONLY = ("oracle",)  # gates that read the sim's truth: refused outside the trials harness
 HARNESS_ENV = "AAV_HARNESS"  # "1" in the services the trials harness starts (experiments.landing.runner)
 
-# Chi-square quantiles of the innovation gate, 4 degrees of freedom (u, v, w/h, h).
+# Chi-square quantiles: the innovation gate, 4 degrees of freedom (u, v, w/h, h); the experts' agreement, 2 (u, v).
 CHI2_4DOF_99 = 13.277
+CHI2_2DOF_99 = 9.210
 
 
 @dataclass(frozen=True)
@@ -50,11 +56,18 @@ class Candidate:
     h: float
     conf: float
     sigma: float = 0.0  # the centre's standard deviation from the expert's DFL head, px (0 = unknown)
+    conf_cal: float = -1.0  # calibrated confidence 0..1, the probability that it is the pad (-1 = not sent)
 
     @classmethod
-    def from_row(cls, expert: str, row: Sequence[float], sigma: float = 0.0) -> "Candidate":
-        """From a Detections row ``[u, v, w, h, conf]`` (and its sigma_px)."""
-        return cls(expert, float(row[0]), float(row[1]), float(row[2]), float(row[3]), float(row[4]), float(sigma))
+    def from_row(cls, expert: str, row: Sequence[float], sigma: float = 0.0, conf_cal: float = -1.0) -> "Candidate":
+        """From a Detections row ``[u, v, w, h, conf]`` (and its sigma_px and conf_cal)."""
+        return cls(expert, float(row[0]), float(row[1]), float(row[2]), float(row[3]), float(row[4]), float(sigma),
+                   float(conf_cal))
+
+    @property
+    def p(self) -> float:
+        """The calibrated confidence, or the raw one where the expert sent none."""
+        return self.conf_cal if self.conf_cal >= 0.0 else self.conf
 
     @property
     def box(self) -> list[float]:
@@ -114,6 +127,55 @@ def confidence_gate(cands: Mapping[str, Candidate]) -> Candidate | None:
         if best is None or c.conf > best.conf:
             best = c
     return best
+
+
+@dataclass(frozen=True)
+class UncertaintyParams:
+    """The ``uncertainty`` gate's bounds. Units per field."""
+
+    min_p: float = param(0.5, "a box less likely than this to be the pad (calibrated confidence) is ignored", lo=0.0,
+                         hi=1.0)
+    agree_chi2: float = param(CHI2_2DOF_99, "the experts agree when the squared centre distance over the sum of their "
+                                            "variances is below this (2 dof; 99 % = 9.21)", above=0.0)
+    sigma_floor_px: float = param(1.0, "least centre sigma a box is given (a DFL sigma of 0 would claim certainty)",
+                                  "px", above=0.0)
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+def agreement_chi2(a: Candidate, b: Candidate, floor_px: float) -> float:
+    """Squared distance of two box centres over the sum of their centre variances (both axes, 2 dof);
+    inf when either sigma is unknown (no evidence that they agree)."""
+    if a.sigma <= 0.0 or b.sigma <= 0.0:
+        return math.inf
+    var = max(a.sigma, floor_px) ** 2 + max(b.sigma, floor_px) ** 2
+    return ((a.u - b.u) ** 2 + (a.v - b.v) ** 2) / var
+
+
+def inverse_variance(a: Candidate, b: Candidate, floor_px: float) -> Candidate:
+    """The two boxes fused, each coordinate weighted by 1 / sigma^2; named after the heavier expert, its
+    sigma that of the fused centre, its confidences the higher of the two."""
+    wa, wb = 1.0 / max(a.sigma, floor_px) ** 2, 1.0 / max(b.sigma, floor_px) ** 2
+    mix = [(x * wa + y * wb) / (wa + wb) for x, y in zip(a.box, b.box)]
+    return Candidate(a.expert if wa >= wb else b.expert, *mix, conf=max(a.conf, b.conf),
+                     sigma=1.0 / math.sqrt(wa + wb), conf_cal=max(a.p, b.p))
+
+
+def uncertainty_gate(every: Sequence[Candidate], params: UncertaintyParams) -> Candidate | None:
+    """The ``uncertainty`` gate: of ``every`` box, each expert's most likely (calibrated confidence, at least
+    ``params.min_p``); two that agree (:func:`agreement_chi2` under ``params.agree_chi2``) are fused
+    (:func:`inverse_variance`), else the more likely wins (ties: the one listed first)."""
+    best: dict[str, Candidate] = {}
+    for c in every:
+        if c.p >= params.min_p and (c.expert not in best or c.p > best[c.expert].p):
+            best[c.expert] = c
+    if len(best) < 2:
+        return next(iter(best.values()), None)
+    a, b = best.values()
+    if agreement_chi2(a, b, params.sigma_floor_px) <= params.agree_chi2:
+        return inverse_variance(a, b, params.sigma_floor_px)
+    return a if a.p >= b.p else b
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,7 @@ SAMPLES: dict[type, Message] = {
                                pitch=-0.02, yaw=3.0, agl=70.0, on_ground=False),
     Detections: Detections(**_header(), expert="far", boxes=[[224.0, 200.5, 30.0, 31.0, 0.9],
                                                               [10.0, 20.0, 5.0, 6.0, 0.25]],
-                           inference_ms=41.5, input_size=832, sigma_px=[1.5, 4.25]),
+                           inference_ms=41.5, input_size=832, sigma_px=[1.5, 4.25], conf_cal=[0.95, 0.125]),
     Target: Target(**_header(), mode="dual", expert="near", raw_box=[220.0, 230.0, 40.0, 41.0],
                    box=[221.0, 229.0, 39.5, 40.5], conf=0.8, distances_px={"far": 12.5, "near": 4.0},
                    valid=True, sigma_px=1.25),
@@ -108,7 +108,7 @@ def test_encode_fills_version_and_wall_clock_stamp():
 
 
 def test_the_version_says_which_optional_fields_a_payload_carries():
-    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 4
+    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 5
     old = _wire(Detections(seq=1, expert="far", frame_stamp_ns=5))
     assert old["v"] == 1 and "fx" not in old and old["frame_stamp_ns"] == 5  # readable by version-1 code
     new = _wire(Detections(seq=1, expert="far", fx=224.0, fy=224.0, cx=224.0, cy=224.0))
@@ -121,6 +121,21 @@ def test_the_version_says_which_optional_fields_a_payload_carries():
     assert sigma["v"] == 4 and sigma["sigma_px"] == [1.5]
     assert "sigma_px" not in _wire(Detections(seq=1, expert="far", boxes=[[1, 2, 3, 4, 0.5]]))
     assert _wire(Target(seq=1, sigma_px=2.0))["v"] == 4
+    cal = _wire(Detections(seq=1, expert="far", boxes=[[1, 2, 3, 4, 0.5]], sigma_px=[1.5], conf_cal=[0.7]))
+    assert cal["v"] == 5 and cal["conf_cal"] == [0.7]
+    assert Detections.decode(msgpack.packb(cal), "k").conf_cal == [0.7]
+    del cal["conf_cal"]
+    cal["v"] = 4  # a version-4 payload (no calibration) still decodes
+    assert Detections.decode(msgpack.packb(cal), "k").conf_cal == []
+
+
+@pytest.mark.parametrize("conf_cal, why", [([0.5, 0.5], "2 values for 1 boxes"),
+                                           ([float("nan")], "conf_cal: element nan"), ([1.5], "0..1")])
+def test_calibrated_confidences_are_checked(conf_cal, why):
+    payload = msgpack.packb(_wire(Detections(seq=1, expert="far", boxes=[[1, 2, 3, 4, 0.5]])) | {"v": 5,
+                                                                                                "conf_cal": conf_cal})
+    with pytest.raises(MessageError, match=why):
+        Detections.decode(payload, "k")
 
 
 def test_old_and_new_payloads_decode_both_ways():
@@ -133,8 +148,8 @@ def test_old_and_new_payloads_decode_both_ways():
     assert set(_wire(det)) == set(v1)  # re-encoded: the same fields, the same version
     t2 = Target.decode(Target(seq=4, fx=100.0, fy=100.0, cx=50.0, cy=50.0).encode(), "k")
     assert t2.v == 2 and t2.fx == 100.0
-    with pytest.raises(MessageError, match="schema version 5 not supported"):
-        Target.decode(_pack({**_wire(Target(seq=1)), "v": 5}), "k")
+    with pytest.raises(MessageError, match=f"schema version {SCHEMA_VERSION + 1} not supported"):
+        Target.decode(_pack({**_wire(Target(seq=1)), "v": SCHEMA_VERSION + 1}), "k")
     with pytest.raises(MessageError, match="ResetRequest.frame_drop: a field of schema version 3"):
         ResetRequest.decode(_pack({**_wire(ResetRequest(trial="t")), "frame_drop": 0.2}), "k")
     with pytest.raises(MessageError, match="Target.fx: a field of schema version 2 in a version 1 payload"):
@@ -389,7 +404,7 @@ def test_too_many_boxes_is_named(extra):
     d = _wire(SAMPLES[Detections]) | {"boxes": [[1.0, 2.0, 3.0, 4.0, 0.5]] * (MAX_BOXES + extra)}
     with pytest.raises(MessageError, match=rf"^k: Detections\.boxes: {MAX_BOXES + extra} rows, at most {MAX_BOXES}"):
         Detections.decode(_pack(d), "k")
-    d["boxes"], d["sigma_px"] = d["boxes"][:MAX_BOXES], [1.0] * MAX_BOXES
+    d["boxes"], d["sigma_px"], d["conf_cal"] = d["boxes"][:MAX_BOXES], [1.0] * MAX_BOXES, [0.5] * MAX_BOXES
     assert len(Detections.decode(_pack(d), "k").boxes) == MAX_BOXES  # the limit itself is fine
 
 
