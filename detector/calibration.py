@@ -41,7 +41,7 @@ def _logit(p: np.ndarray) -> np.ndarray:
 
 
 def _sigmoid(z: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-z))
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(z)))  # = 1 / (1 + exp(-z)), without overflow
 
 
 @dataclass(frozen=True)
@@ -104,25 +104,45 @@ class Calibration:
 # -- fitting ---------------------------------------------------------------------
 
 
-def fit_platt(conf: np.ndarray, correct: np.ndarray, prior_weight: float = PRIOR_WEIGHT,
-              iters: int = 50) -> tuple[float, float]:
-    """``(a, b)`` maximising the Bernoulli log-likelihood of ``correct`` under sigmoid(a logit(conf) + b),
-    with the penalty ``prior_weight / 2 * ((a - 1)^2 + b^2)`` (Newton's method; a stays positive)."""
-    z = _logit(conf)
-    y = np.asarray(correct, dtype=np.float64)
-    theta = np.array([1.0, 0.0])
-    prior = np.array([1.0, 0.0])
+def logistic_map(xs: np.ndarray, y: np.ndarray, prior: np.ndarray, penalty: np.ndarray,
+                 iters: int = 100) -> np.ndarray:
+    """Maximum a posteriori logistic regression: the ``theta`` minimising
+    ``sum(log(1 + e^s) - y s) + 1/2 sum(penalty (theta - prior)^2)``, ``s = xs @ theta``. Newton steps,
+    each halved until the loss falls (plain Newton overshoots on scores piled near 1)."""
+    y = np.asarray(y, dtype=np.float64)
+    prior, penalty = np.asarray(prior, np.float64), np.asarray(penalty, np.float64)
+
+    def loss(t: np.ndarray) -> float:
+        s = xs @ t
+        return float(np.sum(np.logaddexp(0.0, s) - y * s) + 0.5 * np.sum(penalty * (t - prior) ** 2))
+
+    theta = prior.copy()
+    current = loss(theta)
     for _ in range(iters):
-        p = _sigmoid(theta[0] * z + theta[1])
-        r = p - y
-        grad = np.array([r @ z, r.sum()]) + prior_weight * (theta - prior)
-        wgt = p * (1.0 - p)
-        hess = np.array([[wgt @ (z * z), wgt @ z], [wgt @ z, wgt.sum()]]) + prior_weight * np.eye(2)
+        p = _sigmoid(xs @ theta)
+        grad = xs.T @ (p - y) + penalty * (theta - prior)
+        hess = (xs * (p * (1.0 - p))[:, None]).T @ xs + np.diag(penalty + 1e-9)
         step = np.linalg.solve(hess, grad)
+        for _ in range(40):
+            if loss(theta - step) <= current:
+                break
+            step = step / 2
+        else:
+            break
         theta = theta - step
+        current = loss(theta)
         if np.abs(step).max() < 1e-9:
             break
-    return max(float(theta[0]), 1e-3), float(theta[1])
+    return theta
+
+
+def fit_platt(conf: np.ndarray, correct: np.ndarray, prior_weight: float = PRIOR_WEIGHT) -> tuple[float, float]:
+    """``(a, b)`` of sigmoid(a logit(conf) + b) for boxes labelled ``correct``, pulled towards the identity
+    with weight ``prior_weight`` (:func:`logistic_map`); a is kept positive."""
+    z = _logit(conf)
+    xs = np.stack([z, np.ones_like(z)], 1)
+    a, b = logistic_map(xs, correct, np.array([1.0, 0.0]), np.full(2, prior_weight))
+    return max(float(a), 1e-3), float(b)
 
 
 def fit(conf, w, h, correct, edges_px: tuple[float, ...] = SIZE_EDGES_PX,

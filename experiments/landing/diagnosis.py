@@ -19,7 +19,8 @@ oracle box's expert, ``gate.regret_px`` the mean of the chosen box's centre
 error minus the oracle box's (px, >= 0; frames where the gate chose a box).
 ``per_frame`` keeps what a learned gate trains on: ``[seq, truth box, chosen
 expert, chosen raw box, the boxes of each of ``experts``]`` (``[u, v, w, h]``; an
-expert's boxes ``[u, v, w, h, conf]``, its first ``BOXES_KEPT`` by confidence).
+expert's boxes ``[u, v, w, h, conf, sigma_px, conf_cal]`` (:func:`box_rows`), its first ``BOXES_KEPT`` by
+confidence).
 
 A failed
 trial's cause (:func:`cause`) is read from those counts:
@@ -42,6 +43,14 @@ CAUSES = {"start": "the pad never in view", "detector": "detector miss", "gate":
           "controller": "controller or wind authority", "latency": "latency (tracked, but too late)"}
 BOXES_KEPT = 5  # boxes per expert and frame kept in per_frame, highest confidence first
 TRACKED_SHARE = 0.8  # hits among the frames with the pad in view above which the vision side is not to blame
+
+
+def box_rows(det) -> list[list[float]]:
+    """A Detections' boxes as ``[u, v, w, h, conf, sigma_px, conf_cal]`` (sigma 0 and conf_cal -1 where the
+    expert sent none): what a learned gate sees of each box."""
+    n = len(det.boxes)
+    sig, cal = det.sigma_px or [0.0] * n, det.conf_cal or [-1.0] * n
+    return [[*b, s, p] for b, s, p in zip(det.boxes, sig, cal)]
 
 
 def on_box(box: Sequence[float], truth: Sequence[float]) -> bool:

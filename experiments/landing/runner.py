@@ -106,7 +106,7 @@ class _Recorder:
         if det.trial == self.trial:
             with self.lock:
                 if not self._after_end(det.seq):
-                    self.boxes.setdefault(det.seq, {})[det.expert] = det.boxes
+                    self.boxes.setdefault(det.seq, {})[det.expert] = diagnosis.box_rows(det)
 
     def diagnosis(self) -> dict:
         """Each frame's verdict against the sim's truth (experiments.landing.diagnosis)."""

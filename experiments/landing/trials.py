@@ -49,7 +49,7 @@ from common.messages import MODES as CLOCKS, WEATHERS, PadPrior, ResetRequest
 from experiments.analysis import stats
 from common.argtypes import (floats, int_range, interval, join_negative_values, namespace, non_negative,
                              non_negative_int, number, positive_int, unit_interval)
-from experiments.training.make_dataset import TRIAL_SEEDS_END
+from experiments.training.make_dataset import SPLIT_SEEDS, TRIAL_SEEDS_END
 from experiments.landing.runner import MODELS, LandingRunner, ModelConfig, result_dict
 from services.fusion.core import SMOOTHINGS
 from services.fusion.gates import GATES
@@ -87,6 +87,20 @@ def parse_models(text: str, gate: str, smoothing: str) -> list[ModelConfig]:
 def slug(model_name: str) -> str:
     """A model's name as a namespace chunk and file name (``dual:tracked`` -> ``dual-tracked``)."""
     return model_name.replace(":", "-").replace("=", "-")
+
+
+def city_range(text: str) -> list[int]:
+    """``--scene-seeds A,B``: within the trial cities 0..9999, or within the validation scenes (flights a
+    learned gate trains on: never a benchmark's city); training and test scenes are refused."""
+    lo, hi = SPLIT_SEEDS["val"], SPLIT_SEEDS["test"] - 1
+    try:
+        return int_range("--scene-seeds", 0, TRIAL_SEEDS_END - 1)(text)
+    except argparse.ArgumentTypeError as trial_error:
+        try:
+            return int_range("--scene-seeds", lo, hi)(text)
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(f"{trial_error} (or, for validation flights, {lo} <= A <= B <= {hi}; "
+                                             "training and test scenes are never flown)") from None
 
 
 def draw_starts(n: int, seed: int, x0, y0, z0s, scene_seeds=None, occlusion=None, prior_sigma_m=0.0) -> list[dict]:
@@ -313,9 +327,10 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
     p.add_argument("--helipad", type=floats(2, "--helipad"), default=[-80.0, 75.0], help="pad centre X,Y, m")
     p.add_argument("--scene-seed", type=int, default=0, help="city seed (0..9999: never seen in training)")
-    p.add_argument("--scene-seeds", type=int_range("--scene-seeds", 0, TRIAL_SEEDS_END - 1), default=None,
+    p.add_argument("--scene-seeds", type=city_range, default=None,
                    metavar="A,B", help="each trial draws its own city from seeds A..B (within 0..9999; the same "
-                                       "city for every model); overrides --scene-seed")
+                                       "city for every model; or within the validation scenes 200000..299999, to "
+                                       "record flights a learned gate trains on); overrides --scene-seed")
     p.add_argument("--x0", type=interval("--x0"), default=[-95.0, -65.0], help="start x range A,B, m")
     p.add_argument("--y0", type=interval("--y0"), default=[60.0, 90.0], help="start y range A,B, m")
     p.add_argument("--z0", default="70,80,90,110", help="start altitudes, comma-separated, m")

@@ -1,7 +1,8 @@
 """Fusion service: both experts' detections in, one Target per frame out.
 
-    python -m services.fusion [--fusion-mode dual|near|far] [--gate paper|confidence|uncertainty|tracked|prior|oracle]
-                              [--smoothing ma5|kalman|none] [--window N] [--deadline-s S] [options]
+    python -m services.fusion [--fusion-mode dual|near|far]
+        [--gate paper|confidence|uncertainty|learned|tracked|prior|oracle]
+        [--smoothing ma5|kalman|none] [--window N] [--deadline-s S] [options]
                               [--connect ...] [--namespace ...]
 
 Subscribes ``{ns}/expert/{far,near}/detections`` and ``{ns}/sim/event``
@@ -30,6 +31,7 @@ from common.service import Inbox, payload_bytes, stop_on_signals
 from common.session import add_args, config_from_args, keys_from_args, open_session, parse_checked, setup_logging
 from services.fusion.core import Fusion, FusionConfig
 from services.fusion.gates import HARNESS_ENV, HARNESS_ONLY
+from services.fusion.learned import GateModel
 
 log = logging.getLogger("fusion")
 
@@ -69,6 +71,11 @@ def config_from(args: argparse.Namespace) -> FusionConfig:
     if cfg.gate in HARNESS_ONLY and os.environ.get(HARNESS_ENV) != "1":
         raise ValueError(f"--gate {cfg.gate}: reads the sim's truth, so only the trials harness may run it "
                          f"(it sets {HARNESS_ENV}=1); never a deployable gate")
+    if cfg.gate == "learned":
+        try:
+            GateModel.load(cfg.learned_model)  # a missing or malformed model exits here, naming the file
+        except ValueError as e:
+            raise ValueError(f"--learned-model: {e}") from None
     return cfg
 
 

@@ -36,6 +36,7 @@ from common.geometry import pixel_of
 from common.messages import Detections, Event, PadPrior, Target, Truth, VehicleState
 from common.params import check, nested, param
 from common.trial_gate import TrialGate
+from services.fusion.learned import GateModel
 from services.fusion.gates import (GATES, Candidate, TrackedGate, TrackParams, UncertaintyParams, confidence_gate,
                                    l1_distance, oracle_gate, paper_gate, prior_pick, uncertainty_gate)
 
@@ -91,6 +92,9 @@ class FusionConfig:
     track: TrackParams = nested(TrackParams, "track")
     # Uncertainty gate (gate = "uncertainty"): what counts as a pad, and as agreement.
     uncertainty: UncertaintyParams = nested(UncertaintyParams, "uncertainty")
+    # Learned gate (gate = "learned"): the model file.
+    learned_model: str = param("weights/gate.json", "the learned gate's model (gate=learned), from python -m "
+                                                    "experiments.train_gate")
     # Prior gate (gate = "prior"): where the mission believes the pad is.
     pad_prior: str = param("", "X,Y[,Z]: the mission's surveyed pad position, world frame (x east, y north, z the "
                                "roof's height, default 0: the ground), for gate=prior; a trial's PadPrior on {ns}/mission/pad_prior "
@@ -233,6 +237,8 @@ class Fusion:
         self._smoother = make_smoother(cfg)
         self._tracked = TrackedGate(cfg.track) if cfg.gate in ("tracked", "prior") else None
         self._priors: dict[str, PadPrior] = {"": cfg.prior()} if cfg.prior() else {}  # by trial ("" = any)
+        # A missing or malformed model is a ValueError naming the file, before anything runs.
+        self._learned = GateModel.load(cfg.learned_model) if cfg.gate == "learned" else None
         self._clear()
 
     # -- trial state -----------------------------------------------------------
@@ -247,6 +253,7 @@ class Fusion:
         self._poses: dict[int, tuple] = {}  # the prior gate's: the vehicle pose by seq
         self._last_t: float | None = None  # frame time of the last decided seq, s
         self._last_expert = "none"
+        self._prev_pick: list[float] | None = None  # the learned gate's previous box (its temporal context)
         self._misses = 0
         self._smoother.reset()
         if self._tracked is not None:
@@ -415,7 +422,17 @@ class Fusion:
             return confidence_gate(best)
         if self.cfg.gate == "uncertainty":
             return uncertainty_gate(every, self.cfg.uncertainty)
+        if self.cfg.gate == "learned":
+            return self._learned_pick(every)
         return paper_gate(best, self.cx, self.cy)
+
+    def _learned_pick(self, every: list[Candidate]) -> Candidate | None:
+        rows = {e: [[c.u, c.v, c.w, c.h, c.conf, c.sigma, c.conf_cal] for c in every if c.expert == e]
+                for e in self.cfg.experts}
+        pick = self._learned.pick({e: r for e, r in rows.items() if r}, self._prev_pick, self.cfg.width,
+                                  self.cfg.height)
+        self._prev_pick = pick[1][:4] if pick else None
+        return Candidate.from_row(pick[0], pick[1], pick[1][5], pick[1][6]) if pick else None
 
     def _decide(self, p: _Pending) -> Target:
         dt = self._frame_dt(p.t)

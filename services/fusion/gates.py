@@ -15,6 +15,9 @@ Boxes are ``(u, v, w, h)`` in camera-frame pixels, ``(u, v)`` the centre,
 |              | centre sigmas they are fused by inverse variance, else the one    |
 |              | more likely to be the pad wins (a confidently wrong expert at the |
 |              | edge of its scale loses to a calibrated one)                      |
+| ``learned``  | a logistic regression over each box's confidences, sigma, size,   |
+|              | D_k, the other expert's agreement and the previous pick, trained  |
+|              | on recorded flights (:mod:`services.fusion.learned`)              |
 | ``tracked``  | a constant-velocity Kalman track of the pad in the image; every   |
 |              | box of every expert in use is a candidate, accepted only inside a |
 |              | chi-square gate on the innovation (beyond the paper)              |
@@ -36,7 +39,7 @@ import numpy as np
 
 from common.params import check, param
 
-GATES = ("paper", "confidence", "uncertainty", "tracked", "prior", "oracle")
+GATES = ("paper", "confidence", "uncertainty", "learned", "tracked", "prior", "oracle")
 HARNESS_ONLY = ("oracle",)  # gates that read the sim's truth: refused outside the trials harness
 HARNESS_ENV = "AAV_HARNESS"  # "1" in the services the trials harness starts (experiments.landing.runner)
 
