@@ -3,7 +3,7 @@
     python -m services.fusion [--fusion-mode dual|near|far]
         [--gate paper|confidence|uncertainty|learned|tracked|prior|oracle]
         [--smoothing ma5|kalman|none] [--window N] [--deadline-s S] [options]
-                              [--connect ...] [--namespace ...]
+        [--connect ...] [--namespace ...]
 
 Subscribes ``{ns}/expert/{far,near}/detections`` and ``{ns}/sim/event``
 (with ``--gate prior`` also ``{ns}/sim/state`` and ``{ns}/mission/pad_prior``;
