@@ -15,6 +15,7 @@ share one Zenoh network without crosstalk.
 | ``{ns}/expert/far/detections``    | far_expert           | Detections       |
 | ``{ns}/expert/near/detections``   | near_expert          | Detections       |
 | ``{ns}/fusion/target``            | fusion               | Target           |
+| ``{ns}/fusion/schedule``          | fusion (``--schedule gated``) | Schedule |
 | ``{ns}/controller/cmd``           | controller           | VelocityCommand  |
 | ``{ns}/controller/event``         | controller           | Event            |
 | ``{ns}/camera/frame``             | camera               | Frame            |
@@ -125,6 +126,10 @@ class Keys:
     @property
     def target(self) -> str:
         return f"{self.ns}/fusion/target"
+
+    @property
+    def schedule(self) -> str:
+        return f"{self.ns}/fusion/schedule"
 
     @property
     def cmd(self) -> str:

@@ -38,7 +38,9 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 5
+from common.keys import EXPERTS
+
+SCHEMA_VERSION = 6
 SCHEMA_HISTORY = {
     1: "the header and every field not listed under a later version (Detections gained frame_stamp_ns and "
        "received_ns within version 1: optional there)",
@@ -51,8 +53,11 @@ SCHEMA_HISTORY = {
        "chosen box",
     5: "Detections: conf_cal, each box's calibrated confidence (the probability that it is the pad, from the "
        "expert's fit on validation frames, detector.calibration)",
+    6: "Detections: skipped (the expert was not asked to run on the frame: fusion's schedule) and cpu_ms (the "
+       "detection's CPU time); the message Schedule (which experts run on the next frame)",
 }
 MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
+MAX_NAMES = 16  # names in a list of names (a Schedule's experts)
 
 
 class MessageError(ValueError):
@@ -173,6 +178,10 @@ def _check(key: str, kind: str, name: str, typ: Any, value: Any) -> Any:
         return value
     if typ == list[float]:
         return _numbers(key, where, value)
+    if typ == list[str]:
+        if not isinstance(value, list) or len(value) > MAX_NAMES or not all(type(v) is str for v in value):
+            raise MessageError(key, f"{where}: expected a list of at most {MAX_NAMES} strings")
+        return value
     if typ == list[list[float]]:
         if not isinstance(value, list):
             raise MessageError(key, f"{where}: expected a list of rows, got {type(value).__name__}")
@@ -240,6 +249,28 @@ class PadPrior(Message):
                 raise MessageError(key, f"PadPrior.{name}: {getattr(self, name)} is out of range (|value| <= 1e5)")
         if not 0.0 < self.sigma_m <= 1000.0:
             raise MessageError(key, f"PadPrior.sigma_m: {self.sigma_m} outside (0, 1000] m")
+
+
+@dataclass
+class Schedule(Message):
+    """Fusion's word on which experts run on frame ``seq`` (of ``trial``): the others skip it, except on
+    every ``probe_every``-th seq (seq % probe_every == 0), when all run. An expert holding no schedule for
+    this frame or the one before runs (a dead fusion never starves them)."""
+
+    run: list[str] = field(default_factory=list)
+    probe_every: int = 5
+    KIND: ClassVar[str] = "Schedule"
+
+    def validate(self, key: str) -> None:
+        bad = [e for e in self.run if e not in EXPERTS]
+        if bad or len(set(self.run)) != len(self.run):
+            raise MessageError(key, f"Schedule.run: {self.run} must be distinct experts of {EXPERTS}")
+        if not 1 <= self.probe_every <= 1000:
+            raise MessageError(key, f"Schedule.probe_every: {self.probe_every} outside 1..1000 frames")
+
+    def asks(self, expert: str, seq: int) -> bool:
+        """Whether ``expert`` runs on frame ``seq`` by this schedule (the probe included)."""
+        return expert in self.run or seq % self.probe_every == 0
 
 
 @dataclass
@@ -341,6 +372,9 @@ class Detections(Message):
     sigma_px: list[float] = field(default_factory=list)
     # Each box's calibrated confidence, 0..1: the probability that it is the pad (empty = not sent).
     conf_cal: list[float] = field(default_factory=list)
+    # True: the expert skipped this frame as fusion's schedule asked (no boxes: it did not look).
+    skipped: bool = False
+    cpu_ms: float = 0.0  # CPU time of the detection (the detecting thread's), ms; 0 = not measured
     KIND: ClassVar[str] = "Detections"
 
     def validate(self, key: str) -> None:
@@ -358,6 +392,10 @@ class Detections(Message):
             raise MessageError(key, f"Detections.conf_cal: {len(self.conf_cal)} values for {len(self.boxes)} boxes")
         if not all(0.0 <= p <= 1.0 for p in self.conf_cal):
             raise MessageError(key, "Detections.conf_cal: each must be in 0..1")
+        if self.skipped and self.boxes:
+            raise MessageError(key, "Detections.skipped: a skipped frame has no boxes")
+        if not 0.0 <= self.cpu_ms <= 1e6:
+            raise MessageError(key, f"Detections.cpu_ms: {self.cpu_ms} outside 0..1e6 ms")
 
     def best(self) -> list[float] | None:
         """The highest-confidence box, or None."""
@@ -514,14 +552,15 @@ class ResetReply(Message):
 _OPTIONAL[ResetRequest] = tuple(f.name for f in dataclasses.fields(ResetRequest))
 _INTRINSICS = ("fx", "fy", "cx", "cy")
 # Detections gained frame_stamp_ns and received_ns within schema 1; the others came later.
-_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS, "sigma_px", "conf_cal")
+_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS, "sigma_px", "conf_cal", "skipped", "cpu_ms")
 _OPTIONAL[Target] = (*_INTRINSICS, "sigma_px")
 # The schema version that introduced each later field (SCHEMA_HISTORY), and each later Event kind.
 _BENCHMARK = ("pad_style", "twin_pad", "occlusion", "frame_drop", "camera_latency_ms")
-_SINCE: dict[type, dict[str, int]] = {Detections: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4, "conf_cal": 5},
+_SINCE: dict[type, dict[str, int]] = {Detections: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4, "conf_cal": 5,
+                                                   "skipped": 6, "cpu_ms": 6},
                                       Target: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4},
                                       ResetRequest: {k: 3 for k in _BENCHMARK}}
-_TYPE_SINCE = {Truth: 3, PadPrior: 3}  # message types added after version 1
+_TYPE_SINCE = {Truth: 3, PadPrior: 3, Schedule: 6}  # message types added after version 1
 _KIND_SINCE = {**{k: 2 for k in ("source_end", "source_lost", "source_back", "link_lost", "link_back")},
                "decoy_landing": 3}
 _DEFAULTS = {cls: {f.name: f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default

@@ -70,6 +70,8 @@ class TrialResult:
     phases: list = field(default_factory=list)  # [t, phase] on each change
     events: list = field(default_factory=list)
     diagnosis: dict = field(default_factory=dict)  # experiments.landing.diagnosis.summarize of the frames
+    expert_cpu_s: dict = field(default_factory=dict)  # expert -> CPU seconds its detections took (Detections.cpu_ms)
+    expert_skipped: dict = field(default_factory=dict)  # expert -> frames it skipped by fusion's schedule
 
 
 class _Recorder:
@@ -91,6 +93,8 @@ class _Recorder:
         self.boxes: dict[int, dict[str, list]] = {}
         self.chosen: dict[int, list] = {}
         self.chosen_expert: dict[int, str] = {}
+        self.cpu_ms: dict[str, float] = {}
+        self.skipped: dict[str, int] = {}
 
     def _after_end(self, seq: int) -> bool:
         end = self.result_event
@@ -107,6 +111,8 @@ class _Recorder:
             with self.lock:
                 if not self._after_end(det.seq):
                     self.boxes.setdefault(det.seq, {})[det.expert] = diagnosis.box_rows(det)
+                    self.cpu_ms[det.expert] = self.cpu_ms.get(det.expert, 0.0) + det.cpu_ms
+                    self.skipped[det.expert] = self.skipped.get(det.expert, 0) + det.skipped
 
     def diagnosis(self) -> dict:
         """Each frame's verdict against the sim's truth (experiments.landing.diagnosis)."""
@@ -348,7 +354,9 @@ class LandingRunner:
         res = TrialResult(trial=req.trial, model=self.model.name, start=[req.x, req.y, req.z, req.yaw],
                           wall_time_s=round(time.monotonic() - t0, 2), track=rec.r_track, phases=rec.r_phases,
                           events=rec.r_events, selections=rec.selections, frames=len(rec.r_track),
-                          diagnosis=rec.diagnosis())
+                          diagnosis=rec.diagnosis(),
+                          expert_cpu_s={e: round(ms / 1000.0, 3) for e, ms in sorted(rec.cpu_ms.items())},
+                          expert_skipped=dict(sorted(rec.skipped.items())))
         ev = rec.result_event
         if finished and ev is not None:
             res.outcome, res.reason, res.sim_time_s = ev.kind, ev.reason, round(ev.t, 2)

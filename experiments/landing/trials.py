@@ -51,7 +51,7 @@ from common.argtypes import (floats, int_range, interval, join_negative_values, 
                              non_negative_int, number, positive_int, unit_interval)
 from experiments.training.make_dataset import SPLIT_SEEDS, TRIAL_SEEDS_END
 from experiments.landing.runner import MODELS, LandingRunner, ModelConfig, result_dict
-from services.fusion.core import SMOOTHINGS
+from services.fusion.core import SCHEDULES, SMOOTHINGS
 from services.fusion.gates import GATES
 from world.scene import HELD_OUT_STYLES, PAD_STYLES
 
@@ -177,7 +177,7 @@ def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, r
     def worker(w: int) -> None:
         try:
             with LandingRunner(model, namespace=f"{a.namespace}/{slug(model.name)}/w{w}", log_path=out / "services.log",
-                               router_port=router_port) as runner:
+                               router_port=router_port, extra_env=schedule_env(a)) as runner:
                 while not failed.is_set():
                     try:
                         s = todo.get_nowait()
@@ -203,6 +203,11 @@ def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, r
         t.join()
     if errors:
         raise errors[0]
+
+
+def schedule_env(a) -> dict[str, str]:
+    """Fusion's expert schedule for every model (``--schedule``; both = the paper, fusion's default)."""
+    return {"FUSION_SCHEDULE": a.schedule} if a.schedule != "both" else {}
 
 
 def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) -> dict:
@@ -237,7 +242,8 @@ def config_of(a, models) -> dict:
 def world_options(a) -> dict:
     """The benchmark's world options that differ from the plain world (none: the paper's run.json as it was)."""
     given = {"pad_style": a.pad_style, "twin_pad": a.twin_pad, "occlusion": a.occlusion, "frame_drop": a.frame_drop,
-             "camera_latency_ms": a.camera_latency_ms, "pad_prior_sigma_m": a.pad_prior_sigma_m}
+             "camera_latency_ms": a.camera_latency_ms, "pad_prior_sigma_m": a.pad_prior_sigma_m,
+             "schedule": a.schedule if a.schedule != "both" else None}
     return {k: v for k, v in given.items() if v not in ("", False, None, 0.0)}
 
 
@@ -354,6 +360,10 @@ def parse_args(argv=None):
     p.add_argument("--pad-prior-sigma-m", type=number("--pad-prior-sigma-m", float, 0.0, 100.0), default=0.0,
                    metavar="S", help="the mission's prior of the pad (for the prior gate): its true position plus an "
                                      "error drawn per trial and axis from N(0, S), m; 0 = no prior sent")
+    p.add_argument("--schedule", choices=SCHEDULES, default="both",
+                   help="fusion's expert schedule for every model: both (every expert on every frame, the paper) or "
+                        "gated (only the expert in use while the pad is deep in its regime; rows count each "
+                        "expert's CPU seconds)")
     p.add_argument("--clock", choices=CLOCKS, default="lockstep",
                    help="lockstep: the sim waits for each frame's command (results do not depend on the host); "
                         "realtime: wall-clock rate, latency enters the results")

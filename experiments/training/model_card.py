@@ -75,7 +75,32 @@ def expert_section(name: str, path: Path) -> list[str]:
     if last_val:
         lines.append(f"- last validation (`{meta.get('val')}`): mAP50 {last_val['map50']:.3f}, "
                      f"mAP50-95 {last_val['map50_95']:.3f}")
-    return lines + exported_lines(path) + [""]
+    return lines + calibration_lines(name, meta) + exported_lines(path) + [""]
+
+
+def calibration_lines(name: str, meta: dict, report_dir: Path = Path("docs/results/calibration")) -> list[str]:
+    """The confidence calibration stored in the file (experiments.calibrate), with its numbers by box size."""
+    cal = meta.get("calibration")
+    if not cal:
+        return ["- confidence: uncalibrated (no fit in the file; the experts publish no conf_cal)"]
+    lines = [f"- confidence calibrated (Platt scaling per box-size bin, fit on validation scenes {cal.get('fit_seed')}+):"
+             f" ECE on held-out validation frames ({cal.get('held_seed')}+) {cal.get('ece_before')} -> "
+             f"{cal.get('ece_after')}; the DFL centre sigma against the real centre error: Spearman "
+             f"{cal.get('spearman_sigma')}, RMS error per axis = {cal.get('sigma_scale')} x sigma "
+             f"(reliability diagram and sigma plot: `{report_dir}/{name}_reliability.png`)"]
+    report = report_dir / f"{name}.json"
+    if report.is_file():
+        rep = json.loads(report.read_text())
+        lines += ["", "  | box side, px | held-out boxes | share correct | mean conf | mean conf_cal | a | b |",
+                  "  |---|---|---|---|---|---|---|"]
+        lines += [f"  | {b['side_px']} | {b['n']} | {_num(b['precision'])} | {_num(b['mean_conf'])} | "
+                  f"{_num(b['mean_conf_cal'])} | {b['a']} | {b['b']} |" for b in rep["by_size"]]
+        lines.append("")
+    return lines
+
+
+def _num(x) -> str:
+    return "-" if x is None else f"{x:.3f}"
 
 
 def exported_lines(path: Path) -> list[str]:

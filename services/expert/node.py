@@ -12,6 +12,12 @@ A slow detector must never work on stale images: the subscriber keeps only
 the newest frame (a ring of one), and frames it overwrote are counted; a
 frame not newer than the last one processed (same trial, seq not higher) is
 skipped, counted and logged once. At exit one line of counts is logged.
+
+With fusion's ``--schedule gated``, ``{ns}/fusion/schedule`` says which experts
+run on the next frame; an expert not asked answers that frame at once with an
+empty ``skipped`` Detections (so fusion never waits for it), except on the
+schedule's probe frames. No schedule, one older than the previous frame, or
+fusion's liveliness token gone: it runs on every frame.
 """
 from __future__ import annotations
 
@@ -22,7 +28,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from common.messages import Detections, Frame, MessageError
+from common.messages import Detections, Frame, MessageError, Schedule
 
 # A JPEG of a few kB may claim up to 65535x65535 px, and OpenCV decodes all of
 # it before Frame.image can compare the size (30000x30000: 5 GB and 30 s).
@@ -31,6 +37,7 @@ from common.messages import Detections, Frame, MessageError
 os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(Frame.MAX_SIDE ** 2))
 
 import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
 
 from common import session as zs  # noqa: E402
 from common import params  # noqa: E402
@@ -73,14 +80,35 @@ class ExpertCore:
                                f"processed, seq {self.gate.last_seq}")
         return False
 
+    def skips(self, frame: Frame, schedule: Schedule | None, fusion_alive: bool) -> bool:
+        """Whether fusion's ``schedule`` lets this expert skip ``frame``: only a schedule of the frame's trial,
+        made for this frame or the one before, that does not ask for this expert (nor probes this seq), while
+        fusion is alive. Anything else (no schedule, an older one, fusion gone) runs: a dead fusion or a lost
+        message never starves the experts."""
+        if schedule is None or not fusion_alive or schedule.trial != frame.trial:
+            return False
+        if not 0 <= frame.seq - schedule.seq <= 1:
+            return False
+        return not schedule.asks(self.name, frame.seq)
+
+    def skipped(self, frame: Frame, received_ns: int = 0) -> Detections:
+        """The answer to a skipped frame: no boxes, ``skipped`` set (fusion pairs it and does not wait)."""
+        self.gate.follow(frame.trial)
+        self.gate.accept(frame.seq)
+        self.counts["by_schedule"] += 1
+        return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, skipped=True,
+                          input_size=int(self.detector.input_size), frame_stamp_ns=frame.stamp_ns,
+                          received_ns=received_ns, fx=frame.fx, fy=frame.fy, cx=frame.cx, cy=frame.cy)
+
     def update(self, frame: Frame, key: str = "frame", received_ns: int = 0) -> Detections:
         """Detect on ``frame`` (raises MessageError for a JPEG that does not decode).
         ``received_ns``: wall clock when the frame arrived (0 = unknown), passed on
         with the frame's stamp so that transport is measured where frames are used."""
         img = frame.image(key)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         boxes = np.asarray(self.detector.detect(img, with_sigma=True), dtype=np.float64)
         ms = (time.perf_counter() - t0) * 1000.0
+        cpu_ms = (time.thread_time() - c0) * 1000.0  # one intra-op thread: the runtime computes on this one
         rows = boxes.reshape(len(boxes), -1) if boxes.size else np.zeros((0, 6))
         rows[:, 4] = np.clip(rows[:, 4], 0.0, 1.0)
         sigma = [round(s, 3) for s in rows[:, 5].tolist()] if rows.shape[1] > 5 else []
@@ -89,7 +117,7 @@ class ExpertCore:
         self.gate.follow(frame.trial)
         self.gate.accept(frame.seq)
         return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows[:, :5].tolist(),
-                          sigma_px=sigma, conf_cal=conf_cal,
+                          sigma_px=sigma, conf_cal=conf_cal, cpu_ms=cpu_ms,
                           inference_ms=ms, input_size=int(self.detector.input_size),
                           frame_stamp_ns=frame.stamp_ns, received_ns=received_ns,
                           fx=frame.fx, fy=frame.fy, cx=frame.cx, cy=frame.cy)
@@ -107,6 +135,22 @@ class ExpertNode:
         self.sub = session.declare_subscriber(self.frame_key, self._receive)
         self.token = session.liveliness().declare_token(keys.alive(f"{core.name}_expert"))
         self.processed = 0
+        # Fusion's schedule (--schedule gated): the newest one, and whether fusion is alive to stand by it.
+        self.schedule: Schedule | None = None
+        self.fusion_alive = False
+        self._fusion_key = keys.alive("fusion")
+        self.schedule_sub = session.declare_subscriber(keys.schedule, self._on_schedule)
+        self.fusion_sub = session.liveliness().declare_subscriber(self._fusion_key, self._on_fusion, history=True)
+
+    def _on_schedule(self, sample) -> None:
+        sched = self.inbox.decode(Schedule, payload_bytes(sample), str(sample.key_expr))
+        if sched is not None:
+            self.schedule = sched  # one reference swap: the worker reads whichever it finds
+
+    def _on_fusion(self, sample) -> None:
+        self.fusion_alive = sample.kind == zenoh.SampleKind.PUT
+        if not self.fusion_alive:
+            self.schedule = None  # fusion gone: run every frame
 
     def _receive(self, sample) -> None:
         payload = payload_bytes(sample)
@@ -120,6 +164,9 @@ class ExpertNode:
             received_ns, payload = item
             frame = self.inbox.decode(Frame, payload, self.frame_key)
             if frame is None or not self.core.admit(frame):
+                continue
+            if self.core.skips(frame, self.schedule, self.fusion_alive):
+                self.pub.put(self.core.skipped(frame, received_ns).encode())
                 continue
             try:
                 det = self.core.update(frame, self.frame_key, received_ns)

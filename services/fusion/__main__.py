@@ -8,7 +8,7 @@
 Subscribes ``{ns}/expert/{far,near}/detections`` and ``{ns}/sim/event``
 (with ``--gate prior`` also ``{ns}/sim/state`` and ``{ns}/mission/pad_prior``;
 with the harness-only ``--gate oracle`` ``{ns}/sim/truth``),
-publishes ``{ns}/fusion/target``, holds the liveliness token
+publishes ``{ns}/fusion/target`` (with ``--schedule gated`` also ``{ns}/fusion/schedule``), holds the liveliness token
 ``{ns}/alive/fusion`` and watches ``{ns}/alive/{far,near}_expert`` so that a
 frame never waits for an expert that is gone. The logic is
 :class:`services.fusion.core.Fusion`; this file only wires it to Zenoh.
@@ -95,6 +95,7 @@ class FusionService:
         self._liveliness_known = False
         self._expert_of = {keys.alive(f"{e}_expert"): e for e in EXPERTS}
         self._pub = session.declare_publisher(keys.target)
+        self._schedule_pub = session.declare_publisher(keys.schedule) if cfg.schedule == "gated" else None
         self._token = session.liveliness().declare_token(keys.alive("fusion"))
         self._subs = [session.declare_subscriber(keys.detections(e), self._on_detections) for e in EXPERTS]
         self._subs.append(session.declare_subscriber(keys.event, self._feed(Event, self.core.on_event)))
@@ -162,6 +163,11 @@ class FusionService:
 
     def _publish(self, targets: list[Target]) -> None:
         for t in targets:
+            # The schedule first: in lock-step it must reach the experts before the frame this Target lets the
+            # sim render (the controller commands on the Target, then the sim steps).
+            sched = self.core.schedule_after(t) if self._schedule_pub is not None else None
+            if sched is not None:
+                self._schedule_pub.put(sched.encode())
             self._pub.put(t.encode())
             self.published += 1
 

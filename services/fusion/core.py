@@ -17,6 +17,14 @@ valid or not (the lock-step simulator waits for the command of every frame):
    default.
 3. **smooth**: moving average of the last N chosen boxes (paper: N = 5),
    a constant-velocity Kalman smoother, or none.
+4. **schedule** (``schedule = gated``, beyond the paper: the paper runs both
+   experts on every frame and its gate then throws one away): after each
+   Target, which experts should run on the next frame (:meth:`Fusion.schedule_after`):
+   the far expert alone while it is in use and its box is small (side under
+   ``schedule_far_below_px``), the near expert alone while it is in use and
+   its box is large (over ``schedule_near_above_px``), else both. The experts
+   answer a skipped frame with an empty ``skipped`` Detections, so pairing never
+   waits for them.
 
 State (pending frames, smoothing window, track, last seq) resets on a trial's
 reset Event and when detections of a new trial id arrive; late detections of
@@ -25,6 +33,7 @@ a trial already left behind are ignored (counted as ``old_trial``).
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Iterable
@@ -33,7 +42,7 @@ import numpy as np
 
 from common.keys import EXPERTS
 from common.geometry import pixel_of
-from common.messages import Detections, Event, PadPrior, Target, Truth, VehicleState
+from common.messages import Detections, Event, PadPrior, Schedule, Target, Truth, VehicleState
 from common.params import check, nested, param
 from common.trial_gate import TrialGate
 from services.fusion.learned import GateModel
@@ -46,6 +55,7 @@ MODES = ("dual", "near", "far")
 TRUTH_KEPT = 64  # frames of truth (or poses) the oracle (prior) gate holds while their detections are on the way
 PRIORS_KEPT = 16  # trials' priors kept (a trial's arrives before its reset)
 SMOOTHINGS = ("ma5", "kalman", "none")
+SCHEDULES = ("both", "gated")
 
 
 @dataclass(frozen=True)
@@ -92,6 +102,16 @@ class FusionConfig:
     track: TrackParams = nested(TrackParams, "track")
     # Uncertainty gate (gate = "uncertainty"): what counts as a pad, and as agreement.
     uncertainty: UncertaintyParams = nested(UncertaintyParams, "uncertainty")
+    # Compute-aware scheduling: which experts run on the next frame.
+    schedule: str = param("both", "both: every expert on every frame (the paper); gated: publish {ns}/fusion/schedule "
+                                  "asking only for the expert in use while the pad is deep inside its regime",
+                          choices=SCHEDULES)
+    schedule_far_below_px: float = param(40.0, "gated: the far expert alone while its chosen box's side "
+                                               "sqrt(w h) is under this (the pad small: high up)", "px", above=0.0)
+    schedule_near_above_px: float = param(60.0, "gated: the near expert alone while its chosen box's side is over "
+                                                "this (the pad large: low down)", "px", above=0.0)
+    schedule_probe_every: int = param(5, "gated: every expert runs on each N-th frame (seq % N == 0) all the same, "
+                                         "so a skipped expert is never blind for long", "frames", lo=1, hi=1000)
     # Learned gate (gate = "learned"): the model file.
     learned_model: str = param("weights/gate.json", "the learned gate's model (gate=learned), from python -m "
                                                     "experiments.train_gate")
@@ -353,6 +373,8 @@ class Fusion:
             self._count_once("duplicate", f"second detections of {det.expert} for seq {det.seq} ignored")
             return []
         p.dets[det.expert] = det
+        if det.skipped:
+            self.counts[f"skipped_{det.expert}"] += 1
         if self.expected <= p.dets.keys():
             return self._decide_through(det.seq, now_s)
         return []
@@ -395,7 +417,7 @@ class Fusion:
         every: list[Candidate] = []
         for e in self.cfg.experts:
             det = p.dets.get(e)
-            if det is None or not det.boxes:
+            if det is None or not det.boxes:  # a skipped frame (fusion's schedule) has none either
                 continue
             sigmas = det.sigma_px or [0.0] * len(det.boxes)
             cal = det.conf_cal or [-1.0] * len(det.boxes)
@@ -461,6 +483,23 @@ class Fusion:
         target.valid = True
         return target
 
+    def schedule_after(self, target: Target) -> Schedule | None:
+        """With ``schedule = gated`` in dual mode, which experts should run on the frame after ``target``'s: the
+        expert in use alone while the pad's box is deep inside its regime (module docstring), else both."""
+        cfg = self.cfg
+        if cfg.schedule != "gated" or cfg.mode != "dual":
+            return None
+        run = list(EXPERTS)
+        if target.valid and len(target.box) == 4:
+            side = math.sqrt(max(target.box[2], 0.0) * max(target.box[3], 0.0))
+            if target.expert == "far" and side < cfg.schedule_far_below_px:
+                run = ["far"]
+            elif target.expert == "near" and side > cfg.schedule_near_above_px:
+                run = ["near"]
+        self.counts[f"scheduled_{'both' if len(run) > 1 else run[0]}"] += 1
+        return Schedule(seq=target.seq + 1, t=target.t, trial=target.trial, run=run,
+                        probe_every=cfg.schedule_probe_every)
+
     def _miss(self) -> None:
         """A frame without a chosen box; a long run of them clears the smoother."""
         self._misses += 1
@@ -473,6 +512,9 @@ class Fusion:
         extra = ""
         if self._tracked is not None:
             extra = f" track_rejected={self._tracked.rejected} track_drops={self._tracked.drops}"
+        if self.cfg.schedule == "gated":
+            extra += "".join(f" {k}={c[k]}" for k in ("scheduled_far", "scheduled_near", "scheduled_both",
+                                                      "skipped_far", "skipped_near"))
         return (f"frames={c['frames']} valid={c['valid']} far={c['chose_far']} near={c['chose_near']} "
                 f"switches={c['switches']} deadline={c['deadline']} overtaken={c['overtaken']} "
                 f"stale={c['stale']} duplicate={c['duplicate']} old_trial={c['old_trial']} "

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from common.keys import Keys
 from common.messages import (_OPTIONAL, MAX_BOXES, SCHEMA_HISTORY, SCHEMA_VERSION, Detections, Event, Frame, Message,
-                             MessageError, ResetReply, ResetRequest, Target, VehicleState, VelocityCommand)
+                             MessageError, ResetReply, ResetRequest, Schedule, Target, VehicleState, VelocityCommand)
 
 EXAMPLES = 400  # per property: enough to hit every field and mutation many times
 PROPERTY = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -67,6 +67,7 @@ SAMPLES: dict[type, Message] = {
                                wind_mps=3.0, wind_dir_deg=45.0, gust_mps=0.5, weather="dusk",
                                camera_hz=10.0, time_limit_s=120.0),
     ResetReply: ResetReply(**_header(seq=0), ok=True, error=""),
+    Schedule: Schedule(**_header(), run=["far"], probe_every=5),
 }
 CLASSES = list(SAMPLES)
 
@@ -108,7 +109,7 @@ def test_encode_fills_version_and_wall_clock_stamp():
 
 
 def test_the_version_says_which_optional_fields_a_payload_carries():
-    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 5
+    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 6
     old = _wire(Detections(seq=1, expert="far", frame_stamp_ns=5))
     assert old["v"] == 1 and "fx" not in old and old["frame_stamp_ns"] == 5  # readable by version-1 code
     new = _wire(Detections(seq=1, expert="far", fx=224.0, fy=224.0, cx=224.0, cy=224.0))
@@ -127,6 +128,8 @@ def test_the_version_says_which_optional_fields_a_payload_carries():
     del cal["conf_cal"]
     cal["v"] = 4  # a version-4 payload (no calibration) still decodes
     assert Detections.decode(msgpack.packb(cal), "k").conf_cal == []
+    assert _wire(Detections(seq=1, expert="near", skipped=True))["v"] == 6
+    assert _wire(Detections(seq=1, expert="near", cpu_ms=3.5))["v"] == 6
 
 
 @pytest.mark.parametrize("conf_cal, why", [([0.5, 0.5], "2 values for 1 boxes"),
@@ -284,6 +287,7 @@ _WRONG_TYPE = {
     str: [1, 1.5, None, b"abc", ["a"], True],
     bytes: ["abc", 1, None, [1, 2], True],
     list[float]: [1.0, "abc", {"a": 1.0}, ["x"], [None], [True], [[1.0]]],
+    list[str]: [1.0, "far", {"a": 1.0}, [1], [None], [True], [["far"]], ["far"] * 17],
     list[list[float]]: [1.0, "x", [1.0], [["a", 1, 2, 3, 0.5]], {"a": 1.0}, [None]],
     dict[str, float]: [1.0, [1.0], {"a": "x"}, {"a": None}, {b"k": 1.0}, {"a": True}],
 }
@@ -455,6 +459,27 @@ def test_truth_is_a_schema_3_message_and_refuses_older_payloads():
         Truth.decode(msgpack.packb(old), "k")
     with pytest.raises(MessageError, match="Truth.pad_box"):
         Truth.decode(Truth(pad_box=[1.0, 2.0]).encode(), "k")
+
+
+def test_the_schedule_is_a_schema_6_message_with_its_probe():
+    from common.messages import Schedule
+
+    s = Schedule(seq=10, trial="x", run=["near"], probe_every=5, stamp_ns=7)
+    back = Schedule.decode(s.encode(), "k")
+    assert back == s and back.v == 6
+    assert s.asks("near", 11) and not s.asks("far", 11) and s.asks("far", 10)  # 10 % 5 == 0: the probe
+    for bad, why in ((["near", "near"], "distinct"), (["mid"], "distinct experts")):
+        with pytest.raises(MessageError, match=f"Schedule.run: .* must be {why}"):
+            Schedule.decode(Schedule(run=bad).encode(), "k")
+    with pytest.raises(MessageError, match="Schedule.probe_every"):
+        Schedule.decode(Schedule(probe_every=0).encode(), "k")
+
+
+def test_a_skipped_frame_has_no_boxes_and_cpu_time_is_bounded():
+    with pytest.raises(MessageError, match="skipped frame has no boxes"):
+        Detections.decode(Detections(expert="far", skipped=True, boxes=[[1, 2, 3, 4, 0.5]]).encode(), "k")
+    with pytest.raises(MessageError, match="cpu_ms"):
+        Detections.decode(Detections(expert="far", cpu_ms=-1.0).encode(), "k")
 
 
 @pytest.mark.parametrize("kwargs, phrase", [

@@ -67,6 +67,18 @@ def test_the_recorder_diagnoses_each_frame_against_the_sims_truth():
     rec.on_truth(Truth(seq=9, trial="other", pad_box=pad))  # another trial's: not this one's
     d = rec.diagnosis()
     assert d["frames"] == "hwo" and d["gate"]["frames"] == 2 and d["gate"]["agreement"] == 0.5
-    assert d["per_frame"][0] == [0, pad, "near", [226.0, 222.0, 38.0, 38.0], [[60.0, 60.0, 20.0, 20.0, 0.9]],
-                                 [[226.0, 222.0, 38.0, 38.0, 0.6]]]
+    # each box with its sigma (0: not sent) and calibrated confidence (-1: not sent)
+    assert d["per_frame"][0] == [0, pad, "near", [226.0, 222.0, 38.0, 38.0], [[60.0, 60.0, 20.0, 20.0, 0.9, 0.0, -1.0]],
+                                 [[226.0, 222.0, 38.0, 38.0, 0.6, 0.0, -1.0]]]
     assert d["experts"] == ["far", "near"] and d["per_frame"][2][2] == "none"
+
+
+def test_the_recorder_sums_each_experts_cpu_time_and_skipped_frames():
+    from common.messages import Detections
+
+    rec = _Recorder("t")
+    rec.on_detections(Detections(seq=0, trial="t", expert="far", cpu_ms=40.0))
+    rec.on_detections(Detections(seq=1, trial="t", expert="far", cpu_ms=42.5))
+    rec.on_detections(Detections(seq=1, trial="t", expert="near", skipped=True))
+    rec.on_detections(Detections(seq=1, trial="u", expert="near", cpu_ms=99.0))  # another trial's
+    assert rec.cpu_ms == {"far": 82.5, "near": 0.0} and rec.skipped == {"far": 0, "near": 1}

@@ -17,7 +17,7 @@ import pytest
 
 from common.keys import Keys
 from common.launch import free_port
-from common.messages import (Detections, Event, Frame, ResetReply, ResetRequest, Target, VehicleState,
+from common.messages import (Detections, Event, Frame, ResetReply, ResetRequest, Schedule, Target, VehicleState,
                              VelocityCommand)
 from common.session import make_config, open_session
 from services.controller.__main__ import ControllerService
@@ -181,3 +181,34 @@ def test_sim_shell_answers_a_reset_and_steps_in_lock_step(peers):
         worker.join(5)
         frames.sub.undeclare()
         events.sub.undeclare()
+
+
+def test_expert_shell_follows_a_live_fusions_schedule_and_drops_a_bad_one(peers):
+    a, b = peers
+    node = ExpertNode(a, KEYS, ExpertCore("near", _Detector()), "camera")
+    stop = threading.Event()
+    worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    worker.start()
+    dets = Inbox(b, KEYS.detections("near"), Detections)
+    token = b.liveliness().declare_token(KEYS.alive("fusion"))
+    try:
+        assert _eventually(lambda: node.fusion_alive)
+        img = np.zeros((48, 64, 3), np.uint8)
+        img[30, 10] = 255
+        _put_when_matched(b, KEYS.schedule, [b"\x93garbage", Schedule(seq=1, trial="g", run=["far"]).encode()])
+        assert _eventually(lambda: node.schedule is not None and node.inbox.dropped == 1)
+        _put_when_matched(b, KEYS.camera_frame, [Frame.from_image(img, seq=1, t=0.1, trial="g").encode()])
+        assert dets.wait(1)[0].skipped and dets.items[0].boxes == []  # not asked for frame 1
+        _put_when_matched(b, KEYS.schedule, [Schedule(seq=2, trial="g", run=["near"]).encode()])
+        assert _eventually(lambda: node.schedule.seq == 2)
+        _put_when_matched(b, KEYS.camera_frame, [Frame.from_image(img, seq=2, t=0.2, trial="g").encode()])
+        got = dets.wait(2)
+        assert not got[1].skipped and got[1].boxes[0][:2] == [10.0, 30.0] and got[1].cpu_ms >= 0.0
+        token.undeclare()  # fusion gone: the old schedule is void, every frame runs
+        assert _eventually(lambda: not node.fusion_alive and node.schedule is None)
+        _put_when_matched(b, KEYS.camera_frame, [Frame.from_image(img, seq=3, t=0.3, trial="g").encode()])
+        assert not dets.wait(3)[2].skipped
+    finally:
+        stop.set()
+        worker.join(2)
+        dets.sub.undeclare()

@@ -138,11 +138,20 @@ def test_without_world_options_the_run_record_is_the_papers():
     assert config_of(b, b.models_cfg)["twin_pad"] is True and config_of(b, b.models_cfg)["frame_drop"] == 0.5
 
 
+def test_the_gated_schedule_reaches_every_stack_and_the_run_record():
+    from experiments.landing.trials import config_of, parse_args, schedule_env
+
+    a = parse_args([])
+    assert schedule_env(a) == {} and "schedule" not in config_of(a, a.models_cfg)  # the paper: fusion's default
+    g = parse_args(["--schedule", "gated"])
+    assert schedule_env(g) == {"FUSION_SCHEDULE": "gated"} and config_of(g, g.models_cfg)["schedule"] == "gated"
+
+
 @pytest.mark.parametrize("argv, option", [
     (["--occlusion", "0.6"], "--occlusion"), (["--occlusion", "0.3,0.1"], "--occlusion"),
     (["--frame-drop", "1.5"], "--frame-drop"), (["--frame-drop", "nan"], "--frame-drop"),
     (["--camera-latency-ms", "-5"], "--camera-latency-ms"), (["--camera-hz", "0"], "--camera-hz"),
-    (["--clock", "fast"], "--clock"), (["--pad-style", "star"], "--pad-style"),
+    (["--clock", "fast"], "--clock"), (["--pad-style", "star"], "--pad-style"), (["--schedule", "some"], "--schedule"),
 ])
 def test_bad_world_options_are_one_line_naming_the_option(argv, option, capsys):
     from experiments.landing.trials import parse_args
