@@ -25,6 +25,7 @@ import json
 import logging
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -36,6 +37,8 @@ from experiments.landing import trials
 from experiments.landing.suite import Scenario, Suite, SuiteError, load_suite
 
 log = logging.getLogger("benchmark")
+
+SESSION_WRITE_S = 30.0  # how often run.json's entry of this session is brought up to date while a scenario flies
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -146,23 +149,55 @@ def write_outputs(a, record: dict) -> dict:
     return res
 
 
+class SessionClock:
+    """Keeps this session's entry of ``OUT/run.json`` (wall time, trials flown) current: written after every
+    scenario and every ``every_s`` s while one flies, so a session ended by ``kill -9`` is still on record."""
+
+    def __init__(self, a, record: dict, every_s: float = SESSION_WRITE_S):
+        self.a, self.record, self.every_s = a, record, every_s
+        self.t0 = time.monotonic()
+        self.before = sum(len(scenario_rows(a, sc)) for sc in a.plan)
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._loop, name="session-clock", daemon=True)
+
+    def write(self) -> None:
+        with self.lock:
+            session = self.record["sessions"][-1]
+            session["wall_time_s"] = round(time.monotonic() - self.t0, 1)
+            session["trials_flown"] = sum(len(scenario_rows(self.a, s)) for s in self.a.plan) - self.before
+            path = self.a.out / "run.json"
+            tmp = path.with_name("run.json.tmp")
+            tmp.write_text(json.dumps(self.record, indent=1) + "\n")
+            tmp.replace(path)  # atomic: a kill mid-write never leaves half a run.json
+
+    def _loop(self) -> None:
+        while not self.stop.wait(self.every_s):
+            self.write()
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join()
+        self.write()
+
+
 def main(a) -> dict:
     record = open_run(a)
-    session = record["sessions"][-1]
-    t0 = time.monotonic()
-    before = sum(len(scenario_rows(a, sc)) for sc in a.plan)
-    total = sum(sc.trials * len(sc.models) for sc in a.plan)
-    log.info("%d scenarios, %d landings (%d done)", len(a.plan), total, before)
     res = {}
-    for sc in tqdm(a.plan, desc="scenarios", unit="scenario"):
-        sc_out = a.out / "scenarios" / sc.name
-        if len(scenario_rows(a, sc)) < sc.trials * len(sc.models):
-            tqdm.write(f"scenario {sc.name}: {sc.trials} trials x {', '.join(sc.models)}")
-            trials.main(trials.parse_args(scenario_argv(sc, sc_out, a.parallel)))
-        session["wall_time_s"] = round(time.monotonic() - t0, 1)
-        session["trials_flown"] = sum(len(scenario_rows(a, s)) for s in a.plan) - before
-        (a.out / "run.json").write_text(json.dumps(record, indent=1) + "\n")
-        res = write_outputs(a, record)
+    with SessionClock(a, record) as clock:
+        total = sum(sc.trials * len(sc.models) for sc in a.plan)
+        log.info("%d scenarios, %d landings (%d done)", len(a.plan), total, clock.before)
+        for sc in tqdm(a.plan, desc="scenarios", unit="scenario"):
+            sc_out = a.out / "scenarios" / sc.name
+            if len(scenario_rows(a, sc)) < sc.trials * len(sc.models):
+                tqdm.write(f"scenario {sc.name}: {sc.trials} trials x {', '.join(sc.models)}")
+                trials.main(trials.parse_args(scenario_argv(sc, sc_out, a.parallel)))
+            clock.write()
+            res = write_outputs(a, record)
     print(f"results: {a.out / 'results.json'}\nreport: {a.out / 'report.md'}")
     return res
 

@@ -3,6 +3,7 @@ experiments.analysis.benchmark_report); tests/live/test_benchmark.py flies it.""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -68,6 +69,24 @@ def test_the_run_record_refuses_another_plan_and_keeps_the_sessions(tmp_path, mo
     other = benchmark.parse_args(["--suite", str(path), "--out", str(out), "--resume", "--trials", "2"])
     with pytest.raises(SystemExit, match="scenario night"):
         benchmark.open_run(other)
+
+
+def test_the_session_entry_is_kept_current_while_a_scenario_flies(tmp_path, monkeypatch):
+    monkeypatch.setattr(benchmark, "_commit", lambda: "c0ffee")
+    out = tmp_path / "o"
+    a = benchmark.parse_args(["--suite", str(write_suite(tmp_path)), "--out", str(out)])
+    record = benchmark.open_run(a)
+    nominal = out / "scenarios" / "nominal"
+    nominal.mkdir(parents=True)
+    with benchmark.SessionClock(a, record, every_s=0.05):
+        (nominal / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows("dual", ["touchdown"] * 3,
+                                                                                          [0.1] * 3)))
+        deadline = time.monotonic() + 10
+        while json.loads((out / "run.json").read_text())["sessions"][-1]["trials_flown"] < 3:
+            assert time.monotonic() < deadline, "run.json not brought up to date while the scenario flies"
+            time.sleep(0.02)
+    session = json.loads((out / "run.json").read_text())["sessions"][-1]
+    assert session["trials_flown"] == 3 and session["wall_time_s"] > 0
 
 
 def rows(model, outcomes, errors):
