@@ -1,10 +1,12 @@
 """Latency of the loop in real time, from real-time landings.
 
     python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K] [--pin-experts [split|shared]]
-                            [--record DIR]
+                            [--camera-hz H] [--schedule both|gated] [--record DIR] [--floor-frames N]
 
 Runs the dual stack (router and service processes from compose.yaml) with
-the sim in real-time mode (wall-clock pacing, 10 Hz camera) and one landing
+the sim in real-time mode (wall-clock pacing, ``--camera-hz`` camera, default
+10 Hz; fusion decides a frame about one frame period after its first
+detections; ``--schedule gated``: fusion's compute-aware expert schedule) and one landing
 (or, with ``--paper-starts K``, the first K starts of the paper's protocol as
 ``make run`` draws them, one after another), and reports, pooled over the
 landings, p50/p95/p99 of:
@@ -17,7 +19,10 @@ landings, p50/p95/p99 of:
 - end to end: Frame published -> VelocityCommand of that frame received here;
 
 and the frames each expert never processed. All stamps are this machine's
-wall clock. The last line is ``transport_p99_ms=<n> e2e_p95_ms=<n>``. With
+wall clock. After the landings it measures the link's floor in the same run:
+bench.transport's raw frame through a router of its own with nothing else
+loading it, at the camera's rate (``--floor-frames``, 0 to leave it out). The
+last line is ``transport_p99_ms=<n> floor_p99_ms=<n> e2e_p95_ms=<n>``. With
 ``--record DIR`` every landing is flown twice, without and then with
 services.recorder recording it, each variant reported on its own, and the
 last line adds ``e2e_p95_ms_recording=<n> e2e_p95_delta_ms=<n>``.
@@ -38,11 +43,13 @@ import numpy as np
 
 from common.keys import EXPERTS
 from common.messages import Detections, Frame, MessageError, ResetRequest, Target, VehicleState, VelocityCommand
-from common.argtypes import floats, join_negative_values, positive_float, positive_int
+from common.argtypes import floats, join_negative_values, non_negative_int, positive_float, positive_int
 from experiments.runner import LandingRunner, ModelConfig
+from services.fusion.core import SCHEDULES
 
 log = logging.getLogger("bench.latency")
 
+DEADLINE_PERIODS = 0.8  # fusion decides a frame this many camera periods after its first detections
 # The paper's protocol, as experiments.trials draws it by default (pad, start box, altitudes; m).
 PAPER = {"helipad": (-80.0, 75.0), "x0": (-95.0, -65.0), "y0": (60.0, 90.0), "z0": (70.0, 80.0, 90.0, 110.0)}
 
@@ -150,13 +157,13 @@ def requests(a) -> list[ResetRequest]:
     """The landings to fly: ``--start``, or the paper's first K starts (seed 0)."""
     if not a.paper_starts:
         return [ResetRequest(trial="latency", x=a.start[0], y=a.start[1], z=a.start[2], scene_seed=a.scene_seed,
-                             mode="realtime", camera_hz=10.0, time_limit_s=a.time_limit_s)]
+                             mode="realtime", camera_hz=a.camera_hz, time_limit_s=a.time_limit_s)]
     from experiments.trials import draw_starts
 
     starts = draw_starts(max(10, a.paper_starts), 0, PAPER["x0"], PAPER["y0"], PAPER["z0"])[:a.paper_starts]
     return [ResetRequest(trial=f"latency-{s['trial']}", x=s["x"], y=s["y"], z=s["z"], yaw=s["yaw"],
                          scene_seed=a.scene_seed, helipad_x=PAPER["helipad"][0], helipad_y=PAPER["helipad"][1],
-                         mode="realtime", camera_hz=10.0, time_limit_s=a.time_limit_s) for s in starts]
+                         mode="realtime", camera_hz=a.camera_hz, time_limit_s=a.time_limit_s) for s in starts]
 
 
 def merge(reports: list[dict]) -> dict:
@@ -197,7 +204,8 @@ def main(a) -> int:
     variants = ("plain", "recorded") if a.record else ("plain",)
     reports, results = {v: [] for v in variants}, []
     # In real time a frame an expert skipped never comes: decide after ~one frame period.
-    with LandingRunner(model, namespace="bench/latency", extra_env={"FUSION_DEADLINE_S": "0.08"},
+    env = {"FUSION_DEADLINE_S": f"{DEADLINE_PERIODS / a.camera_hz:.4f}", "FUSION_SCHEDULE": a.schedule}
+    with LandingRunner(model, namespace="bench/latency", extra_env=env,
                        service_env=expert_env(a.pin_experts, a.expert_policy)) as runner:
         for req in requests(a):
             for variant in variants:  # each start flown once per variant, one after the other
@@ -222,11 +230,25 @@ def main(a) -> int:
                      if a.record else None, rep)
     t99 = reps["plain"]["rows"]["frame transport"].get("p99", float("nan"))
     e95 = {v: rep["rows"]["end to end"].get("p95", float("nan")) for v, rep in reps.items()}
-    last = f"transport_p99_ms={t99:.2f} e2e_p95_ms={e95['plain']:.2f}"
+    floor = link_floor_p99(a.floor_frames, a.camera_hz)
+    last = f"transport_p99_ms={t99:.2f} floor_p99_ms={floor:.2f} e2e_p95_ms={e95['plain']:.2f}"
     if a.record:
         last += f" e2e_p95_ms_recording={e95['recorded']:.2f} e2e_p95_delta_ms={e95['recorded'] - e95['plain']:.2f}"
     print(last)
     return 0 if landed == len(results) else 1
+
+
+def link_floor_p99(frames: int, hz: float) -> float:
+    """p99 of bench.transport's raw frame through a fresh router at ``hz``, nothing else loading it, ms (NaN
+    with ``frames`` 0): the floor the loop's transport is held against, measured in the same run."""
+    if frames <= 0:
+        return float("nan")
+    from bench.transport import measure
+
+    arrivals, lost = measure(frames, hz, "tcp", "default")
+    p99 = float(np.percentile(arrivals, 99)) if arrivals else float("nan")
+    print(f"link floor (bench.transport, tcp, {hz:g} Hz): {len(arrivals)} frames, {lost} lost, p99 {p99:.2f} ms")
+    return p99
 
 
 def print_report(title: str | None, rep: dict) -> None:
@@ -246,6 +268,11 @@ def parse_args(argv=None):
     p.add_argument("--start", type=floats(3, "--start"), default=[-72.0, 68.0, 80.0], help="start X,Y,Z, m")
     p.add_argument("--scene-seed", type=int, default=0)
     p.add_argument("--time-limit-s", type=positive_float("--time-limit-s"), default=150.0, help="per landing, s")
+    p.add_argument("--camera-hz", type=positive_float("--camera-hz"), default=10.0, help="camera rate, Hz")
+    p.add_argument("--schedule", choices=SCHEDULES, default="both",
+                   help="fusion's expert schedule: both (every expert on every frame) or gated")
+    p.add_argument("--floor-frames", type=non_negative_int("--floor-frames"), default=200,
+                   help="frames of the link-floor measurement after the landings (0: none)")
     p.add_argument("--pin-experts", nargs="?", const="split", choices=("split", "shared"), default=None,
                    help="split (the default when given): the far expert alone on the last CPU, the near expert "
                         "on the others; shared: both experts on the last CPU, the others left to the transport path")
