@@ -6,7 +6,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: run test test-fast setup clean bench
+.PHONY: run test test-fast setup clean bench weights
 
 setup: $(STAMP)
 
@@ -27,6 +27,11 @@ test: $(STAMP)
 # The unit lane only (pure cores, in-process shells; no router, no processes): about a minute.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest tests/unit -m unit
+
+# The experts from nothing (datasets, training, mining, calibration, export, evaluation, model card);
+# steps already up to date are skipped, a killed run continues: python -m experiments.pipeline --help
+weights: $(STAMP)
+	$(BIN)/python -m experiments.pipeline
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.sim

@@ -45,13 +45,12 @@ from common.keys import EXPERTS
 from common.messages import Detections, Frame, MessageError, ResetRequest, Target, VehicleState, VelocityCommand
 from common.argtypes import floats, join_negative_values, non_negative_int, positive_float, positive_int
 from experiments.runner import LandingRunner, ModelConfig
+from experiments.trials import PAPER_PROTOCOL as PAPER
 from services.fusion.core import SCHEDULES
 
 log = logging.getLogger("bench.latency")
 
 DEADLINE_PERIODS = 0.8  # fusion decides a frame this many camera periods after its first detections
-# The paper's protocol, as experiments.trials draws it by default (pad, start box, altitudes; m).
-PAPER = {"helipad": (-80.0, 75.0), "x0": (-95.0, -65.0), "y0": (60.0, 90.0), "z0": (70.0, 80.0, 90.0, 110.0)}
 
 
 class Probe:

@@ -23,9 +23,9 @@ import sys
 COMMANDS = {
     **{name: f"experiments.training.{name}" for name in
        ("make_dataset", "mine_negatives", "train_expert", "eval_detector", "coco", "live_iou", "model_card",
-        "export", "calibrate", "train_gate")},
+        "export", "calibrate", "train_gate", "pipeline")},
     **{name: f"experiments.landing.{name}" for name in
-       ("runner", "trials", "land", "replay", "main", "replay_mcap", "render_descent", "benchmark")},
+       ("runner", "trials", "land", "replay", "main", "replay_mcap", "render_descent", "benchmark", "chaos")},
     **{name: f"experiments.analysis.{name}" for name in ("stats", "report", "figures", "video", "worlds")},
 }
 

@@ -58,6 +58,8 @@ from world.scene import HELD_OUT_STYLES, PAD_STYLES
 log = logging.getLogger("trials")
 
 COMPOSE = Path(__file__).resolve().parents[2] / "compose.yaml"
+# The paper's protocol, as these trials draw it by default: pad, start box, start altitudes; m.
+PAPER_PROTOCOL = {"helipad": (-80.0, 75.0), "x0": (-95.0, -65.0), "y0": (60.0, 90.0), "z0": (70.0, 80.0, 90.0, 110.0)}
 CITY_STREAM = 1  # the random stream (beside --seed) that draws each trial's city with --scene-seeds
 OCCLUSION_STREAM = 2  # ... and each trial's covered share of the pad with --occlusion A,B
 PRIOR_STREAM = 3  # ... and each trial's error of the pad's prior with --pad-prior-sigma-m

@@ -1,6 +1,6 @@
 """Calibrate each expert's confidence, and check its DFL uncertainty, on validation frames.
 
-    python -m experiments.calibrate [--expert far|near|both] [--n-fit N] [--n-held N] [--write] [--out DIR]
+    python -m experiments.calibrate [--expert far|near|both] [--n-fit N] [--n-held N] [--write | --write-to DIR] [--out DIR]
 
 Renders frames as the experts meet them in flight (camera 3-130 m above the
 pad, log-uniform; a quarter pad-free over decoy roofs and clutter) from
@@ -141,8 +141,9 @@ def plot(name: str, report: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write_into_weights(path: Path, cal: Calibration, report: dict) -> None:
-    """Store ``cal`` (and its measured numbers) in the weights file's meta; the tensors are untouched."""
+def write_into_weights(path: Path, cal: Calibration, report: dict, target: Path | None = None) -> None:
+    """Store ``cal`` (and its measured numbers) in the meta of weights file ``path`` (or of a copy at
+    ``target``); the tensors are untouched."""
     import torch
 
     payload = torch.load(path, map_location="cpu", weights_only=True)
@@ -150,9 +151,11 @@ def write_into_weights(path: Path, cal: Calibration, report: dict) -> None:
         fit_seed=FIT_SEED, held_seed=HELD_SEED, ece_before=report["before"]["ece"],
         ece_after=report["after"]["ece"], spearman_sigma=report["sigma"].get("spearman"),
         sigma_scale=report["sigma"].get("sigma_scale"))}
-    tmp = path.with_name(path.name + ".tmp")
+    target = target or path
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(target.name + ".tmp")
     torch.save(payload, tmp)
-    tmp.replace(path)
+    tmp.replace(target)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -165,6 +168,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="what runs the network (the same boxes within 1e-3 px)")
     p.add_argument("--out", type=Path, default=Path("docs/results/calibration"))
     p.add_argument("--write", action="store_true", help="store the calibration in the weights files")
+    p.add_argument("--write-to", type=Path, default=None, metavar="DIR",
+                   help="store it in calibrated copies DIR/<expert>.pt instead (the files read stay as they are)")
     return p.parse_args(argv)
 
 
@@ -184,9 +189,10 @@ def main(argv=None) -> dict:
         rep["calibration"] = cal.to_meta()
         (a.out / f"{name}.json").write_text(json.dumps(rep, indent=1) + "\n")
         plot(name, rep, a.out / f"{name}_reliability.png")
-        if a.write:
-            write_into_weights(weights, cal, rep)
-            log.info("%s: calibration stored; re-export with python -m experiments.export --expert %s", weights, name)
+        if a.write or a.write_to:
+            target = a.write_to / f"{name}.pt" if a.write_to else weights
+            write_into_weights(weights, cal, rep, target)
+            log.info("%s: calibration stored; re-export with python -m experiments.export --expert %s", target, name)
         reports[name] = rep
         print(f"{name} ece_before={rep['before']['ece']:.4f} ece_after={rep['after']['ece']:.4f} "
               f"spearman_sigma={rep['sigma'].get('spearman')} sigma_scale={rep['sigma'].get('sigma_scale')}")

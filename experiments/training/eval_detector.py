@@ -140,7 +140,8 @@ def parse_args(argv=None):
     return a
 
 
-def main(a) -> dict:
+def main(a=None) -> dict:
+    a = a if isinstance(a, argparse.Namespace) else parse_args(a)
     items = render_test_set(a.test_seed, a.n_per_band, a.n_negative)
     metrics, curve = evaluate(a.expert, a.weights, items, a.conf)
     metrics["test_seed"] = a.test_seed

@@ -231,8 +231,12 @@ def parse_args(argv=None):
     return a
 
 
-if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    a = parse_args()
+def main(argv=None) -> None:
+    a = parse_args(argv)
     write_dataset(a.regime, a.n, a.out, a.split, a.seed, a.first_scene_seed, a.altitude_m, a.negative_fraction,
                   a.decoy_share)
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    main()

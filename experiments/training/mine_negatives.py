@@ -71,7 +71,11 @@ def parse_args(argv=None):
     return a
 
 
+def main(argv=None) -> list[dict]:
+    a = parse_args(argv)
+    return mine(a.weights, a.pool, a.out, a.min_score)
+
+
 if __name__ == "__main__":
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    a = parse_args()
-    mine(a.weights, a.pool, a.out, a.min_score)
+    main()

@@ -55,7 +55,7 @@ def _band_cell(m: dict, band: str) -> str:
     return cell
 
 
-def expert_section(name: str, path: Path) -> list[str]:
+def expert_section(name: str, path: Path, calibration_dir: Path = Path("docs/results/calibration")) -> list[str]:
     model, cfg, size, meta = load_weights(path)
     params = sum(p.numel() for p in model.parameters())
     flops = conv_flops(model, size)
@@ -75,7 +75,7 @@ def expert_section(name: str, path: Path) -> list[str]:
     if last_val:
         lines.append(f"- last validation (`{meta.get('val')}`): mAP50 {last_val['map50']:.3f}, "
                      f"mAP50-95 {last_val['map50_95']:.3f}")
-    return lines + calibration_lines(name, meta) + exported_lines(path) + [""]
+    return lines + calibration_lines(name, meta, calibration_dir) + exported_lines(path) + [""]
 
 
 def calibration_lines(name: str, meta: dict, report_dir: Path = Path("docs/results/calibration")) -> list[str]:
@@ -137,7 +137,8 @@ def _parents(meta: dict) -> list[dict]:
     return out
 
 
-def main(a) -> Path:
+def main(a=None) -> Path:
+    a = a if isinstance(a, argparse.Namespace) else parse_args(a)
     metrics = {}
     for p in sorted(a.metrics_dir.glob("*/metrics.json")):
         metrics[p.parent.name] = json.loads(p.read_text())
@@ -145,7 +146,7 @@ def main(a) -> Path:
     for name in ("far", "near"):
         path = a.weights_dir / f"{name}.pt"
         if path.exists():
-            out += expert_section(name, path)
+            out += expert_section(name, path, a.calibration_dir)
     if metrics:
         out += ["## Held-out test set (rendered from unseen scene seeds; both experts on the same frames)", "",
                 *metrics_table(metrics), "",
@@ -163,6 +164,8 @@ def parse_args(argv=None):
     p.add_argument("--weights-dir", type=Path, default=Path("weights"))
     p.add_argument("--metrics-dir", type=Path, default=Path("docs/results/detectors"))
     p.add_argument("--preamble", type=Path, default=Path("docs/model_card_preamble.md"))
+    p.add_argument("--calibration-dir", type=Path, default=Path("docs/results/calibration"),
+                   help="experiments.calibrate's reports (<expert>.json)")
     return p.parse_args(argv)
 
 

@@ -41,14 +41,19 @@ log = logging.getLogger("train_expert")
 DEFAULT_CROP = {"far": 320, "near": 352}  # training crop side, px of the expert's input
 
 
-def load_split(root: Path) -> tuple[list[np.ndarray], list[list], list[list]]:
+def load_split(root: Path, allow_empty: bool = False) -> tuple[list[np.ndarray], list[list], list[list]]:
     """All frames (RGB uint8), their boxes (u, v, w, h, frame px) and decoy boxes of a YOLO dataset.
 
     Decoy boxes come from the manifest (``decoy_boxes_px``; none when it has
     no such field): they are no labels, only where to aim crops of pad-free frames.
+    ``allow_empty``: a dataset of no frames (a mining round that found none; it has its manifest) is
+    no error, logged.
     """
     images, boxes = [], []
     files = sorted((root / "images").glob("*.png"))
+    if not files and allow_empty and (root / "manifest.jsonl").is_file():
+        log.warning("%s holds no frames (a mining round that kept none?): nothing from it", root)
+        return [], [], []
     if not files:
         raise SystemExit(f"--data/--val: no images under {root / 'images'}")
     for f in files:
@@ -74,8 +79,10 @@ def load_splits(roots: list[Path]) -> tuple[list, list, list]:
     """:func:`load_split` of every directory, concatenated."""
     out = ([], [], [])
     for root in roots:
-        for acc, part in zip(out, load_split(root)):
+        for acc, part in zip(out, load_split(root, allow_empty=len(roots) > 1)):
             acc.extend(part)
+    if not out[0]:
+        raise SystemExit(f"--data: no images under any of {', '.join(str(r) for r in roots)}")
     return out
 
 
@@ -319,6 +326,10 @@ def parse_args(argv=None):
     return a
 
 
+def main(argv=None) -> dict:
+    return train(parse_args(argv))
+
+
 if __name__ == "__main__":
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    train(parse_args())
+    main()

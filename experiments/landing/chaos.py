@@ -1,0 +1,138 @@
+"""Chaos: dual landings while a random service is killed at a random moment of each.
+
+    python -m experiments.chaos --trials N --seed S [--out DIR] [--services LIST] [--kill-after-s A,B] [--resume]
+
+Each trial draws (from ``--seed``) a start of the paper's protocol, a city
+from 0..9999, one service of ``--services`` (default every service but the
+sim: far_expert, near_expert, fusion, controller) and a moment ``--kill-after-s``
+seconds (wall) after the trial's reset; at that moment the service is
+SIGKILLed, as a crash would kill it, and the stack's supervisor restarts it
+per compose.yaml's policy (``unless-stopped``). One long-lived stack flies
+every trial (lock-step; the sim hovers through a missing command and says so
+in a ``cmd_timeout`` Event).
+
+A trial ``landed`` (touchdown), ``failed_safe`` (it ended with a terminal
+Event that names why: timeout, abort, crash, decoy landing) or is a ``hang``
+(no terminal Event within the wall limit). Every trial's row (its kill, its
+outcome) is appended to ``OUT/trials.jsonl`` as it ends; ``lost_rows`` counts
+trials flown whose row is not there. ``--resume`` skips trials already in it.
+Ends with one line ``landed=<n> failed_safe=<n> hangs=<n> lost_rows=<n>``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from common.argtypes import interval, non_negative_int, positive_int
+from common.messages import ResetRequest
+from experiments.analysis import stats
+from experiments.landing.runner import LandingRunner, ModelConfig, result_dict
+from experiments.landing.trials import PAPER_PROTOCOL as PAPER, draw_starts
+
+log = logging.getLogger("chaos")
+
+VICTIMS = ("far_expert", "near_expert", "fusion", "controller")  # the sim is the world: never killed
+KILL_STREAM = 7  # the random stream (beside --seed) that draws each trial's victim and moment
+WALL_LIMIT_S = 600.0  # a trial without a terminal Event by then is a hang, s
+
+
+def plan(n: int, seed: int, victims: tuple[str, ...], after_s: tuple[float, float]) -> list[dict]:
+    """Each trial's start (the paper's protocol, a city of its own) and its kill: service and moment, s."""
+    starts = draw_starts(n, seed, PAPER["x0"], PAPER["y0"], PAPER["z0"], scene_seeds=[0, 9999])
+    rng = np.random.default_rng([seed, KILL_STREAM])
+    for s in starts:
+        s["kill"] = {"service": str(victims[int(rng.integers(len(victims)))]),
+                     "after_s": round(float(rng.uniform(*after_s)), 2)}
+    return starts
+
+
+def fly(runner: LandingRunner, start: dict, time_limit_s: float) -> dict:
+    """One trial with its kill; its row."""
+    req = ResetRequest(trial=start["trial"], x=start["x"], y=start["y"], z=start["z"], yaw=start["yaw"],
+                       scene_seed=start["scene_seed"], helipad_x=PAPER["helipad"][0], helipad_y=PAPER["helipad"][1],
+                       time_limit_s=time_limit_s)
+    kill, killed = start["kill"], {}
+
+    def strike() -> None:
+        runner.stack.kill(kill["service"])
+        killed["at_wall_s"] = kill["after_s"]
+        log.info("%s: killed %s %.1f s after the reset", start["trial"], kill["service"], kill["after_s"])
+
+    timer = threading.Timer(kill["after_s"], strike)
+    timer.start()
+    try:
+        res = runner.fly(req, wall_timeout_s=WALL_LIMIT_S)
+    finally:
+        timer.cancel()
+    row = result_dict(res, with_track=False)
+    row.update(kill={**kill, "done": bool(killed)}, scene_seed=start["scene_seed"], z0=start["z"],
+               verdict=verdict(row["outcome"]))
+    return row
+
+
+def verdict(outcome: str) -> str:
+    """landed, failed_safe (a terminal Event that names why) or hang."""
+    return "landed" if outcome == "touchdown" else "hang" if outcome == "hang" else "failed_safe"
+
+
+def summary(rows: list[dict], flown: int) -> dict:
+    counts = {k: sum(r["verdict"] == v for r in rows) for k, v in (("landed", "landed"), ("failed_safe",
+                                                                                         "failed_safe"), ("hangs", "hang"))}
+    counts["lost_rows"] = max(flown - len(rows), 0)
+    return counts
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m experiments.chaos", description=__doc__.splitlines()[0])
+    p.add_argument("--trials", type=positive_int("--trials"), required=True)
+    p.add_argument("--seed", type=non_negative_int("--seed"), required=True)
+    p.add_argument("--out", type=Path, default=Path("runs/chaos"))
+    p.add_argument("--services", default=",".join(VICTIMS), help="services to kill, comma-separated (not the sim)")
+    p.add_argument("--kill-after-s", type=interval("--kill-after-s"), default=[2.0, 40.0], metavar="A,B",
+                   help="the kill comes A..B s (wall) after each trial's reset")
+    p.add_argument("--time-limit-s", type=positive_int("--time-limit-s"), default=150, help="sim time per trial")
+    p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
+    a = p.parse_args(argv)
+    a.victims = tuple(s.strip() for s in a.services.split(",") if s.strip())
+    bad = [s for s in a.victims if s not in VICTIMS]
+    if bad or not a.victims:
+        p.error(f"--services: {bad or a.services!r} not among {', '.join(VICTIMS)} (the sim is never killed)")
+    return a
+
+
+def main(argv=None) -> dict:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    a = parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    path = a.out / "trials.jsonl"
+    if path.exists() and not a.resume:
+        raise SystemExit(f"--out: {path} exists; pass --resume to continue it or choose another --out")
+    done = {r["trial"] for r in stats.load_rows(path)} if path.exists() else set()
+    todo = [s for s in plan(a.trials, a.seed, a.victims, tuple(a.kill_after_s)) if s["trial"] not in done]
+    flown = len(done)
+    with LandingRunner(ModelConfig("dual"), namespace="chaos", log_path=a.out / "services.log") as runner:
+        for s in tqdm(todo, desc="chaos", unit="trial"):
+            row = fly(runner, s, a.time_limit_s)
+            flown += 1
+            with open(path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+                f.flush()
+            tqdm.write(f"{s['trial']}: killed {s['kill']['service']} at {s['kill']['after_s']:.1f} s -> "
+                       f"{row['outcome']} ({row['reason']}), error {row['error_m']:.2f} m")
+    rows = stats.load_rows(path)
+    counts = summary(rows, flown)
+    (a.out / "summary.json").write_text(json.dumps({**counts, "trials": a.trials, "seed": a.seed,
+                                                    "services": list(a.victims)}, indent=1) + "\n")
+    print(" ".join(f"{k}={v}" for k, v in counts.items()))
+    return counts
+
+
+if __name__ == "__main__":
+    main()

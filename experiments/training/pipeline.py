@@ -1,0 +1,313 @@
+"""The experts from nothing: every step from an empty ``data/`` and ``ckpt/`` to ``weights/*.pt``, their exported
+files, calibration, evaluation and the model card, as one resumable pipeline.
+
+    python -m experiments.pipeline [--out DIR] [--quick] [--only STEP[,STEP]] [--list] [--force STEP]
+
+The steps are the chain of commands of docs/model_card_preamble.md (datasets,
+base training, fine-tuning on hard negatives, two rounds of mining, the far
+expert's small-pad round), then ``experiments.calibrate`` (its calibrated
+copies are the weights), ``experiments.export``, ``experiments.eval_detector``
+and ``experiments.model_card``. Everything is written under ``--out`` (default
+``.``: the repository's ``data/``, ``ckpt/``, ``weights/`` and ``docs/results/``;
+give another folder to reproduce the shipped files beside them).
+
+A step is skipped when it is up to date: its stamp (``OUT/.pipeline/<step>.json``)
+holds the hash of its command, of the content of every input it reads and
+of the code it runs (the tool's module, ``detector/`` and ``world/``), and its
+outputs exist. Anything else runs it again, after removing what it had
+half written. A kill at any time loses only the step in flight (a training
+step continues from its own ``.ckpt`` file). One progress line per step.
+``--quick`` runs the same graph at tiny sizes (a smoke test, minutes; the
+weights are not meant to work).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib
+import importlib.util
+import json
+import logging
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+log = logging.getLogger("pipeline")
+
+ROOT = Path(__file__).resolve().parents[2]
+CODE_DIRS = ("detector", "world")  # code every step depends on, beside its own tool's module
+STAMPS = ".pipeline"
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """How big each kind of step is: the shipped run (``FULL``) or a smoke run (``QUICK``)."""
+
+    train: int = 3000    # frames of each expert's training set
+    val: int = 300       # validation frames
+    hard: int = 1500     # hard-negative frames per set
+    pool: int = 4000     # frames of a pool to mine
+    high: int = 1500     # the far expert's frames with the pad high up
+    base_epochs: int = 20
+    tune_epochs: tuple[int, ...] = (3, 2, 2, 1, 2)  # far: hn, hn2, hn3, loc, final (near takes hn, hn2, final)
+    val_n: tuple[int, int, int] = (150, 200, 100)   # validation frames used: far base, near base, fine-tunes
+    calib: tuple[int, int] = (1000, 600)            # calibration fit and held-out frames
+    eval: tuple[int, int] = (60, 100)               # test frames per band, pad-free test frames
+
+
+FULL = Sizes()
+QUICK = Sizes(train=16, val=4, hard=4, pool=8, high=4, base_epochs=1, tune_epochs=(1, 1, 1, 1, 1),
+              val_n=(2, 2, 2), calib=(8, 4), eval=(1, 2))
+
+
+@dataclass(frozen=True)
+class Step:
+    """One command: ``python -m experiments.<tool> <args>``, reading ``inputs`` and writing ``outputs``."""
+
+    name: str
+    tool: str
+    args: tuple[str, ...]
+    inputs: tuple[str, ...] = ()
+    outputs: tuple[str, ...] = ()
+    resume_from: str | None = None  # a checkpoint the tool continues from (``--resume``) after a kill
+
+    def argv(self, out: Path) -> list[str]:
+        return [a.replace("@", str(out) + "/") for a in self.args]
+
+
+@dataclass
+class Graph:
+    """The steps in order (each reads only what an earlier step or the repository holds)."""
+
+    steps: list[Step] = field(default_factory=list)
+
+    def add(self, name, tool, args, inputs=(), outputs=(), resume_from=None) -> None:
+        self.steps.append(Step(name, tool, tuple(str(a) for a in args), tuple(inputs), tuple(outputs), resume_from))
+
+
+H = ("--negative-fraction", "1", "--decoy-share", "0.9")  # hard negatives: pad-free frames aimed at decoy roofs
+
+
+def _data(g: Graph, name: str, regime: str, n: int, *extra) -> None:
+    g.add(name, "make_dataset", ["--regime", regime, "--n", n, "--out", f"@data/{name}", *extra],
+          outputs=[f"@data/{name}"])
+
+
+def _train(g: Graph, name: str, expert: str, data: list[str], epochs: int, rest: list, init: str | None = None,
+           out: str | None = None) -> None:
+    out = out or f"@ckpt/{name}.pt"
+    init_args = ["--init", init] if init else []
+    g.add(name, "train_expert", ["--expert", expert, "--data", *[f"@data/{d}" for d in data], "--val",
+                                 f"@data/{expert}_val", *rest, "--epochs", epochs, *init_args, "--out", out],
+          inputs=[*[f"@data/{d}" for d in dict.fromkeys(data)], f"@data/{expert}_val", *([init] if init else [])],
+          outputs=[out], resume_from=f"{out}.ckpt")
+
+
+def _mine(g: Graph, name: str, weights: str, pool: str) -> None:
+    g.add(name, "mine_negatives", ["--weights", weights, "--pool", f"@data/{pool}", "--out", f"@data/{name}",
+                                   "--min-score", "0.1"], inputs=[weights, f"@data/{pool}"], outputs=[f"@data/{name}"])
+
+
+def graph(z: Sizes) -> Graph:
+    """The pipeline's steps at sizes ``z`` (paths under the output folder begin with ``@``)."""
+    g = Graph()
+    for e in ("far", "near"):
+        _data(g, f"{e}_train", e, z.train, "--split", "train")
+        _data(g, f"{e}_val", e, z.val, "--split", "val")
+    _data(g, "far_hard", "far", z.hard, *H, "--first-scene-seed", 120000, "--altitude-m", "10,130")
+    _data(g, "far_hard_low", "far", z.hard, *H, "--first-scene-seed", 121000, "--altitude-m", "3,40")
+    _data(g, "far_pool", "far", z.pool, *H, "--first-scene-seed", 122000, "--altitude-m", "3,130")
+    _data(g, "near_hard", "near", z.hard, *H, "--first-scene-seed", 170000)
+    _data(g, "near_pool", "near", z.pool, *H, "--first-scene-seed", 171000)
+    _data(g, "near_pool2", "near", z.pool, *H, "--first-scene-seed", 172000)
+    _data(g, "far_high", "far", z.high, "--first-scene-seed", 123000, "--altitude-m", "90,135")
+    _data(g, "far_high2", "far", z.high, "--first-scene-seed", 124000, "--altitude-m", "95,135")
+    far_n, near_n, tune_n = z.val_n
+    _train(g, "far_base", "far", ["far_train"], z.base_epochs, ["--val-n", far_n, "--val-every", 2, "--threads", 1])
+    _train(g, "near_base", "near", ["near_train"], z.base_epochs,
+           ["--val-n", near_n, "--val-every", 2, "--threads", 1])
+    f = ["--val-n", tune_n, "--lr", 0.002, "--warmup-iters", 50, "--threads", 1]
+    f2 = ["--val-n", tune_n, "--lr", 0.002, "--warmup-iters", 50, "--threads", 2]
+    hn, hn2, hn3, loc, final = z.tune_epochs
+    _train(g, "far_hn", "far", ["far_train", "far_hard"], hn, [*f, "--crop", 384], "@ckpt/far_base.pt")
+    _train(g, "far_hn2", "far", ["far_train", "far_hard", "far_hard_low"], hn2, [*f, "--crop", 384],
+           "@ckpt/far_hn.pt")
+    _mine(g, "far_mined", "@ckpt/far_hn2.pt", "far_pool")
+    _train(g, "far_hn3", "far", ["far_train", "far_hard", "far_hard_low", "far_mined", "far_mined"], hn3,
+           [*f, "--crop", 384], "@ckpt/far_hn2.pt")
+    _train(g, "far_loc", "far", ["far_train", "far_hard", "far_high", "far_high"], loc,
+           ["--val-n", tune_n, "--lr", 0.001, "--warmup-iters", 50, "--threads", 2, "--crop", 384],
+           "@ckpt/far_hn3.pt")
+    _mine(g, "far_mined2", "@ckpt/far_loc.pt", "far_pool")
+    _train(g, "far_final", "far", ["far_train", "far_hard", "far_hard_low", "far_mined2", "far_mined2", "far_high",
+                                   "far_high2"], final, [*f2, "--crop", 384], "@ckpt/far_loc.pt", "@ckpt/far.pt")
+    _train(g, "near_hn", "near", ["near_train", "near_hard"], hn, [*f, "--crop", 512], "@ckpt/near_base.pt")
+    _mine(g, "near_mined", "@ckpt/near_hn.pt", "near_pool")
+    _train(g, "near_hn2", "near", ["near_train", "near_hard", "near_mined", "near_mined"], hn2,
+           [*f2, "--crop", 512], "@ckpt/near_hn.pt")
+    _mine(g, "near_mined_a", "@ckpt/near_hn2.pt", "near_pool")
+    _mine(g, "near_mined_b", "@ckpt/near_hn2.pt", "near_pool2")
+    m = ["near_mined_a", "near_mined_b"]
+    _train(g, "near_final", "near", ["near_train", "near_hard", *m, *m], final, [*f2, "--crop", 512],
+           "@ckpt/near_hn2.pt", "@ckpt/near.pt")
+    fit, held = z.calib
+    g.add("calibrate", "calibrate", ["--weights-dir", "@ckpt", "--backend", "torch", "--write-to", "@weights", "--n-fit", fit,
+                                     "--n-held", held, "--out", "@docs/results/calibration"],
+          inputs=["@ckpt/far.pt", "@ckpt/near.pt"],
+          outputs=["@weights/far.pt", "@weights/near.pt", "@docs/results/calibration"])
+    n_band, n_neg = z.eval
+    for e in ("far", "near"):
+        g.add(f"export_{e}", "export", ["--expert", e, "--weights", f"@weights/{e}.pt", "--out",
+                                        f"@weights/{e}.onnx"], inputs=[f"@weights/{e}.pt"], outputs=[f"@weights/{e}.onnx"])
+        g.add(f"eval_{e}", "eval_detector", ["--expert", e, "--weights", f"@weights/{e}.pt", "--out",
+                                             f"@docs/results/detectors/{e}", "--n-per-band", n_band, "--n-negative",
+                                             n_neg], inputs=[f"@weights/{e}.pt"], outputs=[f"@docs/results/detectors/{e}"])
+    g.add("model_card", "model_card", ["--weights-dir", "@weights", "--metrics-dir", "@docs/results/detectors",
+                                       "--calibration-dir", "@docs/results/calibration"],
+          inputs=["@weights/far.pt", "@weights/near.pt", "@weights/far.onnx", "@weights/near.onnx",
+                  "@docs/results/detectors", "@docs/results/calibration", "docs/model_card_preamble.md"],
+          outputs=["@weights/MODEL_CARD.md"])
+    return g
+
+
+# -- hashing and stamps -----------------------------------------------------------------------
+
+
+class Hasher:
+    """Content hashes of files and folders, each computed once per run (a dataset is read by many steps)."""
+
+    def __init__(self):
+        self.cache: dict[Path, str] = {}
+
+    def of(self, path: Path) -> str:
+        path = path.resolve()
+        if path not in self.cache:
+            self.cache[path] = self._compute(path)
+        return self.cache[path]
+
+    def _compute(self, path: Path) -> str:
+        h = hashlib.sha256()
+        if path.is_file():
+            h.update(path.read_bytes())
+        elif path.is_dir():
+            for f in sorted(p for p in path.rglob("*") if p.is_file() and not p.name.endswith((".tmp", ".ckpt"))):
+                h.update(str(f.relative_to(path)).encode() + b"\0" + hashlib.sha256(f.read_bytes()).digest())
+        else:
+            return "missing"
+        return h.hexdigest()
+
+    def forget(self, path: Path) -> None:
+        self.cache.pop(path.resolve(), None)
+
+
+def _resolve(path: str, out: Path) -> Path:
+    return out / path[1:] if path.startswith("@") else ROOT / path
+
+
+def step_key(step: Step, out: Path, hasher: Hasher) -> str:
+    """What a step's result depends on: its command, the content of its inputs and of its code."""
+    module = importlib.util.find_spec(f"experiments.training.{step.tool}").origin
+    parts = {"tool": step.tool, "args": list(step.args),
+             "inputs": {i: hasher.of(_resolve(i, out)) for i in step.inputs},
+             "code": {str(p): hasher.of(ROOT / p) for p in (Path(module).relative_to(ROOT), *CODE_DIRS)}}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+
+
+def _stamp(out: Path, step: Step) -> Path:
+    return out / STAMPS / f"{step.name}.json"
+
+
+def up_to_date(step: Step, out: Path, key: str) -> bool:
+    stamp = _stamp(out, step)
+    if not stamp.is_file() or not all(_resolve(o, out).exists() for o in step.outputs):
+        return False
+    try:
+        return json.loads(stamp.read_text()).get("key") == key
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+# -- running ---------------------------------------------------------------------------------------
+
+
+def run_step(step: Step, out: Path, key: str) -> None:
+    """Run one step in this process (its tool's ``main(argv)``), after clearing what it had half written. A
+    training step killed under the same key continues from its checkpoint; under another key it starts over."""
+    started = out / STAMPS / f"{step.name}.started"
+    ckpt = _resolve(step.resume_from, out) if step.resume_from else None
+    resume = ckpt is not None and ckpt.is_file() and started.is_file() and started.read_text() == key
+    if not resume:
+        for path in [_resolve(o, out) for o in step.outputs] + ([ckpt] if ckpt else []):
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.exists():
+                path.unlink()
+    for o in step.outputs:
+        _resolve(o, out).parent.mkdir(parents=True, exist_ok=True)
+    started.write_text(key)
+    argv = step.argv(out) + (["--resume"] if resume else [])
+    if resume:
+        log.info("%s: continuing from %s", step.name, ckpt)
+    result = importlib.import_module(f"experiments.training.{step.tool}").main(argv)
+    if step.tool == "export" and result not in (0, None):
+        raise RuntimeError(f"step {step.name}: export exited {result}")
+    started.unlink()
+
+
+def run(graph_: Graph, out: Path, only: set[str] | None = None, force: set[str] = frozenset()) -> dict:
+    """Run every step not up to date, in order; returns {step: "ran" | "up to date"}."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / STAMPS).mkdir(exist_ok=True)
+    hasher, done = Hasher(), {}
+    steps = [s for s in graph_.steps if only is None or s.name in only]
+    for i, step in enumerate(steps, 1):
+        key = step_key(step, out, hasher)
+        if step.name not in force and up_to_date(step, out, key):
+            log.info("[%d/%d] %s: up to date", i, len(steps), step.name)
+            done[step.name] = "up to date"
+            continue
+        log.info("[%d/%d] %s: python -m experiments.%s %s", i, len(steps), step.name, step.tool,
+                 " ".join(step.argv(out)))
+        t0 = time.monotonic()
+        run_step(step, out, key)
+        for o in step.outputs:
+            hasher.forget(_resolve(o, out))
+        _stamp(out, step).write_text(json.dumps({"key": key, "seconds": round(time.monotonic() - t0, 1),
+                                                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}) + "\n")
+        log.info("[%d/%d] %s: done in %.1f min", i, len(steps), step.name, (time.monotonic() - t0) / 60)
+        done[step.name] = "ran"
+    return done
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m experiments.pipeline", description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=ROOT, help="folder that receives data/, ckpt/, weights/, docs/results/")
+    p.add_argument("--quick", action="store_true", help="the same graph at tiny sizes (a smoke test)")
+    p.add_argument("--only", default=None, metavar="STEP[,STEP]", help="run only these steps (names: --list)")
+    p.add_argument("--force", default="", metavar="STEP[,STEP]", help="run these steps even if up to date")
+    p.add_argument("--list", action="store_true", help="print the steps and their commands, run nothing")
+    a = p.parse_args(argv)
+    names = {s.name for s in graph(QUICK).steps}
+    for opt in ("only", "force"):
+        wanted = {n.strip() for n in (getattr(a, opt) or "").split(",") if n.strip()}
+        if wanted - names:
+            p.error(f"--{opt}: unknown steps {sorted(wanted - names)} (see --list)")
+        setattr(a, opt, wanted or (None if opt == "only" else set()))
+    return a
+
+
+def main(argv=None) -> dict:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    a = parse_args(argv)
+    g = graph(QUICK if a.quick else FULL)
+    if a.list:
+        for i, s in enumerate(g.steps, 1):
+            print(f"{i:2d}. {s.name}: python -m experiments.{s.tool} {' '.join(s.argv(a.out))}")
+        return {}
+    return run(g, a.out.resolve(), a.only, a.force)
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() is not None else 1)

@@ -1,0 +1,37 @@
+"""experiments.chaos on a real stack: a service SIGKILLed mid-landing is restarted by the supervisor, the trial
+ends with a named outcome (never a hang), and its row is on disk; --resume flies nothing twice."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from experiments.landing import chaos
+
+
+def test_a_killed_service_ends_in_a_named_outcome_and_no_row_is_lost(tmp_path, capsys):
+    out = tmp_path / "chaos"
+    argv = ["--trials", "1", "--seed", "3", "--out", str(out), "--services", "fusion", "--kill-after-s", "3,4",
+            "--time-limit-s", "120"]
+    counts = chaos.main(argv)
+    assert counts["hangs"] == 0 and counts["lost_rows"] == 0 and counts["landed"] + counts["failed_safe"] == 1
+    (row,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert row["kill"] == {"service": "fusion", "after_s": row["kill"]["after_s"], "done": True}
+    assert 3.0 <= row["kill"]["after_s"] <= 4.0 and row["outcome"] != "hang" and row["reason"]
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last == " ".join(f"{k}={v}" for k, v in counts.items()) and last.startswith("landed=")
+    assert chaos.main([*argv, "--resume"]) == counts  # nothing flown again, nothing counted twice
+    assert len((out / "trials.jsonl").read_text().splitlines()) == 1
+
+
+def test_the_sim_is_never_a_victim(capsys):
+    with pytest.raises(SystemExit):
+        chaos.parse_args(["--trials", "1", "--seed", "0", "--services", "sim"])
+    assert "the sim is never killed" in capsys.readouterr().err
+
+
+def test_each_trial_draws_its_own_city_victim_and_moment():
+    p = chaos.plan(8, 5, chaos.VICTIMS, (2.0, 40.0))
+    assert len({s["scene_seed"] for s in p}) > 4 and len({s["kill"]["service"] for s in p}) > 1
+    assert all(2.0 <= s["kill"]["after_s"] <= 40.0 for s in p)
+    assert chaos.plan(8, 5, chaos.VICTIMS, (2.0, 40.0)) == p  # seeded

@@ -1,0 +1,61 @@
+"""experiments.pipeline --quick: the whole graph from nothing to both experts' weights, exported files,
+calibration, evaluation and model card, at tiny sizes; then up to date, and resumable after a crash."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from detector.backends import load_expert
+from detector.expert import Expert
+from experiments.training import model_card, pipeline
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipeline")
+    return out, pipeline.main(["--quick", "--out", str(out)])
+
+
+def test_the_quick_graph_makes_every_file_from_nothing(quick):
+    out, done = quick
+    assert set(done.values()) == {"ran"} and len(done) == len(pipeline.graph(pipeline.QUICK).steps)
+    for e in ("far", "near"):
+        ex = Expert(str(out / "weights" / f"{e}.pt"), input_size=None)
+        assert not ex.calibration.identity  # the calibrated copy is the shipped kind of file
+        assert load_expert(out / "weights" / f"{e}.pt", "onnxruntime").backend == "onnxruntime"  # made from it
+        assert json.loads((out / "docs/results/detectors" / e / "metrics.json").read_text())["overall"]
+    card = (out / "weights" / "MODEL_CARD.md").read_text()
+    assert "## far expert" in card and "confidence calibrated" in card
+
+
+def test_a_second_run_finds_everything_up_to_date_and_a_crash_loses_only_its_step(quick, monkeypatch):
+    out, _ = quick
+    again = pipeline.main(["--quick", "--out", str(out)])
+    assert set(again.values()) == {"up to date"}
+    (out / "weights" / "MODEL_CARD.md").unlink()  # an output gone: its step runs again, nothing else
+
+    def crash(argv):
+        raise RuntimeError("killed")
+
+    monkeypatch.setattr(model_card, "main", crash)
+    with pytest.raises(RuntimeError, match="killed"):
+        pipeline.main(["--quick", "--out", str(out)])
+    monkeypatch.undo()
+    resumed = pipeline.main(["--quick", "--out", str(out)])
+    assert [s for s, how in resumed.items() if how == "ran"] == ["model_card"]
+    assert (out / "weights" / "MODEL_CARD.md").is_file()
+
+
+def test_a_changed_input_runs_what_depends_on_it(quick):
+    out, _ = quick
+    pool = out / "data" / "near_pool2" / "manifest.jsonl"
+    pool.write_text(pool.read_text() + "\n")  # the pool's content changed: the mining of it is stale
+    done = pipeline.main(["--quick", "--out", str(out), "--only", "near_mined_b,near_mined_a"])
+    assert done == {"near_mined_a": "up to date", "near_mined_b": "ran"}
+
+
+def test_unknown_steps_are_named(capsys):
+    with pytest.raises(SystemExit):
+        pipeline.parse_args(["--only", "far_base,nope"])
+    assert "--only: unknown steps ['nope']" in capsys.readouterr().err
