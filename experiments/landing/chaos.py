@@ -24,7 +24,6 @@ import argparse
 import json
 import logging
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
