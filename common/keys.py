@@ -22,6 +22,7 @@ share one Zenoh network without crosstalk.
 | ``{ns}/camera/event``             | camera               | Event            |
 | ``{ns}/mavlink/state``            | mavlink_bridge       | VehicleState     |
 | ``{ns}/mavlink/event``            | mavlink_bridge       | Event            |
+| ``{ns}/worker/trial`` (queryable) | experiments.worker   | trial spec/row (JSON) |
 | ``{ns}/alive/<service>``          | every service        | liveliness token |
 | ``{ns}/**``                       | (recorder, viewer subscribe) | everything above |
 
@@ -42,6 +43,7 @@ VEHICLE_SERVICES = ("camera", "mavlink_bridge")  # off the simulator: compose.ve
 OBSERVERS = ("recorder", "viewer")  # subscribe only (MCAP recorder, live viewer); each has a login of its own
 FRAME_SOURCES = ("sim", "camera")  # who publishes the frames an expert reads
 STATE_SOURCES = ("sim", "mavlink")  # who publishes the VehicleState the controller reads
+WORKERS_ALIVE = "**/alive/worker"  # every trial worker's liveliness token, whatever its namespace
 
 # Chunks of a key expression: no wildcards, no '$', no empty chunks.
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
@@ -138,6 +140,11 @@ class Keys:
     @property
     def controller_event(self) -> str:
         return f"{self.ns}/controller/event"
+
+    @property
+    def worker_trial(self) -> str:
+        """A remote trial worker's queryable (experiments.worker): a trial spec in, its row out."""
+        return f"{self.ns}/worker/trial"
 
     def alive(self, service: str) -> str:
         return f"{self.ns}/alive/{service}"

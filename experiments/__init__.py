@@ -25,7 +25,8 @@ COMMANDS = {
        ("make_dataset", "mine_negatives", "train_expert", "eval_detector", "coco", "live_iou", "model_card",
         "export", "calibrate", "train_gate", "pipeline")},
     **{name: f"experiments.landing.{name}" for name in
-       ("runner", "trials", "land", "replay", "main", "replay_mcap", "render_descent", "benchmark", "chaos")},
+       ("runner", "trials", "land", "replay", "main", "replay_mcap", "render_descent", "benchmark", "chaos",
+        "worker")},
     **{name: f"experiments.analysis.{name}" for name in ("stats", "report", "figures", "video", "worlds")},
 }
 

@@ -52,7 +52,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
                    help="vehicles flying at once in a lock-step scenario (results do not depend on N)")
     p.add_argument("--resume", action="store_true", help="continue the run in OUT")
+    p.add_argument("--workers", choices=("auto",), default=None,
+                   help="auto: also fly on every experiments.worker on the network of --connect")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT", help="the network's router, for --workers")
     a = p.parse_args(argv)
+    if a.workers and not a.connect:
+        p.error("--workers: give the network's router with --connect ENDPOINT")
     try:
         a.plan = plan(load_suite(a.suite), a.trials, a.models)
     except SuiteError as e:
@@ -75,11 +80,14 @@ def plan(suite: Suite, n_trials: int | None, models: str | None) -> list[Scenari
     return out
 
 
-def scenario_argv(sc: Scenario, out: Path, parallel: int) -> list[str]:
-    """``experiments.trials`` options of one scenario of this run."""
+def scenario_argv(sc: Scenario, out: Path, parallel: int, workers: str | None = None,
+                  connect: str | None = None) -> list[str]:
+    """``experiments.trials`` options of one scenario of this run (real time: one local vehicle, no workers)."""
     realtime = sc.settings.get("clock") == "realtime"
     argv = [*sc.argv(), "--out", str(out), "--namespace", f"bench/{sc.name}",
             "--parallel", str(1 if realtime else parallel)]
+    if workers and not realtime:
+        argv += ["--workers", workers, "--connect", connect]
     return argv + (["--resume"] if (out / "trials.jsonl").exists() else [])
 
 
@@ -195,7 +203,7 @@ def main(a) -> dict:
             sc_out = a.out / "scenarios" / sc.name
             if len(scenario_rows(a, sc)) < sc.trials * len(sc.models):
                 tqdm.write(f"scenario {sc.name}: {sc.trials} trials x {', '.join(sc.models)}")
-                trials.main(trials.parse_args(scenario_argv(sc, sc_out, a.parallel)))
+                trials.main(trials.parse_args(scenario_argv(sc, sc_out, a.parallel, a.workers, a.connect)))
             clock.write()
             res = write_outputs(a, record)
     print(f"results: {a.out / 'results.json'}\nreport: {a.out / 'report.md'}")

@@ -29,6 +29,7 @@ errors (see :mod:`experiments.analysis.stats`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import hashlib
 import json
@@ -60,6 +61,7 @@ log = logging.getLogger("trials")
 COMPOSE = Path(__file__).resolve().parents[2] / "compose.yaml"
 # The paper's protocol, as these trials draw it by default: pad, start box, start altitudes; m.
 PAPER_PROTOCOL = {"helipad": (-80.0, 75.0), "x0": (-95.0, -65.0), "y0": (60.0, 90.0), "z0": (70.0, 80.0, 90.0, 110.0)}
+WORKER_SCAN_S = 2.0  # how often the network is searched for new trial workers (--workers auto), s
 CITY_STREAM = 1  # the random stream (beside --seed) that draws each trial's city with --scene-seeds
 OCCLUSION_STREAM = 2  # ... and each trial's covered share of the pad with --occlusion A,B
 PRIOR_STREAM = 3  # ... and each trial's error of the pad's prior with --pad-prior-sigma-m
@@ -160,51 +162,116 @@ def done_keys(path: Path) -> set[tuple[str, str]]:
     return {(r["trial"], r["model"]) for r in stats.load_rows(path)} if path.exists() else set()
 
 
-def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, router_port: int) -> None:
-    """Fly every start not yet in trials.jsonl for ``model``: ``a.parallel``
-    vehicles (one stack each, namespace ``{ns}/{model}/w{i}``) on one router
-    take the starts in turn."""
-    done = done_keys(out / "trials.jsonl")
-    todo = queue.Queue()
-    for s in starts:
-        if (s["trial"], model.name) not in done:
-            todo.put(s)
-    n = min(a.parallel, todo.qsize())
-    if n == 0:
-        return
-    write_lock = threading.Lock()
-    failed = threading.Event()  # one worker's error stops the others after their trial in flight
-    errors: list[BaseException] = []
+class _Dispatch:
+    """The trials of one model still to fly, shared by the local vehicles and the remote workers: a trial
+    taken by a worker that dies goes back; a row is written once, when its trial ends."""
 
-    def worker(w: int) -> None:
+    def __init__(self, a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm):
+        self.a, self.model, self.out, self.bar = a, model, out, bar
+        done = done_keys(out / "trials.jsonl")
+        self.todo: queue.Queue = queue.Queue()
+        for s in starts:
+            if (s["trial"], model.name) not in done:
+                self.todo.put(s)
+        self.outstanding = self.todo.qsize()
+        self.lock = threading.Lock()
+        self.failed = threading.Event()  # one vehicle's error stops the others after their trial in flight
+        self.errors: list[BaseException] = []
+
+    def take(self) -> dict | None:
+        """The next trial, or None once every trial has its row (or the run failed)."""
+        while not self.failed.is_set():
+            with self.lock:
+                if self.outstanding == 0:
+                    return None
+            try:
+                return self.todo.get(timeout=0.2)
+            except queue.Empty:
+                continue  # trials in flight elsewhere may still come back
+        return None
+
+    def give_back(self, s: dict) -> None:
+        self.todo.put(s)
+
+    def record(self, s: dict, row: dict, who: str) -> None:
+        with self.lock:
+            with open(self.out / "trials.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
+                f.flush()
+            self.outstanding -= 1
+            self.bar.update(1)
+            tqdm.write(f"{self.model.name:>8} {s['trial']} z0={s['z']:.0f} ({who}): {row['outcome']:9s} "
+                       f"error {row['error_m']:6.2f} m in {row['sim_time_s']:5.1f} s sim / "
+                       f"{row['wall_time_s']:5.1f} s wall; chosen {row['selections']}")
+
+    def guard(self, fn, *args) -> None:
         try:
-            with LandingRunner(model, namespace=f"{a.namespace}/{slug(model.name)}/w{w}", log_path=out / "services.log",
-                               router_port=router_port, extra_env=schedule_env(a)) as runner:
-                while not failed.is_set():
-                    try:
-                        s = todo.get_nowait()
-                    except queue.Empty:
-                        return
-                    row = fly_one(a, runner, model, s, out)
-                    with write_lock:
-                        with open(out / "trials.jsonl", "a") as f:
-                            f.write(json.dumps(row) + "\n")
-                            f.flush()
-                        bar.update(1)
-                        tqdm.write(f"{model.name:>8} {s['trial']} z0={s['z']:.0f} (w{w}): {row['outcome']:9s} "
-                                   f"error {row['error_m']:6.2f} m in {row['sim_time_s']:5.1f} s sim / "
-                                   f"{row['wall_time_s']:5.1f} s wall; chosen {row['selections']}")
+            fn(*args)
         except BaseException as e:  # noqa: BLE001 - re-raised in the main thread
-            errors.append(e)
-            failed.set()
+            self.errors.append(e)
+            self.failed.set()
 
-    threads = [threading.Thread(target=worker, args=(w,), name=f"trials-w{w}", daemon=True) for w in range(n)]
+
+def _local_vehicle(d: _Dispatch, w: int, router_port: int) -> None:
+    a, model = d.a, d.model
+    with LandingRunner(model, namespace=f"{a.namespace}/{slug(model.name)}/w{w}", log_path=d.out / "services.log",
+                       router_port=router_port, extra_env=schedule_env(a)) as runner:
+        while (s := d.take()) is not None:
+            d.record(s, fly_one(a, runner, model, s, d.out), f"w{w}")
+
+
+def _remote_worker(d: _Dispatch, session, ns: str) -> None:
+    from experiments.landing import worker as remote
+
+    while (s := d.take()) is not None:
+        answer = remote.ask(session, ns, remote.spec(d.a.argv, d.model, s), d.failed)
+        if answer is None:  # gone: another worker (or a local vehicle) flies it
+            d.give_back(s)
+            return
+        save_trial(d.out, d.model, s, answer["track"], answer["diagnosis"])
+        d.record(s, answer["row"], ns)
+
+
+def _watch_workers(d: _Dispatch, session, threads: list, busy: set) -> None:
+    """Start a dispatcher for every worker on the network, now and whenever one appears."""
+    from experiments.landing import worker as remote
+
+    while not d.failed.is_set():
+        with d.lock:
+            if d.outstanding == 0:
+                return
+        for ns in remote.discover(session):
+            if ns not in busy:
+                busy.add(ns)
+                log.info("trials: worker %s joins", ns)
+                t = threading.Thread(target=lambda n=ns: (d.guard(_remote_worker, d, session, n), busy.discard(n)),
+                                     name=f"trials-{ns}", daemon=True)
+                threads.append(t)
+                t.start()
+        time.sleep(WORKER_SCAN_S)
+
+
+def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, router_port: int,
+              session=None) -> None:
+    """Fly every start not yet in trials.jsonl for ``model``: ``a.parallel`` local vehicles (one stack
+    each, namespace ``{ns}/{model}/w{i}``, on one router) and, with ``session``, every remote worker on
+    the network take the starts in turn."""
+    d = _Dispatch(a, model, starts, out, bar)
+    if d.outstanding == 0:
+        return
+    threads = [threading.Thread(target=d.guard, args=(_local_vehicle, d, w, router_port), name=f"trials-w{w}",
+                                daemon=True) for w in range(min(a.parallel, d.outstanding))]
     for t in threads:
         t.start()
-    for t in threads:
+    if session is not None:
+        _watch_workers(d, session, threads, set())
+    for t in list(threads):
         t.join()
-    if errors:
-        raise errors[0]
+    if d.errors:
+        raise d.errors[0]
+    if d.outstanding:
+        raise SystemExit(f"trials: {d.outstanding} trials of {model.name} left with no vehicle or worker to fly "
+                         "them (--parallel 0 and every worker gone?); --resume flies them")
 
 
 def schedule_env(a) -> dict[str, str]:
@@ -212,22 +279,37 @@ def schedule_env(a) -> dict[str, str]:
     return {"FUSION_SCHEDULE": a.schedule} if a.schedule != "both" else {}
 
 
-def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) -> dict:
-    """One trial flown by ``runner``: its trials.jsonl row (its track written beside)."""
-    video = a.video is not None and s["index"] == a.video
+def fly_trial(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path | None = None) -> tuple:
+    """One trial flown by ``runner``: ``(row, track, diagnosis)`` (``out``: where a video's frames and a
+    recording go; a remote worker has none)."""
+    video = out is not None and a.video is not None and s["index"] == a.video
     frames_dir = out / "frames" / model.name / s["trial"] if video else None
-    mcap = out / "recordings" / f"{s['trial']}_{slug(model.name)}.mcap" if a.record else None
+    mcap = out / "recordings" / f"{s['trial']}_{slug(model.name)}.mcap" if out is not None and a.record else None
     r = runner.fly(request(a, s), record_frames=frames_dir, record_mcap=mcap, prior=pad_prior(a, s))
     row = result_dict(r, with_track=False)
-    track_file = Path("tracks") / f"{slug(model.name)}_{s['trial']}.json"
-    (out / track_file).write_text(json.dumps(r.track))
-    (out / "diagnosis").mkdir(exist_ok=True)
-    (out / "diagnosis" / f"{slug(model.name)}_{s['trial']}.json").write_text(json.dumps(r.diagnosis))
     row.update(index=s["index"], z0=s["z"], scene_seed=s.get("scene_seed", a.scene_seed), helipad=list(a.helipad),
-               track_file=str(track_file), **({"occlusion": s["occlusion"]} if "occlusion" in s else {}),
+               track_file=str(track_path(model, s)), **({"occlusion": s["occlusion"]} if "occlusion" in s else {}),
                **({"prior_error_m": s["prior_error_m"]} if "prior_error_m" in s else {}),
                gate_agreement=r.diagnosis["gate"]["agreement"], gate_regret_px=r.diagnosis["gate"]["regret_px"],
                stat_error_m=stats.stat_error({**row, "error_m": r.error_m}))
+    return row, r.track, r.diagnosis
+
+
+def track_path(model: ModelConfig, s: dict) -> Path:
+    return Path("tracks") / f"{slug(model.name)}_{s['trial']}.json"
+
+
+def save_trial(out: Path, model: ModelConfig, s: dict, track, diagnosis) -> None:
+    """A trial's track and diagnosis beside trials.jsonl (its row goes in by the caller, last)."""
+    (out / track_path(model, s)).write_text(json.dumps(track))
+    (out / "diagnosis").mkdir(exist_ok=True)
+    (out / "diagnosis" / f"{slug(model.name)}_{s['trial']}.json").write_text(json.dumps(diagnosis))
+
+
+def fly_one(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path) -> dict:
+    """One trial flown by ``runner``: its trials.jsonl row (its track and diagnosis written beside)."""
+    row, track, diagnosis = fly_trial(a, runner, model, s, out)
+    save_trial(out, model, s, track, diagnosis)
     return row
 
 
@@ -379,10 +461,17 @@ def parse_args(argv=None):
                    help="record every trial with services.recorder: OUT/recordings/<trial>_<model>.mcap "
                         "(opens in Foxglove; python -m experiments.replay_mcap replays it)")
     p.add_argument("--namespace", type=namespace("--namespace"), default="trials", help="namespace prefix of the stacks")
-    p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
+    p.add_argument("--parallel", type=non_negative_int("--parallel"), default=1, metavar="N",
                    help="vehicles flying at once on one router, each its own namespace and stack "
-                        "(lock-step: results do not depend on N)")
-    a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+                        "(lock-step: results do not depend on N; 0 only with --workers)")
+    p.add_argument("--workers", choices=("auto",), default=None,
+                   help="auto: also spread the trials over every experiments.worker on the network of --connect "
+                        "(found by their liveliness tokens, joining as they appear)")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="the network's router, for --workers (e.g. tcp/HOST:7447)")
+    raw = join_negative_values(sys.argv[1:] if argv is None else list(argv))
+    a = p.parse_args(raw)
+    a.argv = [x for x in raw]  # what a remote worker rebuilds these options from
     try:
         a.models_cfg = parse_models(a.models, a.gate, a.smoothing)
         a.z0 = floats(len(a.z0.split(",")), "--z0")(a.z0)
@@ -397,7 +486,28 @@ def parse_args(argv=None):
         p.error(f"--video: trial {a.video} outside 0..{a.trials - 1}")
     if a.time_limit_s <= 0:
         p.error("--time-limit-s: must be positive")
+    if a.workers and not a.connect:
+        p.error("--workers: give the network's router with --connect ENDPOINT")
+    if a.parallel == 0 and not a.workers:
+        p.error("--parallel: 0 vehicles here needs --workers (someone must fly the trials)")
+    if a.workers and (a.video is not None or a.record):
+        p.error("--workers: --video and --record keep files on the host that flies, which a worker is not")
     return a
+
+
+@contextlib.contextmanager
+def _network(a):
+    """A session to the network of ``--connect`` when trials go to remote workers, else None."""
+    if not a.workers:
+        yield None
+        return
+    from common.session import harness_login, make_config, open_session
+
+    session = open_session(make_config("client", connect=[a.connect], **harness_login()), max_wait_s=30)
+    try:
+        yield session
+    finally:
+        session.close()
 
 
 def main(a) -> dict:
@@ -411,9 +521,10 @@ def main(a) -> dict:
     t0 = time.monotonic()
     total = len(starts) * len(a.models_cfg)
     with tqdm(total=total, initial=len(done_keys(out / "trials.jsonl")), desc="trials", unit="trial") as bar, \
-            Stack(COMPOSE, port=free_port(), only=[], log_sink=out / "router.log") as router:
+            Stack(COMPOSE, port=free_port(), only=[], log_sink=out / "router.log") as router, \
+            _network(a) as session:
         for model in a.models_cfg:
-            run_model(a, model, starts, out, bar, router.port)
+            run_model(a, model, starts, out, bar, router.port, session)
     results = finish(a, a.models_cfg, out, time.monotonic() - t0)
     print_table(results)
     print(f"report: {out / 'report.md'}")
