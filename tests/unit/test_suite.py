@@ -187,3 +187,19 @@ def test_the_pad_prior_is_the_pad_plus_an_error_drawn_per_trial():
     assert (p.x, p.y) == pytest.approx((a.helipad[0] + errors[0, 0], a.helipad[1] + errors[0, 1]))
     assert 5.0 < p.z < 40.0  # the pad's roof in city 3
     assert pad_prior(parse_args([]), plain[0]) is None
+
+
+@pytest.mark.parametrize("name", ["standard", "quick", "gating"])
+def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(name):
+    from pathlib import Path
+
+    from experiments.landing.suite import load_suite
+
+    suite = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / f"{name}.yaml")
+    assert suite.scenarios and all(sc.trials >= 1 and sc.models for sc in suite.scenarios.values())
+    if name == "gating":  # the same seed and settings as the standard scenarios of the same name
+        standard = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "standard.yaml")
+        for sc_name, sc in suite.scenarios.items():
+            mine = {k: v for k, v in sc.settings.items() if k != "pad_prior_sigma_m"}
+            assert sc.seed == standard.scenarios[sc_name].seed and mine == standard.scenarios[sc_name].settings
+        assert "dual:oracle" in suite.models() and "dual:prior" in suite.models()
