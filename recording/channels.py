@@ -9,13 +9,14 @@ from dataclasses import dataclass
 
 from common.argtypes import floats, number
 from common.keys import EXPERTS, Keys
-from common.messages import Detections, Event, Frame, Message, PadPrior, Target, Truth, VehicleState, VelocityCommand
+from common.messages import (Detections, Event, Frame, Message, PadPrior, Schedule, Target, Truth, VehicleState,
+                             VelocityCommand)
 
 
 def message_types(keys: Keys) -> dict[str, type[Message]]:
     """The message type of every key of the namespace that carries one."""
     types: dict[str, type[Message]] = {keys.frame: Frame, keys.state: VehicleState, keys.event: Event, keys.truth: Truth,
-                                       keys.pad_prior: PadPrior,
+                                       keys.pad_prior: PadPrior, keys.schedule: Schedule,
                                        keys.target: Target, keys.cmd: VelocityCommand, keys.controller_event: Event,
                                        # the vehicle's own services: a real camera, the autopilot's link
                                        keys.camera_frame: Frame, keys.camera_event: Event,

@@ -25,6 +25,7 @@ _TYPES: dict[Any, dict] = {
     str: {"type": "string"},
     bytes: {"type": "string", "contentEncoding": "binary", "description": "msgpack bin"},
     list[float]: {"type": "array", "items": {"type": "number"}},
+    list[str]: {"type": "array", "items": {"type": "string"}},
     list[list[float]]: {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
     dict[str, float]: {"type": "object", "additionalProperties": {"type": "number"}},
 }

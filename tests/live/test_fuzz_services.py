@@ -42,7 +42,7 @@ import zenoh
 
 from common.keys import Keys
 from common.messages import (EVENT_KINDS, Detections, Event, Frame, Message, MessageError, ResetReply, ResetRequest,
-                             PadPrior, Target, Truth, VehicleState, VelocityCommand)
+                             PadPrior, Schedule, Target, Truth, VehicleState, VelocityCommand)
 from services.controller.core import Controller
 from services.fusion.__main__ import impossible_box
 from services.sim.__main__ import impossible_command
@@ -360,6 +360,14 @@ def prior_bases() -> list[PadPrior]:
 
 def prior_faults(d, r: Draws) -> None:
     d[r.pick(("x", "z", "sigma_m"))] = r.pick((1e308, -1.0, 0.0, float("nan"), "here"))
+
+
+def schedule_bases() -> list[Schedule]:
+    return [Schedule(seq=s, t=0.1 * s, trial=TRIAL, run=[["far"], ["near"], ["far", "near"]][s % 3]) for s in range(3)]
+
+
+def schedule_faults(d, r: Draws) -> None:
+    d[r.pick(("run", "probe_every"))] = r.pick((["mid"], ["far", "far"], 0, -5, "far", [1], 10**9))
 
 
 def command_bases() -> list[VelocityCommand]:

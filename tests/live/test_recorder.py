@@ -23,7 +23,8 @@ from mcap.reader import make_reader
 
 from common.keys import Keys
 from common.launch import free_port
-from common.messages import Detections, Event, Frame, PadPrior, Target, Truth, VehicleState, VelocityCommand
+from common.messages import (Detections, Event, Frame, PadPrior, Schedule, Target, Truth, VehicleState,
+                             VelocityCommand)
 from common.session import make_config, open_session
 from recording.channels import message_types
 from services.recorder.core import IMAGE, annotations_topic
@@ -211,7 +212,7 @@ def fuzz_loads(keys: Keys, seed: int) -> dict[str, tuple[type, list[bytes]]]:
     makers = {Frame: (fz.frame_bases(), fz.frame_faults), VehicleState: (fz.state_bases(), fz.state_faults),
               Target: (fz.target_bases(), fz.target_faults), VelocityCommand: (fz.command_bases(), fz.command_faults),
               Event: (fz.event_bases(), fz.event_faults), Truth: (fz.truth_bases(), fz.truth_faults),
-              PadPrior: (fz.prior_bases(), fz.prior_faults)}
+              PadPrior: (fz.prior_bases(), fz.prior_faults), Schedule: (fz.schedule_bases(), fz.schedule_faults)}
     loads = {}
     for key, cls in message_types(keys).items():
         if cls is Detections:
