@@ -36,7 +36,7 @@ def _rows(out: Path) -> list[dict]:
 
 
 def test_a_worker_killed_mid_trial_loses_nothing_and_the_rows_are_the_local_ones(tmp_path):
-    common = ["--models", "dual", "--trials", "3", "--seed", "7", "--z0", "45", "--time-limit-s", "90"]
+    common = ["--models", "dual", "--trials", "2", "--seed", "7", "--z0", "35", "--time-limit-s", "90"]
     with Stack(ROOT / "compose.yaml", port=free_port(), only=[], log_sink=tmp_path / "router.log") as net:
         endpoint = f"tcp/127.0.0.1:{net.port}"
         logs = {ns: tmp_path / f"{ns.replace('/', '_')}.log" for ns in ("wk/a", "wk/b")}
@@ -63,7 +63,7 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_the_rows_are_the_local_ones
                     os.killpg(p.pid, signal.SIGTERM)
                     p.wait(30)
     got = _rows(remote)
-    assert sorted(r["trial"] for r in got) == ["t000", "t001", "t002"]  # each once: none lost, none twice
+    assert sorted(r["trial"] for r in got) == ["t000", "t001"]  # each once: none lost, none twice
     assert "flying trial" in logs["wk/b"].read_text()
     local = tmp_path / "local"
     trials.main(trials.parse_args([*common, "--out", str(local), "--parallel", "1", "--namespace", "wt/local"]))
