@@ -9,6 +9,7 @@ bug shows in a second.
 """
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -137,7 +138,9 @@ class _Detector:
         return np.array([[u, v, 4.0, 4.0, 0.9]])
 
 
-def test_expert_shell_answers_the_newest_frame_with_its_seq_and_drops_a_bad_one(peers):
+@contextlib.contextmanager
+def _running_expert(peers):
+    """The near expert's shell running on its own thread in the first peer; its Detections as the second sees them."""
     a, b = peers
     node = ExpertNode(a, KEYS, ExpertCore("near", _Detector()), "camera")
     stop = threading.Event()
@@ -145,6 +148,16 @@ def test_expert_shell_answers_the_newest_frame_with_its_seq_and_drops_a_bad_one(
     worker.start()
     dets = Inbox(b, KEYS.detections("near"), Detections)
     try:
+        yield node, dets
+    finally:
+        stop.set()
+        worker.join(2)
+        dets.sub.undeclare()
+
+
+def test_expert_shell_answers_the_newest_frame_with_its_seq_and_drops_a_bad_one(peers):
+    a, b = peers
+    with _running_expert(peers) as (node, dets):
         img = np.zeros((48, 64, 3), np.uint8)
         img[30, 10] = 255
         good = Frame.from_image(img, seq=3, t=0.3, trial="e", fx=32.0, fy=32.0, cx=32.0, cy=24.0)
@@ -154,10 +167,6 @@ def test_expert_shell_answers_the_newest_frame_with_its_seq_and_drops_a_bad_one(
         got = dets.wait(1)
         assert len(got) == 1 and got[0].seq == 3 and got[0].boxes[0][:2] == [10.0, 30.0] and got[0].fx == 32.0
         assert node.inbox.dropped == 1
-    finally:
-        stop.set()
-        worker.join(2)
-        dets.sub.undeclare()
 
 
 def test_sim_shell_answers_a_reset_and_steps_in_lock_step(peers):
@@ -185,13 +194,8 @@ def test_sim_shell_answers_a_reset_and_steps_in_lock_step(peers):
 
 def test_expert_shell_follows_a_live_fusions_schedule_and_drops_a_bad_one(peers):
     a, b = peers
-    node = ExpertNode(a, KEYS, ExpertCore("near", _Detector()), "camera")
-    stop = threading.Event()
-    worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
-    worker.start()
-    dets = Inbox(b, KEYS.detections("near"), Detections)
-    token = b.liveliness().declare_token(KEYS.alive("fusion"))
-    try:
+    with _running_expert(peers) as (node, dets):
+        token = b.liveliness().declare_token(KEYS.alive("fusion"))
         assert _eventually(lambda: node.fusion_alive)
         img = np.zeros((48, 64, 3), np.uint8)
         img[30, 10] = 255
@@ -208,7 +212,3 @@ def test_expert_shell_follows_a_live_fusions_schedule_and_drops_a_bad_one(peers)
         assert _eventually(lambda: not node.fusion_alive and node.schedule is None)
         _put_when_matched(b, KEYS.camera_frame, [Frame.from_image(img, seq=3, t=0.3, trial="g").encode()])
         assert not dets.wait(3)[2].skipped
-    finally:
-        stop.set()
-        worker.join(2)
-        dets.sub.undeclare()
