@@ -154,9 +154,31 @@ def main(a=None) -> Path:
                 "area ranges ignore what lies outside the range), and in brackets with the pad-free frames "
                 "(decoy roofs and clutter) added, where every false positive on a decoy lowers every band. "
                 "P and R at the services' operating threshold (0.5, chosen on validation scenes), IoU 0.5.", ""]
+    out += gate_section(a.weights_dir / "gate.json")
     path = a.weights_dir / "MODEL_CARD.md"
     path.write_text("\n".join(out))
     return path
+
+
+def gate_section(path: Path) -> list[str]:
+    """The learned gate's file (experiments.train_gate), if there is one: how it was trained, what it learned."""
+    if not path.is_file():
+        return []
+    from services.fusion.learned import FEATURES, GateModel
+
+    model = GateModel.load(path)
+    info = model.info or {}
+    held = info.get("held_out", {})
+    coef = ", ".join(f"{f} {c:+.2f}" for f, c in sorted(zip(FEATURES, model.coef), key=lambda fc: -abs(fc[1])))
+    return ["## Learned gate (`gate.json`, fusion `--gate learned`)", "",
+            f"- a logistic regression over {len(FEATURES)} features of every box (services/fusion/learned.py), "
+            f"trained on {info.get('trials')} recorded flights over validation cities ({info.get('boxes')} boxes, "
+            f"{info.get('boxes_on_pad')} on the pad); `{info.get('command')}`",
+            f"- held out ({info.get('held_out_trials')} of the flights, {held.get('frames_pad_in_view')} frames with "
+            f"the pad in view): a box on the pad in {held.get('learned_hit')} of them (the flown paper gate "
+            f"{held.get('flown_hit')}, the oracle {held.get('oracle_hit')}); a box picked where none was on the pad: "
+            f"{held.get('false_picks')} of {held.get('frames_without_pad_box')} frames",
+            f"- standardised coefficients, largest first: {coef}; threshold min_p {model.min_p}", ""]
 
 
 def parse_args(argv=None):

@@ -7,9 +7,9 @@ Each DIR is the output of ``python -m experiments.trials`` flown with
 benchmark's city); its ``diagnosis/*.json`` hold, per frame, the pad's true
 box and every expert's boxes with confidence, sigma and calibrated
 confidence. Every box is a sample, labelled 1 when its centre lies inside
-the true box. The previous pick in the features is, in training, the
-previous frame's box on the pad (a gate that was right); the held-out check
-runs the gate frame by frame on its own picks, as fusion does.
+the true box. The previous pick in the features is, in training, the flown
+gate's previous pick (mistakes included); the held-out check runs the gate
+frame by frame on its own picks, as fusion does.
 
 A quarter of the trials (every fourth, by name) are held out: on their frames
 with the pad in view it reports how often the learned gate, the flown gate
@@ -58,18 +58,16 @@ def _boxes(trial: dict, rec: list) -> dict[str, list]:
 
 
 def samples(trials: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    """Every box's features and label; the previous pick is the previous frame's box on the pad."""
-    xs, ys, prev = [], [], None
+    """Every box's features and label; the previous pick is the flown gate's (its raw box of the frame before)."""
+    xs, ys = [], []
     for trial in trials:
         prev = None
         for rec in trial["frames"]:
             truth = rec[1]
             rows, x = features(_boxes(trial, rec), prev, FRAME, FRAME)
-            labels = [on_box(r, truth) for _, r in rows]
             xs.append(x)
-            ys.extend(labels)
-            hits = [r for (_, r), ok in zip(rows, labels) if ok]
-            prev = min(hits, key=lambda r: np.hypot(r[0] - truth[0], r[1] - truth[1])) if hits else None
+            ys.extend(on_box(r, truth) for _, r in rows)
+            prev = rec[3] or None
     return np.vstack(xs) if xs else np.zeros((0, 0)), np.asarray(ys, dtype=bool)
 
 

@@ -5,8 +5,8 @@ features below; the model, fitted offline on recorded flights over
 validation cities (``python -m experiments.train_gate``), gives the
 probability that its centre lies on the pad. The gate picks the most
 probable box, or none when no box reaches ``min_p``. The temporal context
-is the gate's own previous pick (the training uses the previous frame's box
-on the pad, i.e. a gate that was right: what a working gate sees).
+is the gate's own previous pick (the training uses the flown gate's previous
+pick, its mistakes included: what a gate really has to go on).
 
 | feature       | meaning                                                               |
 |---------------|-----------------------------------------------------------------------|
@@ -20,7 +20,8 @@ on the pad, i.e. a gate that was right: what a working gate sees).
 | rank          | 0 for the expert's most confident box, 1, 2, ...                      |
 | other_dist    | distance to the nearest box of the other expert / the larger side, <= 3 (3: none) |
 | other_present | 1 when the other expert has a box                                      |
-| prev_dist     | distance to the previous pick / the larger side, <= 3 (3: none)       |
+| has_prev      | 1 when the gate picked a box on the previous frame                    |
+| prev_dist     | distance to that pick / the larger side, <= 3 (0 without one: has_prev says so) |
 
 The model file (JSON, beside the weights: ``weights/gate.json``) holds the
 feature names, their standardisation, the coefficients, ``min_p``, and how
@@ -41,7 +42,7 @@ from detector.calibration import logistic_map
 FORMAT = "dual-expert-landing/learned-gate"
 VERSION = 1
 FEATURES = ("is_far", "conf", "p", "log_side", "far_x_size", "rel_sigma", "d_centre", "rank", "other_dist",
-            "other_present", "prev_dist")
+            "other_present", "has_prev", "prev_dist")
 BOXES_SCORED = 5  # boxes per expert and frame the gate scores, highest confidence first
 FAR_CLIP = 3.0    # distances in box sides beyond this all mean "elsewhere"
 
@@ -76,7 +77,7 @@ def features(boxes: Mapping[str, Sequence[Sequence[float]]], prev: Sequence[floa
             feats.append([is_far, r[4], p, log_side, is_far * log_side, min(sigma / side, 1.0),
                           (abs(r[0] - width / 2) + abs(r[1] - height / 2)) / width, float(rank),
                           min((_dist(r, o) for o in others), default=FAR_CLIP), 1.0 if others else 0.0,
-                          _dist(r, prev) if prev else FAR_CLIP])
+                          1.0 if prev else 0.0, _dist(r, prev) if prev else 0.0])
             out.append((e, list(r)))
     return out, np.asarray(feats, dtype=np.float64).reshape(len(feats), len(FEATURES))
 

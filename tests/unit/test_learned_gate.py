@@ -27,7 +27,9 @@ def test_features_of_hand_made_boxes():
     assert f["other_dist"] == pytest.approx(6 / 40) and f["prev_dist"] == 3.0  # 5.5 sides from the pick: clipped
     near = dict(zip(FEATURES, x[2]))
     assert near["p"] == 0.7 and near["conf"] == 0.8 and near["far_x_size"] == 0.0 and near["rel_sigma"] == 2 / 40
-    assert dict(zip(FEATURES, x[0]))["prev_dist"] == 0.0  # the previous pick itself
+    assert dict(zip(FEATURES, x[0]))["prev_dist"] == 0.0 and f["has_prev"] == 1.0  # the previous pick itself
+    _, first = features(boxes, prev=None, width=W, height=W)
+    assert {(g["has_prev"], g["prev_dist"]) for g in (dict(zip(FEATURES, r)) for r in first)} == {(0.0, 0.0)}
     _, none = features({}, None, W, W)
     assert none.shape == (0, len(FEATURES))
 
