@@ -1,6 +1,6 @@
-"""Trials on remote workers (experiments.worker): two workers in two namespaces on one router fly a run, one is
-SIGKILLed mid-trial, its trial is flown again by the other, no row is lost or written twice, and the rows
-are those of a local run of the same seed (lock-step)."""
+"""Trials on remote workers (experiments.worker): a worker flying a run's trial is SIGKILLed mid-trial, a second
+worker in another namespace joins, flies the trial again, no row is lost or written twice, and the row is that
+of a local run of the same seed (lock-step)."""
 from __future__ import annotations
 
 import json
@@ -36,26 +36,26 @@ def _rows(out: Path) -> list[dict]:
 
 
 def test_a_worker_killed_mid_trial_loses_nothing_and_the_rows_are_the_local_ones(tmp_path):
-    common = ["--models", "dual", "--trials", "2", "--seed", "7", "--z0", "35", "--time-limit-s", "90"]
+    common = ["--models", "dual", "--trials", "1", "--seed", "7", "--z0", "35", "--time-limit-s", "90"]
+    remote = tmp_path / "remote"
     with Stack(ROOT / "compose.yaml", port=free_port(), only=[], log_sink=tmp_path / "router.log") as net:
         endpoint = f"tcp/127.0.0.1:{net.port}"
         logs = {ns: tmp_path / f"{ns.replace('/', '_')}.log" for ns in ("wk/a", "wk/b")}
-        procs = {ns: _worker(ns, endpoint, log) for ns, log in logs.items()}
+        procs = {"wk/a": _worker("wk/a", endpoint, logs["wk/a"])}
         try:
-            for log in logs.values():
-                _wait_for(log, "worker ready")
+            _wait_for(logs["wk/a"], "worker ready")
 
-            def kill_a_mid_trial() -> None:
+            def kill_a_mid_trial_then_start_b() -> None:
                 _wait_for(logs["wk/a"], "flying trial")
                 time.sleep(3.0)  # its stack is up and the landing under way
                 os.killpg(procs["wk/a"].pid, signal.SIGKILL)
+                procs["wk/b"] = _worker("wk/b", endpoint, logs["wk/b"])  # joins the run: the trial is its
 
-            killer = threading.Thread(target=kill_a_mid_trial, daemon=True)
-            killer.start()
-            remote = tmp_path / "remote"
+            chaos = threading.Thread(target=kill_a_mid_trial_then_start_b, daemon=True)
+            chaos.start()
             trials.main(trials.parse_args([*common, "--out", str(remote), "--parallel", "0", "--workers", "auto",
                                            "--connect", endpoint, "--namespace", "wt/remote"]))
-            killer.join(5)
+            chaos.join(5)
             assert procs["wk/a"].poll() is not None  # it died during the run
         finally:
             for p in procs.values():
@@ -63,11 +63,10 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_the_rows_are_the_local_ones
                     os.killpg(p.pid, signal.SIGTERM)
                     p.wait(30)
     got = _rows(remote)
-    assert sorted(r["trial"] for r in got) == ["t000", "t001"]  # each once: none lost, none twice
-    assert "flying trial" in logs["wk/b"].read_text()
+    assert [r["trial"] for r in got] == ["t000"]  # once: not lost, not twice
+    assert "flying trial t000" in logs["wk/b"].read_text()  # flown again by the other worker
     local = tmp_path / "local"
     trials.main(trials.parse_args([*common, "--out", str(local), "--parallel", "1", "--namespace", "wt/local"]))
-    by_trial = {r["trial"]: r for r in _rows(local)}
-    for r in got:
-        assert {k: r[k] for k in SAME} == {k: by_trial[r["trial"]][k] for k in SAME}, r["trial"]
-    assert all((remote / "diagnosis" / f"dual_{t}.json").is_file() for t in by_trial)
+    (mine,) = _rows(local)
+    assert {k: got[0][k] for k in SAME} == {k: mine[k] for k in SAME}
+    assert (remote / "diagnosis" / "dual_t000.json").is_file() and (remote / "tracks" / "dual_t000.json").is_file()
