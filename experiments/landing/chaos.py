@@ -82,10 +82,9 @@ def verdict(outcome: str) -> str:
 
 
 def summary(rows: list[dict], flown: int) -> dict:
-    counts = {k: sum(r["verdict"] == v for r in rows) for k, v in (("landed", "landed"), ("failed_safe",
-                                                                                         "failed_safe"), ("hangs", "hang"))}
-    counts["lost_rows"] = max(flown - len(rows), 0)
-    return counts
+    verdicts = [r["verdict"] for r in rows]
+    return {"landed": verdicts.count("landed"), "failed_safe": verdicts.count("failed_safe"),
+            "hangs": verdicts.count("hang"), "lost_rows": max(flown - len(rows), 0)}
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -471,7 +471,7 @@ def parse_args(argv=None):
                    help="the network's router, for --workers (e.g. tcp/HOST:7447)")
     raw = join_negative_values(sys.argv[1:] if argv is None else list(argv))
     a = p.parse_args(raw)
-    a.argv = [x for x in raw]  # what a remote worker rebuilds these options from
+    a.argv = list(raw)  # what a remote worker rebuilds these options from
     try:
         a.models_cfg = parse_models(a.models, a.gate, a.smoothing)
         a.z0 = floats(len(a.z0.split(",")), "--z0")(a.z0)
