@@ -74,6 +74,7 @@ services:
       EXPERT_CONF: "0.5"               # confidence threshold, 0..1 (chosen on validation scenes: weights/MODEL_CARD.md)
       EXPERT_NMS_IOU: "0.5"            # NMS IoU threshold, 0..1
       EXPERT_THREADS: "1"              # torch intra-op threads (two experts share 2 cores)
+      EXPERT_DEVICE: cpu               # or cuda: the network on a GPU (needs a CUDA torch or onnxruntime-gpu)
       EXPERT_NICE: "10"                # yield the CPU to the light services (router, sim, fusion, controller)
       EXPERT_POLICY: "other"           # Linux scheduling policy: other, batch or idle (SCHED_IDLE)
       EXPERT_CPUS: ""                  # CPU numbers to run on, e.g. "1"; empty = any (bench.latency --pin-experts)
@@ -93,6 +94,7 @@ services:
       EXPERT_CONF: "0.5"
       EXPERT_NMS_IOU: "0.5"
       EXPERT_THREADS: "1"
+      EXPERT_DEVICE: cpu
       EXPERT_NICE: "10"
       EXPERT_POLICY: "other"
       EXPERT_CPUS: ""

@@ -18,6 +18,7 @@ best backend >= 1.8x faster than torch for both experts, an expert process
 <= 200 MB RSS.
 
     python -m bench.detector [--weights-dir weights] [--frames N] [--backends torch,onnxruntime] [--int8]
+                             [--device cpu|cuda]
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ import cv2
 import numpy as np
 
 from common.argtypes import positive_int
-from detector.backends import BACKENDS
+from detector.backends import BACKENDS, DEVICES
 from detector.exported import exported_path
 from detector.inference import EXPERT_INPUT_SIZE as EXPERTS  # input side, px, of each expert
 
@@ -77,19 +78,20 @@ def available(backend: str, weights_dir: str) -> str | None:
     return None
 
 
-def make_expert(name: str, backend: str, weights_dir: str):
-    """The expert ``name`` on ``backend``: never a fallback, so a refused exported file stops the benchmark."""
+def make_expert(name: str, backend: str, weights_dir: str, device: str = "cpu"):
+    """The expert ``name`` on ``backend`` and ``device``: never a fallback, so a refused exported file
+    (or a runtime without that device) stops the benchmark."""
     path = os.path.join(weights_dir, f"{name}.pt")
     if backend == "torch":
         from detector.expert import Expert, default_config  # torch is imported only here
 
         if os.path.isfile(path):
-            return Expert(path, input_size=EXPERTS[name], threads=1)
+            return Expert(path, input_size=EXPERTS[name], threads=1, device=device)
         log.info("%s: %s not found, timing a randomly initialised default config", name, path)
-        return Expert(input_size=EXPERTS[name], cfg=default_config(name), threads=1)
+        return Expert(input_size=EXPERTS[name], cfg=default_config(name), threads=1, device=device)
     from detector.backends import ExportedExpert
 
-    return ExportedExpert(_exported(path, backend), path, threads=1)
+    return ExportedExpert(_exported(path, backend), path, threads=1, device=device)
 
 
 def _exported(weights: str, backend: str) -> str:
@@ -114,10 +116,10 @@ def time_turns(experts: dict, frames: list[np.ndarray], n: int) -> dict[str, flo
     return {b: float(np.median(t) * 1e3) for b, t in times.items()}
 
 
-def rss_child(backend: str, name: str, weights_dir: str, queue) -> None:
+def rss_child(backend: str, name: str, weights_dir: str, queue, device: str = "cpu") -> None:
     """In a fresh process: load one expert, run a few frames, report (VmRSS MB, torch loaded?)."""
     logging.basicConfig(level=logging.WARNING)
-    ex = make_expert(name, backend, weights_dir)
+    ex = make_expert(name, backend, weights_dir, device)
     for frame in synthetic_frames(RSS_FRAMES):
         ex.detect(frame)
     queue.put((vm_rss_mb(), "torch" in sys.modules))
@@ -132,11 +134,11 @@ def vm_rss_mb(status_path: str = "/proc/self/status") -> float:
     raise RuntimeError(f"{status_path}: no VmRSS line")
 
 
-def measure_rss(backend: str, name: str, weights_dir: str) -> tuple[float, bool]:
+def measure_rss(backend: str, name: str, weights_dir: str, device: str = "cpu") -> tuple[float, bool]:
     """(RSS MB, torch loaded) of a fresh spawned process holding expert ``name`` on ``backend``."""
     ctx = multiprocessing.get_context("spawn")  # not fork: the child must not inherit this process's imports
     queue = ctx.Queue()
-    proc = ctx.Process(target=rss_child, args=(backend, name, weights_dir, queue))
+    proc = ctx.Process(target=rss_child, args=(backend, name, weights_dir, queue, device))
     proc.start()
     try:
         return queue.get(timeout=300)
@@ -156,7 +158,7 @@ def summary_line(ms: dict[str, dict[str, float]]) -> str:
 
 
 def main(weights_dir: str = "weights", frames: int = 50, backends: tuple[str, ...] = BACKENDS,
-         int8: bool = False) -> dict:
+         int8: bool = False, device: str = "cpu") -> dict:
     """Time and weigh every available backend; returns ``{backend: {expert: median ms}}`` and prints the table."""
     backends = (*backends, INT8) if int8 else backends
     skipped = {b: why for b in backends if (why := available(b, weights_dir))}
@@ -168,9 +170,9 @@ def main(weights_dir: str = "weights", frames: int = 50, backends: tuple[str, ..
     images = synthetic_frames(16)
     ms: dict[str, dict[str, float]] = {b: {} for b in run}
     for name in EXPERTS:
-        for b, v in time_turns({b: make_expert(name, b, weights_dir) for b in run}, images, frames).items():
+        for b, v in time_turns({b: make_expert(name, b, weights_dir, device) for b in run}, images, frames).items():
             ms[b][name] = v
-    rss = {(b, n): measure_rss(b, n, weights_dir) for b in run for n in EXPERTS}
+    rss = {(b, n): measure_rss(b, n, weights_dir, device) for b in run for n in EXPERTS}
     _print_table(ms, rss)
     print(summary_line(ms))
     return ms
@@ -214,13 +216,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--int8", action="store_true",
                    help="also time weights/<expert>.int8.onnx on ONNX Runtime (python -m experiments.export --int8); "
                         "never the summary's best: its boxes are not torch's")
+    p.add_argument("--device", choices=DEVICES, default="cpu",
+                   help="where the networks run: cpu, or cuda on a GPU machine (EXPERT_DEVICE; default: cpu)")
     a = p.parse_args(argv)
     if "torch" not in a.backends:
         p.error("--backends: torch must be among them (the baseline of the summary line)")
+    if a.device != "cpu":
+        from detector.expert import check_device  # torch: the baseline needs it anyway
+
+        try:
+            check_device(a.device)
+        except ValueError as e:
+            p.error(f"--device: {e}")
     return a
 
 
 if __name__ == "__main__":
     args = parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    main(args.weights_dir, args.frames, args.backends, args.int8)
+    main(args.weights_dir, args.frames, args.backends, args.int8, args.device)

@@ -31,12 +31,13 @@ from detector.inference import decode, preprocess_nchw, scale_boxes, validate_fr
 log = logging.getLogger(__name__)
 
 BACKENDS = ("torch", "onnxruntime")
+DEVICES = ("cpu", "cuda")  # where the network runs (detector.expert.check_device)
 
 
 class OnnxRuntimeNet:
     """The exported network in an ONNX Runtime session: ``net(x)`` -> the head levels, numpy float32."""
 
-    def __init__(self, path, threads: int = 1):
+    def __init__(self, path, threads: int = 1, device: str = "cpu"):
         import onnxruntime as ort
 
         so = ort.SessionOptions()
@@ -47,7 +48,7 @@ class OnnxRuntimeNet:
         # Idle pool threads sleep instead of spinning: two experts and the light services share two cores.
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
-            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(path), so, providers=providers(device))
         except Exception as exc:  # noqa: BLE001 - ORT raises its own types (InvalidProtobuf, Fail, ...) for bad bytes
             raise ExportedFileError(f"{path}: not a readable ONNX file ({one_line(exc)})") from None
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
@@ -56,6 +57,21 @@ class OnnxRuntimeNet:
 
     def __call__(self, x: np.ndarray) -> list[np.ndarray]:
         return self.session.run(self.output_names, {INPUT_NAME: x})
+
+
+def providers(device: str) -> list[str]:
+    """ONNX Runtime's execution providers for ``device``; NoDeviceError where it has no CUDA provider."""
+    if device == "cpu":
+        return ["CPUExecutionProvider"]
+    import onnxruntime as ort
+
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        raise NoDeviceError(f"onnxruntime {ort.__version__} has no CUDA provider (it needs the onnxruntime-gpu build)")
+    return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+
+
+class NoDeviceError(RuntimeError):
+    """The backend cannot run on the device asked for."""
 
 
 class ExportedExpert:
@@ -74,11 +90,12 @@ class ExportedExpert:
 
     backend = "onnxruntime"
 
-    def __init__(self, path, weights, *, conf_threshold: float = 0.5, nms_iou: float = 0.5, threads: int = 1):
-        self.path = str(path)
+    def __init__(self, path, weights, *, conf_threshold: float = 0.5, nms_iou: float = 0.5, threads: int = 1,
+                 device: str = "cpu"):
+        self.path, self.device = str(path), device
         if not os.path.isfile(self.path):
             raise ExportedFileError(f"{path}: not found (write it with python -m experiments.export)")
-        self.net = OnnxRuntimeNet(path, threads)
+        self.net = OnnxRuntimeNet(path, threads, device)
         self.info: ExportInfo = check_metadata(path, self.net.metadata, weights)
         _check_graph(path, self.info, self.net)
         self.input_size = self.info.input_size
@@ -106,28 +123,36 @@ def _check_graph(path, info: ExportInfo, net) -> None:
 
 
 def load_expert(weights, backend: str = "torch", *, conf_threshold: float = 0.5, nms_iou: float = 0.5,
-                threads: int = 1, exported: str | None = None):
-    """The expert of weights file ``weights`` on ``backend``; an exported file that is refused falls back to
-    torch, logged at WARNING naming the file, why, and the fallback.
+                threads: int = 1, exported: str | None = None, device: str = "cpu"):
+    """The expert of weights file ``weights`` on ``backend``; an exported file that is refused, or a
+    runtime that cannot use ``device``, falls back to torch, logged at WARNING naming the file, why, and
+    the fallback.
 
     Args:
         exported: the exported file (default: beside the weights, :func:`detector.exported.exported_path`).
+        device: ``cpu`` or ``cuda`` (see :class:`detector.expert.Expert`).
     Raises:
         WeightsError: the weights file itself is missing or bad (no backend can run it).
+        ValueError: ``device`` is not one this machine has (torch cannot run there either).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend {backend!r}: expected one of {BACKENDS}")
     if backend == "onnxruntime":
         path = exported or exported_path(weights)
         try:
-            return ExportedExpert(path, weights, conf_threshold=conf_threshold, nms_iou=nms_iou, threads=threads)
+            return ExportedExpert(path, weights, conf_threshold=conf_threshold, nms_iou=nms_iou, threads=threads,
+                                  device=device)
         except ExportedFileError as e:
             log.warning("%s backend refused %s; falling back to %s with torch", backend, e, weights)
         except ImportError as e:  # a runtime missing from this install: say so, run torch
             log.warning("%s backend not installed (%s); falling back to %s with torch", backend, e, weights)
+        except NoDeviceError as e:
+            log.warning("%s backend cannot run on %s: %s; falling back to %s with torch", backend, device, e, weights)
     from detector.expert import Expert  # torch is imported only here
 
-    return Expert(str(weights), input_size=None, conf_threshold=conf_threshold, nms_iou=nms_iou, threads=threads)
+    return Expert(str(weights), input_size=None, conf_threshold=conf_threshold, nms_iou=nms_iou, threads=threads,
+                  device=device)
 
 
-__all__ = ["BACKENDS", "ExportedExpert", "ExportedFileError", "OnnxRuntimeNet", "WeightsError", "load_expert"]
+__all__ = ["BACKENDS", "DEVICES", "ExportedExpert", "ExportedFileError", "NoDeviceError", "OnnxRuntimeNet",
+           "WeightsError", "load_expert"]

@@ -194,6 +194,9 @@ class Expert:
         threads: torch intra-op threads to set (process-wide); None leaves them.
         model: a Detector to use instead of a file; it is copied, fused and put in eval.
         cfg: architecture for a random model; defaults to ``DetectorConfig()``.
+        device: ``cpu``, or ``cuda`` (the network on the GPU; resize before and
+            decoding and NMS after stay on the CPU, as on every backend).
+            :func:`check_device` refuses a device this machine lacks.
     """
 
     backend = "torch"  # what runs the network (detector.backends has the others)
@@ -208,8 +211,10 @@ class Expert:
         threads: int | None = 1,
         model: Detector | None = None,
         cfg: DetectorConfig | None = None,
+        device: str = "cpu",
     ):
         self.meta: dict = {}
+        self.device = check_device(device)
         if weights_path is not None:
             self.model, self.cfg, file_size, self.meta = load_weights(weights_path)
             if input_size is not None and int(input_size) != file_size:
@@ -225,7 +230,8 @@ class Expert:
         self.conf_threshold, self.nms_iou = float(conf_threshold), float(nms_iou)
         if threads is not None:
             torch.set_num_threads(int(threads))
-        self.net = frozen(self.model, self.input_size)
+        self.model.to(self.device)
+        self.net = frozen(self.model, self.input_size, self.device)
 
     @staticmethod
     def _model_without_file(model, cfg):
@@ -247,9 +253,9 @@ class Expert:
             size (w, h) in frame px, confidence 0..1, sorted by conf descending.
         """
         validate_frame(image_rgb)
-        x = preprocess(image_rgb, self.input_size)
+        x = preprocess(image_rgb, self.input_size).to(self.device)
         with torch.inference_mode():
-            outputs = self.net(x)
+            outputs = [o.cpu() for o in self.net(x)] if self.device != "cpu" else self.net(x)
         boxes = postprocess(
             outputs, reg_max=self.cfg.reg_max, strides=self.model.strides,
             conf_threshold=self.conf_threshold, nms_iou=self.nms_iou, with_sigma=with_sigma,
@@ -265,14 +271,28 @@ def calibration_of(meta: dict, source: str) -> Calibration:
         raise WeightsError(str(e)) from None
 
 
-def frozen(model: Detector, input_size: int):
+DEVICES = ("cpu", "cuda")
+
+
+def check_device(device: str) -> str:
+    """``device`` if this machine has it; ValueError in one line otherwise."""
+    if device not in DEVICES:
+        raise ValueError(f"device {device!r}: expected one of {DEVICES}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda': no CUDA device here (torch.cuda.is_available() is False; this torch "
+                         f"{torch.__version__} build {'has' if torch.backends.cuda.is_built() else 'lacks'} CUDA); "
+                         "use cpu")
+    return device
+
+
+def frozen(model: Detector, input_size: int, device: str = "cpu"):
     """``model`` traced at its input size and frozen (weights inlined as constants).
 
     Same kernels, so the outputs are bit-for-bit those of ``model`` (checked in
     tests/test_detector.py), with less Python per call: 11-16 % faster per frame
     here, one thread. Falls back to ``model`` itself if tracing fails.
     """
-    x = torch.zeros(1, 3, input_size, input_size).contiguous(memory_format=torch.channels_last)
+    x = torch.zeros(1, 3, input_size, input_size, device=device).contiguous(memory_format=torch.channels_last)
     try:
         with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the tracer's notes on the decode's shape arithmetic

@@ -45,7 +45,7 @@ from common.params import check, param  # noqa: E402
 from common.keys import FRAME_SOURCES, Keys  # noqa: E402
 from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
 from common.trial_gate import TrialGate  # noqa: E402
-from detector.backends import BACKENDS  # noqa: E402  (torch-free: numpy and OpenCV)
+from detector.backends import BACKENDS, DEVICES  # noqa: E402  (torch-free: numpy and OpenCV)
 
 log = logging.getLogger("expert")
 
@@ -184,9 +184,11 @@ def load_detector(expert: str, args):
 
     try:
         return load_expert(args.weights, args.backend, conf_threshold=args.conf, nms_iou=args.nms_iou,
-                           threads=args.threads)
+                           threads=args.threads, device=args.device)
     except WeightsError as e:
         raise SystemExit(f"{expert}_expert: --weights: {e}") from None
+    except ValueError as e:  # a device this machine lacks
+        raise SystemExit(f"{expert}_expert: --device (env EXPERT_DEVICE): {e}") from None
 
 
 # Linux scheduling policies an expert may take (no privilege needed for any of them).
@@ -273,6 +275,9 @@ class ExpertConfig:
                                   "file beside it, weights/<far|near>.onnx from python -m experiments.export; one not "
                                   "made from the weights file is refused and torch runs, logged)",
                          choices=BACKENDS)
+    device: str = param("cpu", "where the network runs: cpu, or cuda (a GPU; resize, decoding and NMS stay on the "
+                               "CPU; onnxruntime needs its CUDA provider, else torch runs, logged; refused at start "
+                               "on a machine without CUDA)", choices=DEVICES)
     conf: float = param(0.5, "confidence threshold, chosen on validation scenes (weights/MODEL_CARD.md)", lo=0.0,
                         hi=1.0)
     nms_iou: float = param(0.5, "NMS IoU threshold", lo=0.0, hi=1.0)
