@@ -8,13 +8,21 @@ that nothing written in a compose file is silently not done:
 - a service: ``image`` (the router's: ``eclipse/zenoh``), ``build``,
   ``command``, ``environment`` (map or list), ``restart``, ``depends_on`` as a
   plain list of services, ``init`` (Docker's PID 1; the launcher reaps and
-  forwards signals itself), and only on the router ``ports`` (its published
-  port) and ``volumes`` (its JSON5 config);
+  forwards signals itself), ``profiles`` (a list of names: such a service runs
+  only when one of them is chosen, ``--profile``; compose.mesh.yaml has one
+  profile per host), and only on the router ``ports`` (its published port) and
+  ``volumes`` (its JSON5 config);
 - ``healthcheck`` is accepted and NOT run locally: the launcher restarts a
   process that exits, not one that is unhealthy (``python -m common.health``
   checks a token by hand);
 - ``devices`` is accepted and ignored locally: a process sees the host's
-  devices anyway.
+  devices anyway;
+- ``extends: {file: F, service: S}`` (or ``{service: S}`` in the same file):
+  the service starts as S of F and what it says itself is merged over it as
+  compose merges: mappings key by key (``environment`` included), ``command``
+  and a healthcheck's ``test`` replaced, a value tagged ``!override``
+  replaced and ``!reset`` removed. Two lists compose would append (e.g.
+  ``depends_on``) are refused: write ``!override`` to say which one wins.
 
 Anything else (``depends_on`` with conditions, ``networks``, ``env_file``,
 an unknown key) raises :class:`ComposeError`, one line naming the file, the
@@ -43,7 +51,7 @@ DEFAULT_ROUTER_PORT = 7447
 PYTHONS = ("python", "python3")
 
 SERVICE_KEYS = frozenset({"image", "build", "command", "environment", "restart", "depends_on", "init",
-                          "healthcheck", "devices"})
+                          "healthcheck", "devices", "profiles"})
 ROUTER_ONLY_KEYS = frozenset({"ports", "volumes"})
 
 
@@ -61,14 +69,88 @@ class ServiceSpec(ProcessSpec):
 # ----------------------------------------------------------------- reading and refusing
 
 
-def load_compose(path: str | os.PathLike) -> dict:
-    """Read a compose file; raise ComposeError for anything the launcher would not do."""
+class _Override:
+    """A value tagged ``!override``: it replaces what ``extends`` brought."""
+
+    def __init__(self, value):
+        self.value = value
+
+
+_RESET = object()  # a value tagged ``!reset``: the key is removed
+REPLACED_LISTS = frozenset({"command", "entrypoint", "test"})  # lists compose replaces rather than appends
+MAX_EXTENDS_DEPTH = 8
+
+
+class _Loader(yaml.SafeLoader):
+    """safe_load plus compose's ``!override`` and ``!reset`` tags."""
+
+
+def _tagged(loader: yaml.SafeLoader, node):
+    if isinstance(node, yaml.MappingNode):
+        return loader.construct_mapping(node, deep=True)
+    if isinstance(node, yaml.SequenceNode):
+        return loader.construct_sequence(node, deep=True)
+    return loader.construct_scalar(node)
+
+
+_Loader.add_constructor("!override", lambda loader, node: _Override(_tagged(loader, node)))
+_Loader.add_constructor("!reset", lambda loader, node: _RESET)
+
+
+def _read(path: Path) -> dict:
     with open(path, encoding="utf-8") as f:
-        doc = yaml.safe_load(f)
+        doc = yaml.load(f, Loader=_Loader)  # a SafeLoader with two extra tags
     if not isinstance(doc, dict) or not isinstance(doc.get("services"), dict) or not doc["services"]:
         raise ComposeError(f"{path}: no 'services:' mapping")
+    return doc
+
+
+def load_compose(path: str | os.PathLike) -> dict:
+    """Read a compose file; raise ComposeError for anything the launcher would not do."""
+    path = Path(path)
+    doc = _read(path)
+    doc["services"] = {name: _resolve(path, doc, name, 0) for name in doc["services"]}
     check_compose(doc, path)
     return doc
+
+
+def _resolve(path: Path, doc: Mapping, name: str, depth: int) -> dict:
+    """Service ``name`` of ``doc`` (read from ``path``) with its ``extends`` merged in and the tags applied."""
+    svc = doc["services"].get(name)
+    if not isinstance(svc, Mapping):
+        return svc
+    svc = dict(svc)
+    ext = svc.pop("extends", None)
+    if ext is None:
+        return _merge({}, svc, path, name)
+    if depth >= MAX_EXTENDS_DEPTH:
+        raise ComposeError(f"{path}: service {name!r}: 'extends' nested deeper than {MAX_EXTENDS_DEPTH}")
+    if not isinstance(ext, Mapping) or not isinstance(ext.get("service"), str) or set(ext) - {"file", "service"}:
+        raise ComposeError(f"{path}: service {name!r}: 'extends' must be {{service: S}} or {{file: F, service: S}}")
+    base_path = (path.parent / ext["file"]).resolve() if ext.get("file") else path
+    base_doc = _read(base_path) if base_path != path else doc
+    if ext["service"] not in base_doc["services"]:
+        raise ComposeError(f"{path}: service {name!r}: extends unknown service {ext['service']!r} of {base_path.name}")
+    base = _resolve(base_path, base_doc, ext["service"], depth + 1)
+    return _merge(dict(base), svc, path, name)
+
+
+def _merge(base: dict, child: Mapping, path: Path, name: str) -> dict:
+    for key, value in child.items():
+        if value is _RESET:
+            base.pop(key, None)
+        elif isinstance(value, _Override):
+            base[key] = value.value
+        elif key == "environment":
+            base[key] = {**_env_map(base.get(key)), **_env_map(value)}
+        elif isinstance(value, Mapping) and isinstance(base.get(key), Mapping):
+            base[key] = _merge(dict(base[key]), value, path, name)
+        elif isinstance(value, list) and isinstance(base.get(key), list) and key not in REPLACED_LISTS:
+            raise ComposeError(f"{path}: service {name!r}: key {key!r} would be appended to the extended one's; "
+                               "tag it !override (or !reset) to say which wins")
+        else:
+            base[key] = value.value if isinstance(value, _Override) else value
+    return base
 
 
 def check_compose(doc: Mapping, path: str | os.PathLike = "compose file") -> None:
@@ -86,6 +168,9 @@ def check_compose(doc: Mapping, path: str | os.PathLike = "compose file") -> Non
                 where = "only on the router" if key in ROUTER_ONLY_KEYS else "not supported by the local launcher"
                 raise ComposeError(f"{path}: service {name!r}: key {key!r} is {where}")
         _check_depends_on(path, name, svc.get("depends_on"), doc["services"])
+        profiles = svc.get("profiles", [])
+        if not isinstance(profiles, list) or not all(isinstance(v, str) and v for v in profiles):
+            raise ComposeError(f"{path}: service {name!r}: key 'profiles' must be a list of names")
         try:
             RestartPolicy.parse(svc.get("restart"))
         except ValueError as e:
@@ -115,8 +200,25 @@ def is_router(service: Mapping) -> bool:
 def find_router(services: Mapping[str, Mapping]) -> str:
     names = [name for name, svc in services.items() if is_router(svc)]
     if len(names) != 1:
-        raise ComposeError(f"expected exactly one service with image {ROUTER_IMAGE}, found {names or 'none'}")
+        hint = "; choose one host with --profile" if len(names) > 1 and profiles_of(services) else ""
+        raise ComposeError(f"expected exactly one service with image {ROUTER_IMAGE}, found {names or 'none'}{hint}")
     return names[0]
+
+
+def profiles_of(services: Mapping[str, Mapping]) -> list[str]:
+    """Every profile named in the file, in order of first use."""
+    return list(dict.fromkeys(p for svc in services.values() for p in svc.get("profiles") or []))
+
+
+def in_profile(services: Mapping[str, Mapping], profile: str | None) -> dict[str, Mapping]:
+    """The services compose runs with ``--profile profile``: those without
+    profiles and those that list it (all of them when ``profile`` is None)."""
+    if profile is None:
+        return dict(services)
+    known = profiles_of(services)
+    if profile not in known:
+        raise ComposeError(f"--profile: unknown profile {profile!r}; the file has {known or 'none'}")
+    return {n: s for n, s in services.items() if not s.get("profiles") or profile in s["profiles"]}
 
 
 def router_ports(service: Mapping) -> tuple[int, int]:
@@ -183,11 +285,15 @@ def compose_env(service: Mapping) -> dict[str, str]:
     A name with no value means "take it from the host" in compose; here the
     inherited environment already does that, so it is left out.
     """
-    raw = service.get("environment") or {}
+    return {str(k): _env_value(v) for k, v in _env_map(service.get("environment")).items() if v is not None}
+
+
+def _env_map(raw) -> dict:
+    """An ``environment:`` in map form (a list ``KEY=VAL``/``KEY`` becomes ``{KEY: VAL/None}``)."""
     if isinstance(raw, list):
         pairs = (item.partition("=") for item in map(str, raw))
-        raw = {k: (v if sep else None) for k, sep, v in pairs}
-    return {str(k): _env_value(v) for k, v in raw.items() if v is not None}
+        return {k: (v if sep else None) for k, sep, v in pairs}
+    return dict(raw or {})
 
 
 def _env_value(v) -> str:
@@ -223,13 +329,15 @@ def _restart(svc: Mapping) -> RestartPolicy:
 def build_specs(compose: Mapping, base_dir: Path, *, port: int | None = None,
                 env: Mapping[str, str] | None = None, only: Iterable[str] | None = None,
                 namespace: str | None = None,
-                service_env: Mapping[str, Mapping[str, str]] | None = None) -> tuple[list[ServiceSpec], int]:
+                service_env: Mapping[str, Mapping[str, str]] | None = None,
+                profile: str | None = None) -> tuple[list[ServiceSpec], int]:
     """Turn a compose document into local process specs, the router first.
 
     ``env`` overrides every service's environment, ``service_env[name]`` one
-    service's (applied last). Returns (specs, router port).
+    service's (applied last); ``profile`` picks the services of one profile
+    (:func:`in_profile`). Returns (specs, router port).
     """
-    services: Mapping[str, Mapping] = compose["services"]
+    services = in_profile(compose["services"], profile)
     router = find_router(services)
     published, target = router_ports(services[router])
     port = published if port is None else int(port)
@@ -238,7 +346,7 @@ def build_specs(compose: Mapping, base_dir: Path, *, port: int | None = None,
     if namespace is not None:
         overrides["AAV_NAMESPACE"] = validate_namespace(namespace)
 
-    specs = [_router_spec(router, services[router], base_dir, port)]
+    specs = [_router_spec(router, services[router], base_dir, port, target)]
     for name in chosen:
         svc = services[name]
         own = {str(k): str(v) for k, v in ((service_env or {}).get(name) or {}).items()}
@@ -261,9 +369,37 @@ def _select(services: Mapping, router: str, only: Iterable[str] | None) -> list[
     return [n for n in others if n in wanted]
 
 
-def _router_spec(name: str, svc: Mapping, base_dir: Path, port: int) -> ServiceSpec:
-    argv = [sys.executable, "-m", "common.router", "--listen", f"tcp/{LOCALHOST}:{port}"]
+def _router_spec(name: str, svc: Mapping, base_dir: Path, port: int, target_port: int) -> ServiceSpec:
+    """The router on 127.0.0.1:``port`` for the services, plus every endpoint of its
+    config on another port than ``target_port`` (router A's TLS port for router B)."""
     config = router_config_file(svc, base_dir)
+    listen = [f"tcp/{LOCALHOST}:{port}"] + [e for e in config_listen(config) if _port_of(e) != target_port]
+    argv = [sys.executable, "-m", "common.router", "--listen", ",".join(listen)]
     if config is not None:
         argv += ["--config", str(config)]
     return ServiceSpec(name, argv, compose_env(svc), _restart(svc), router=True)
+
+
+def config_listen(config: Path | None) -> list[str]:
+    """The listen endpoints a router's JSON5 config names (none without a config)."""
+    if config is None:
+        return []
+    import json
+
+    import zenoh  # here: reading a compose file needs no Zenoh otherwise
+
+    try:
+        value = json.loads(zenoh.Config.from_file(str(config)).get_json("listen/endpoints"))
+    except zenoh.ZError as e:
+        raise ComposeError(f"router config {config}: {str(e).splitlines()[0]}") from None
+    if isinstance(value, dict):  # per-mode endpoints: {router: [...], peer: [...]}
+        value = value.get("router", [])
+    return [str(e) for e in value or []]
+
+
+def _port_of(endpoint: str) -> int | None:
+    address = re.split(r"[?#]", endpoint.partition("/")[2], maxsplit=1)[0]
+    try:
+        return int(address.rpartition(":")[2])
+    except ValueError:
+        return None

@@ -1,7 +1,7 @@
 """Run the stack of ``compose.yaml`` as local processes, without Docker.
 
     python -m common.launch [compose.yaml] [--port N] [--only a,b]
-                            [--env KEY=VAL ...] [--namespace NS]
+                            [--env KEY=VAL ...] [--namespace NS] [--profile P]
 
 ``compose.yaml`` stays the single place where services are wired; this reads
 it and runs the same thing on one machine:
@@ -87,12 +87,15 @@ class Stack:
         router: True runs compose's router; False joins one that already
             listens on 127.0.0.1:``port`` (several vehicles, one router).
         service_env: per-service environment overrides, ``{name: {KEY: VAL}}``.
+        profile: run the services of this compose profile (and those without
+            one), e.g. ``host-a`` of compose.mesh.yaml; None = every service.
     """
 
     def __init__(self, compose_path: str | os.PathLike = "compose.yaml", *, port: int | None = None,
                  env: Mapping[str, str] | None = None, only: Iterable[str] | None = None,
                  namespace: str | None = None, log_sink: Sink | TextIO | str | os.PathLike | None = None,
-                 router: bool = True, service_env: Mapping[str, Mapping[str, str]] | None = None):
+                 router: bool = True, service_env: Mapping[str, Mapping[str, str]] | None = None,
+                 profile: str | None = None):
         self.compose_path = Path(compose_path).resolve()
         compose = load_compose(self.compose_path)
         if not router and port is None:
@@ -101,7 +104,8 @@ class Stack:
         if unknown:
             raise ComposeError(f"service_env: unknown service(s) {sorted(unknown)}")
         self.specs, self.port = build_specs(compose, self.compose_path.parent, port=port, env=env,
-                                            only=only, namespace=namespace, service_env=service_env)
+                                            only=only, namespace=namespace, service_env=service_env,
+                                            profile=profile)
         self.owns_router = router
         if not router:
             self.specs = [s for s in self.specs if not s.router]
@@ -255,6 +259,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--env", type=_key_value, action="append", default=[], metavar="KEY=VAL",
                    help="environment override for every service; repeatable (e.g. FUSION_MODE=near)")
     p.add_argument("--namespace", type=_namespace, default=None, help="AAV_NAMESPACE for every service")
+    p.add_argument("--profile", default=None,
+                   help="run one compose profile's services, e.g. host-a of compose.mesh.yaml (default: all)")
     p.add_argument("--log-level", type=_log_level, default=os.environ.get("LOG_LEVEL", "INFO"),
                    metavar="{" + ",".join(LOG_LEVELS) + "}", help="the launcher's own logging level (env LOG_LEVEL)")
     return p.parse_args(argv)
@@ -267,7 +273,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        stack = Stack(args.compose, port=args.port, env=dict(args.env), only=args.only, namespace=args.namespace)
+        stack = Stack(args.compose, port=args.port, env=dict(args.env), only=args.only, namespace=args.namespace,
+                      profile=args.profile)
     except (OSError, ComposeError, yaml.YAMLError) as e:
         log.error("%s", e)
         return 2

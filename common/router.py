@@ -35,6 +35,8 @@ FILE_KEYS = (
     "transport/link/tls/root_ca_certificate",
     "transport/link/tls/listen_certificate",
     "transport/link/tls/listen_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key",
 )
 
 

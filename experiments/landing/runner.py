@@ -239,10 +239,13 @@ class LandingRunner:
 
     def __init__(self, model: ModelConfig, *, compose: str | Path = "compose.yaml", namespace: str | None = None,
                  log_path: Path | None = None, extra_env: dict | None = None, ready_timeout_s: float = 120.0,
-                 router_port: int | None = None, service_env: dict | None = None):
+                 router_port: int | None = None, service_env: dict | None = None, start_services: bool = True):
         """``router_port``: join the router already listening on that local
         port (several vehicles, one router); None starts the stack's own.
-        ``extra_env`` goes to every service, ``service_env[name]`` to one."""
+        ``extra_env`` goes to every service, ``service_env[name]`` to one.
+        ``start_services=False`` (with ``router_port``) starts nothing and flies
+        the services that are already up on that router's network (bench.mesh:
+        they run on other hosts)."""
         self.model = model
         self.namespace = namespace or f"trials/{model.name}"
         self.keys = Keys(self.namespace)
@@ -252,7 +255,7 @@ class LandingRunner:
         prefix = f"{self.namespace} " if router_port is not None else ""
         sink = self._sink = make_sink(self._log_file, prefix) if self._log_file else (lambda name, line: None)
         self.stack = Stack(compose, port=free_port() if router_port is None else router_port, env=env,
-                           only=SERVICES[model.mode], namespace=self.namespace, log_sink=sink,
+                           only=SERVICES[model.mode] if start_services else [], namespace=self.namespace, log_sink=sink,
                            router=router_port is None, service_env=service_env)
         self.stack.start()
         try:

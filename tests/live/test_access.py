@@ -42,6 +42,8 @@ import zenoh
 from common import keys as keys_module
 from common.keys import OBSERVERS, SERVICES, VEHICLE_SERVICES, Keys
 from common.launch import free_port
+from common.mesh import MESH_USER
+from common.pki import make_ca, make_signed
 from common.messages import Frame, ResetRequest, VelocityCommand
 from common.router import local_path
 from common.session import (DEMO_HARNESS_PASSWORD, HARNESS_USER, add_args, config_from_args, make_config,
@@ -53,7 +55,7 @@ from tests.conftest import ROOT, ROUTER_READY_S, spawn, stop_process, wait_for_t
 COMPOSE = ROOT / "compose.yaml"
 ROUTER_CONFIG = ROOT / "zenoh" / "router.json5"
 DICTIONARY = ROOT / "zenoh" / "users.txt"
-USERS = (*SERVICES, *VEHICLE_SERVICES, *OBSERVERS, HARNESS_USER)
+USERS = (*SERVICES, *VEHICLE_SERVICES, *OBSERVERS, HARNESS_USER, MESH_USER)  # mesh: router B at router A
 NAMESPACES = ("aav/0", "trials/dual/w1")  # one and several chunks: the rules must match both
 SETTLE_S = 0.5  # after the expected samples, how long extra (forbidden) ones get to show up, s
 WAIT_S = 10.0  # bound on any wait for samples that must arrive, s
@@ -412,36 +414,16 @@ def test_a_rogue_cannot_command_the_vehicle_or_feed_it_frames(tmp_path, record_p
 # ----------------------------------------------------------------- TLS on loopback
 
 
-def _openssl(*args: str, cwd: Path) -> None:
-    out = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, f"openssl {' '.join(args)}: {out.stderr[-500:]}"
-
-
-def _ca(directory: Path, name: str) -> None:
-    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-             "-keyout", f"{name}.key", "-out", f"{name}.pem", "-days", "2", "-subj", f"/CN={name}", cwd=directory)
-
-
-def _signed(directory: Path, name: str, ca: str, extensions: str) -> None:
-    """A key and a certificate for CN=name, signed by ``ca``, with the given v3 extensions."""
-    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", f"{name}.key",
-             "-out", f"{name}.csr", "-subj", f"/CN={name}", cwd=directory)
-    (directory / f"{name}.ext").write_text(extensions)
-    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial",
-             "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext", cwd=directory)
-
-
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> Path:
     """A CA, a server certificate for localhost, two client certificates, and a second, unrelated CA."""
     assert shutil.which("openssl"), "the TLS tests generate their certificates with the openssl binary"
     d = tmp_path_factory.mktemp("pki")
-    _ca(d, "ca")
-    _ca(d, "other-ca")
-    _signed(d, "localhost", "ca", "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
-            "keyUsage=digitalSignature\nextendedKeyUsage=serverAuth\n")
+    make_ca(d, "ca", days=2)
+    make_ca(d, "other-ca", days=2)
+    make_signed(d, "localhost", server_names=["localhost", "127.0.0.1"], days=2)
     for client in ("controller", "rogue"):
-        _signed(d, client, "ca", "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=clientAuth\n")
+        make_signed(d, client, client=True, days=2)
     return d
 
 
