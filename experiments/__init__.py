@@ -26,7 +26,7 @@ COMMANDS = {
         "export", "calibrate", "train_gate", "pipeline")},
     **{name: f"experiments.landing.{name}" for name in
        ("runner", "trials", "land", "replay", "main", "replay_mcap", "render_descent", "benchmark", "chaos",
-        "worker")},
+        "worker", "soak")},
     **{name: f"experiments.analysis.{name}" for name in ("stats", "report", "figures", "video", "worlds")},
 }
 

@@ -90,6 +90,17 @@ def altitude_key(z0) -> str:
     return "?" if z is None else str(int(round(z)))
 
 
+def rows_to_resume(path: Path, resume: bool) -> list[dict]:
+    """The rows a run continues: ``path``'s with ``--resume``, none for a new one; refuses to overwrite.
+
+    Raises SystemExit (one line) when ``path`` exists without ``resume``.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists() and not resume:
+        raise SystemExit(f"--out: {path} exists; pass --resume to continue it or choose another --out")
+    return load_rows(path) if path.exists() else []
+
+
 def load_rows(path: str | Path) -> list[dict]:
     """Rows of a ``trials.jsonl``; lines that are not JSON objects are logged and skipped."""
     rows = []

@@ -108,11 +108,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     a = parse_args(argv)
-    a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / "trials.jsonl"
-    if path.exists() and not a.resume:
-        raise SystemExit(f"--out: {path} exists; pass --resume to continue it or choose another --out")
-    done = {r["trial"] for r in stats.load_rows(path)} if path.exists() else set()
+    done = {r["trial"] for r in stats.rows_to_resume(path, a.resume)}
     todo = [s for s in plan(a.trials, a.seed, a.victims, tuple(a.kill_after_s)) if s["trial"] not in done]
     flown = len(done)
     with LandingRunner(ModelConfig("dual"), namespace="chaos", log_path=a.out / "services.log") as runner:

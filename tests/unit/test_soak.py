@@ -1,0 +1,56 @@
+"""experiments.soak's arithmetic: samples of /proc, growth after the warm-up, restarts by pid, the worst of each."""
+from __future__ import annotations
+
+import os
+
+from experiments.landing.soak import growth, sample, summarise
+
+
+def _rows(rss: list[float], fds: list[int], pids: list[int] | None = None, stack: str = "s1") -> list[dict]:
+    pids = pids or [7] * len(rss)
+    return [{"stack": stack, "row": {"trial": f"t{i}", "success": i % 3 != 0},
+             "procs": {"fusion": {"pid": p, "rss_mb": r, "fds": f}, "router": None}}
+            for i, (r, f, p) in enumerate(zip(rss, fds, pids))]
+
+
+def test_sample_reads_this_process_and_none_for_a_missing_one():
+    me = sample(os.getpid())
+    assert me["pid"] == os.getpid() and me["rss_mb"] > 1 and me["fds"] >= 3
+    assert sample(None) is None and sample(2 ** 22 + 12345) is None
+
+
+def test_growth_compares_the_last_window_with_the_one_after_the_warmup():
+    assert growth([100.0] * 29, 10) is None  # too few samples
+    values = [50.0] * 10 + [100.0] * 10 + [103.0] * 10  # the first ten (warming up) do not count
+    assert growth(values, 10) == 3.0
+
+
+def test_summary_finds_a_leak_a_restart_and_the_landings():
+    flat = _rows([100.0] * 30, [20] * 30)
+    s = summarise(flat, 10)
+    assert s["trials"] == 30 and s["landed"] == 20 and s["restarts"] == 0
+    assert s["worst_rss_growth_pct"] == 0.0 and s["worst_fd_growth"] == 0
+    leak = _rows([100.0] * 20 + [110.0] * 10, [20] * 20 + [26] * 10, pids=[7] * 25 + [8] * 5)
+    s = summarise(leak, 10)
+    assert s["worst_rss_growth_pct"] == 10.0 and s["worst_fd_growth"] == 6 and s["restarts"] == 1
+    assert s["processes"]["fusion@s1"]["restarts"] == 1 and "router@s1" in s["processes"]
+
+
+def test_each_stack_run_is_judged_on_its_own():
+    rows = _rows([100.0] * 30, [20] * 30) + _rows([200.0] * 30, [30] * 30, stack="s2")
+    s = summarise(rows, 10)
+    assert s["worst_rss_growth_pct"] == 0.0 and set(s["processes"]) == {"fusion@s1", "router@s1", "fusion@s2",
+                                                                         "router@s2"}
+
+
+def test_a_run_continues_only_with_resume(tmp_path):
+    import pytest
+
+    from experiments.analysis.stats import rows_to_resume
+
+    path = tmp_path / "out" / "soak.jsonl"
+    assert rows_to_resume(path, False) == [] and path.parent.is_dir()
+    path.write_text('{"trial": "t0"}\n')
+    assert rows_to_resume(path, True) == [{"trial": "t0"}]
+    with pytest.raises(SystemExit, match="exists; pass --resume"):
+        rows_to_resume(path, False)
