@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from common.geometry import rotation_world_body, world_to_camera  # noqa: F401 (the renderer's, and re-exported)
+from common.geometry import R_CAM_BODY, rotation_world_body, world_to_camera  # noqa: F401 (re-exported)
 from world.scene import Scene
 
 SHIFT = 4  # fractional bits of the fixed-point vertices handed to OpenCV
@@ -147,8 +147,12 @@ class Renderer:
                                   for k in range(n)])
         self.flat_idx = np.arange(scene.n_flat)
         self._uv = np.zeros((len(self.verts), 2), np.int32)
+        nv = len(self.verts)
+        self._buf = {"d": np.empty((nv, 3)), "pc": np.empty((nv, 3)), "xyz": np.empty((nv, 3)),
+                     "zs": np.empty(nv), "t": np.empty(nv)}
         self._views = [self._uv[a:a + c] for a, c in zip(self.starts, self.counts)]
-        self.span_idx = [np.arange(a, b) for a, b in scene.spans]
+        spans = np.asarray(scene.spans, np.int64).reshape(-1, 2)
+        self._span_start, self._span_len = spans[:, 0], spans[:, 1] - spans[:, 0]
         rng = np.random.default_rng(noise_seed)
         # A bank of noise images, picked at random offsets: fresh-looking noise
         # per frame without drawing 600k normals per frame.
@@ -160,19 +164,11 @@ class Renderer:
         cam = self.cam
         img = np.empty((cam.height, cam.width, 3), np.uint8)
         img[:] = self.scene.ground_rgb
-        pc = world_to_camera(self.verts, pose)
-        z = pc[:, 2]
-        zs = np.maximum(z, _NEAR)
-        g = 8.0 * max(cam.width, cam.height)  # guard band: fixed point must not overflow
-        uv = self._uv  # written in place: the per-polygon views in self._views follow it
-        # OpenCV puts pixel centres on integers; the pinhole model (and the
-        # labels) put them at +0.5: shift by half a pixel.
-        uv[:, 0] = (np.clip(cam.fx * pc[:, 0] / zs + (cam.cx - 0.5), -g, g) * _ONE)
-        uv[:, 1] = (np.clip(cam.fy * pc[:, 1] / zs + (cam.cy - 0.5), -g, g) * _ONE)
-        needs_clip = np.minimum.reduceat(z, self.starts) < _NEAR
+        pc, hi, lo = self._project(pose)
+        needs_clip = lo[:, 2] < _NEAR
         shadow_mask = None
         layers, colors, lines = self._layer_list, self.colors, self._line_list
-        for k, pts in self._visible_runs(pc, uv, needs_clip, np.asarray(pose[:3], float)):
+        for k, pts in self._visible_runs(pc, needs_clip, np.asarray(pose[:3], float), hi, lo):
             layer = layers[k]
             if layer == 1:
                 shadow_mask = np.zeros(img.shape[:2], np.uint8)
@@ -190,6 +186,32 @@ class Renderer:
         if weather.pad_lights > 0:
             self._pad_lights(img, pose, weather.pad_lights)  # emitters: after the darkening and the noise
         return img
+
+    def _project(self, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every vertex in camera coordinates (``pc``), its pixel in ``self._uv`` (fixed point; the
+        per-polygon views follow it), and per polygon the max and min of x/z, y/z (z clamped to the
+        near plane) and z. Written into buffers kept between frames: allocating them anew each frame
+        costs page faults, and the arithmetic is the same (the golden frames hold it bit for bit)."""
+        cam, b = self.cam, self._buf
+        x, y, z, roll, pitch, yaw = pose
+        r_cw = R_CAM_BODY @ rotation_world_body(roll, pitch, yaw).T  # as common.geometry.world_to_camera
+        pc = np.matmul(np.subtract(self.verts, np.array([x, y, z]), out=b["d"]), r_cw.T, out=b["pc"])
+        zs = np.maximum(pc[:, 2], _NEAR, out=b["zs"])
+        xyz = b["xyz"]
+        np.divide(pc[:, 0], zs, out=xyz[:, 0])
+        np.divide(pc[:, 1], zs, out=xyz[:, 1])
+        xyz[:, 2] = pc[:, 2]
+        g = 8.0 * max(cam.width, cam.height)  # guard band: fixed point must not overflow
+        t = b["t"]
+        # OpenCV puts pixel centres on integers; the pinhole model (and the labels) put them at +0.5.
+        for col, (f, c) in enumerate(((cam.fx, cam.cx), (cam.fy, cam.cy))):
+            np.multiply(pc[:, col], f, out=t)
+            np.divide(t, zs, out=t)
+            np.add(t, c - 0.5, out=t)
+            np.clip(t, -g, g, out=t)
+            np.multiply(t, _ONE, out=t)
+            self._uv[:, col] = t
+        return pc, np.maximum.reduceat(xyz, self.starts), np.minimum.reduceat(xyz, self.starts)
 
     def _pad_world_ring(self, n: int, scale: float) -> np.ndarray:
         """``n`` points on a circle of ``scale`` x the pad's radius around its centre, on its roof."""
@@ -240,27 +262,34 @@ class Renderer:
         cv2.fillPoly(mask, [(np.clip(uv, -g, g) * _ONE).astype(np.int32)], 255, cv2.LINE_8, SHIFT)
         self._apply_shadows(img, mask, strength)
 
-    def _visible_runs(self, pc, uv, needs_clip, cam_pos):
-        """Yield (first polygon index, [pixel polygons]) for each run of visible
+    def _visible_runs(self, pc, needs_clip, cam_pos, hi, lo):
+        """(first polygon index, [pixel polygons]) for each run of visible
         polygons that share colour and layer: one fill call per run."""
-        vis = self._visible(pc, cam_pos)
+        vis = self._visible(cam_pos, hi, lo)
         idx = self._draw_order(cam_pos)
         idx = idx[vis[idx]]
         if len(idx) == 0:
-            return
-        bounds = [0, *(np.flatnonzero(np.diff(self.style_id[idx])) + 1).tolist(), len(idx)]
+            return []
+        firsts = np.concatenate([[0], np.flatnonzero(np.diff(self.style_id[idx])) + 1])
+        bounds = [*firsts.tolist(), len(idx)]
         clip = needs_clip[idx]
         order, views = idx.tolist(), self._views
-        for a, b in zip(bounds, bounds[1:]):
-            group = order[a:b]
-            if not clip[a:b].any():
-                yield group[0], [views[k] for k in group]
-                continue
-            pts = [views[k] if not needs_clip[k] else self._clipped_pixels(pc[self.starts[k]:self.starts[k] + self.counts[k]])
-                   for k in group]
-            pts = [p for p in pts if p is not None]
-            if pts:
-                yield group[0], pts
+        if not clip.any():  # the usual frame: nothing crosses the near plane
+            return [(order[a], [views[k] for k in order[a:b]]) for a, b in zip(bounds, bounds[1:])]
+        run_clips = np.logical_or.reduceat(clip, firsts).tolist()
+        return [run for a, b, c in zip(bounds, bounds[1:], run_clips)
+                if (run := self._run(order[a:b], c, pc, needs_clip)) is not None]
+
+    def _run(self, group: list[int], clipped: bool, pc, needs_clip):
+        """One run's polygons in pixels, those crossing the near plane clipped; None if nothing is left."""
+        views = self._views
+        if not clipped:
+            return group[0], [views[k] for k in group]
+        starts, counts = self.starts, self.counts
+        pts = [views[k] if not needs_clip[k] else self._clipped_pixels(pc[starts[k]:starts[k] + counts[k]])
+               for k in group]
+        pts = [p for p in pts if p is not None]
+        return (group[0], pts) if pts else None
 
     def _draw_order(self, cam_pos: np.ndarray) -> np.ndarray:
         """Ground first, then buildings from the farthest footprint to the nearest."""
@@ -268,24 +297,24 @@ class Renderer:
         dx = np.maximum(np.maximum(b[:, 0] - cam_pos[0], cam_pos[0] - b[:, 2]), 0)
         dy = np.maximum(np.maximum(b[:, 1] - cam_pos[1], cam_pos[1] - b[:, 3]), 0)
         far_first = np.argsort(-(dx * dx + dy * dy), kind="stable")
-        return np.concatenate([self.flat_idx] + [self.span_idx[i] for i in far_first])
+        # The buildings' polygon ranges in that order, as one gather (a concatenation of hundreds of
+        # small ranges costs more): each range's start, shifted back by where it lands in the output.
+        lengths = self._span_len[far_first]
+        ends = np.cumsum(lengths)
+        shift = np.repeat(self._span_start[far_first] - (ends - lengths), lengths)
+        return np.concatenate([self.flat_idx, np.arange(len(shift)) + shift])
 
-    def _visible(self, pc: np.ndarray, cam_pos: np.ndarray) -> np.ndarray:
+    def _visible(self, cam_pos: np.ndarray, hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
         """Polygons in front of the camera, touching a widened frustum, and
-        larger than a fraction of a pixel."""
-        z = pc[:, 2]
-        front = z > _NEAR
-        zs = np.maximum(z, _NEAR)
-        xs, ys = pc[:, 0] / zs, pc[:, 1] / zs
+        larger than a fraction of a pixel. ``hi``/``lo``: per polygon, the max and
+        min of its vertices' x/z, y/z (z clamped to the near plane) and z."""
         hx = 1.6 * self.cam.width / (2 * self.cam.fx)  # half-width of the test window in X/Z
         hy = 1.6 * self.cam.height / (2 * self.cam.fy)
-        st = self.starts
         # Bounding box of each polygon in normalised image coordinates must meet the window.
-        meets = (np.maximum.reduceat(xs, st) >= -hx) & (np.minimum.reduceat(xs, st) <= hx) & \
-                (np.maximum.reduceat(ys, st) >= -hy) & (np.minimum.reduceat(ys, st) <= hy)
-        vis = np.maximum.reduceat(front, st) & meets
+        meets = (hi[:, 0] >= -hx) & (lo[:, 0] <= hx) & (hi[:, 1] >= -hy) & (lo[:, 1] <= hy)
+        vis = (hi[:, 2] > _NEAR) & meets  # some vertex in front
         # Level of detail: skip polygons smaller than ~0.6 px (road paint from high up).
-        big = self.radius * self.cam.fx / np.maximum(np.maximum.reduceat(zs, st), _NEAR) > 0.3
+        big = self.radius * self.cam.fx / np.maximum(hi[:, 2], _NEAR) > 0.3
         # Back-face culling of walls: draw only walls facing the camera.
         facing = np.einsum("ij,ij->i", self.wall_n, cam_pos - self.wall_p) > 0
         return vis & big & (~self.is_wall | facing)
