@@ -166,14 +166,16 @@ class _Recorder:
         """Whether the messages of the trial's last frame are in. For the controller's abort (of frame k) that
         is the sim's state k, fusion's Target k and the controller's command k: each comes from its own
         publisher, so under load the Event may overtake them (seen as a missing last frame, phase or choice
-        in 3 of 30 rows). A sim Event is
-        the sim's own last word (its seq is the step after the last frame): nothing to wait for."""
+        in 3 of 30 rows). A sim Event is the sim's own last word (its seq is the step after the last frame),
+        but fusion's Target of the last commanded frame may still be on its way (the controller answered
+        it, so fusion sent it): wait for it, or a choice goes uncounted (1 of 200 rows of bench.workers)."""
         with self.lock:
             ev = self.result_event
             if ev is None:
                 return False
-            return ev.source != "controller" or (ev.seq in self.by_seq and self.last_cmd_seq >= ev.seq
-                                                 and self.last_target_seq >= ev.seq)
+            if ev.source != "controller":
+                return self.last_target_seq >= self.last_cmd_seq
+            return ev.seq in self.by_seq and self.last_cmd_seq >= ev.seq and self.last_target_seq >= ev.seq
 
     def on_event(self, ev: Event) -> None:
         if ev.trial != self.trial:

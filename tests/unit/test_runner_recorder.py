@@ -50,7 +50,22 @@ def test_a_controller_abort_settles_only_once_its_frame_and_command_are_in():
     assert sum(rec.selections.values()) == 1
     sim = _Recorder("u")
     sim.on_event(Event(kind="touchdown", seq=9, trial="u", source="sim"))
-    assert sim.settled()  # the sim's own Event: nothing to wait for
+    assert sim.settled()  # the sim's own Event, no frame flown: nothing to wait for
+
+
+def test_a_sim_event_settles_once_the_last_commanded_frames_target_is_in():
+    from common.messages import Event, Target, VelocityCommand
+    from experiments.landing.runner import _Recorder
+
+    rec = _Recorder("u")
+    for k in range(8):
+        rec.on_target(Target(seq=k, trial="u", expert="near"))
+        rec.on_cmd(VelocityCommand(seq=k, trial="u", phase="descend"))
+    rec.on_cmd(VelocityCommand(seq=8, trial="u", phase="descend"))  # its Target is still on its way
+    rec.on_event(Event(kind="touchdown", seq=9, trial="u", source="sim"))
+    assert rec.done.is_set() and not rec.settled()
+    rec.on_target(Target(seq=8, trial="u", expert="none"))
+    assert rec.settled() and rec.selections == {"near": 8, "none": 1}
 
 
 def test_the_recorder_diagnoses_each_frame_against_the_sims_truth():
