@@ -96,6 +96,8 @@ def two_hosts(tag: str | None = None):
     made: list[str] = []
     try:
         for ns in (a, b):
+            # One left by a run that was killed (same tag) is ours: remove it rather than fail.
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
             _ip("netns", "add", ns)
             made.append(ns)
         _ip("link", "add", f"lzva{tag}", "netns", a, "type", "veth", "peer", "name", f"lzvb{tag}", "netns", b)
@@ -108,8 +110,7 @@ def two_hosts(tag: str | None = None):
         (hosts_dir / "hosts").write_text(f"127.0.0.1 localhost\n::1 localhost\n{ADDR_A} {HOST_A}\n")
         yield a, b
     finally:
-        for ns in made:
-            subprocess.run(["ip", "netns", "pids", ns], capture_output=True)  # (nothing should be left)
+        for ns in made:  # deleting a namespace deletes its end of the veth pair, and so the pair
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
         shutil.rmtree(hosts_dir, ignore_errors=True)
 
@@ -148,7 +149,7 @@ def _request(args) -> dict:
 
     req = ResetRequest(trial="mesh-0", x=args.start[0], y=args.start[1], z=args.start[2], scene_seed=args.scene_seed,
                        helipad_x=args.helipad[0], helipad_y=args.helipad[1], time_limit_s=TIME_LIMIT_S)
-    return {k: v for k, v in asdict(req).items()}
+    return asdict(req)
 
 
 def _row(r) -> dict:
@@ -395,7 +396,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="round trips per payload size and host (default %(default)s)")
     p.add_argument("--out", type=Path, default=None, help="write the report (JSON) here")
     p.add_argument("--keep", type=Path, default=None,
-                   help="work in this directory and keep it (certificates, configs, every log); default a temporary one")
+                   help="work in this directory and keep it (certificates, configs, logs); default a temporary one")
     p.add_argument("--role", choices=("harness", "echo", "rogue"), default=None, help=argparse.SUPPRESS)
     p.add_argument("--target", choices=("a", "b"), default="a", help=argparse.SUPPRESS)
     p.add_argument("--request", default=None, help=argparse.SUPPRESS)
