@@ -149,7 +149,7 @@ def _merge(base: dict, child: Mapping, path: Path, name: str) -> dict:
             raise ComposeError(f"{path}: service {name!r}: key {key!r} would be appended to the extended one's; "
                                "tag it !override (or !reset) to say which wins")
         else:
-            base[key] = value.value if isinstance(value, _Override) else value
+            base[key] = value
     return base
 
 
