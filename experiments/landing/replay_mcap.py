@@ -33,7 +33,7 @@ from tqdm import tqdm
 from common.argtypes import number
 from common.keys import Keys
 from common.messages import Frame, Message, MessageError, Target
-from detector.backends import BACKENDS
+from detector.backends import BACKENDS, DEVICES
 from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
 from services.fusion.gates import GATES
 from recording.channels import message_types
@@ -149,6 +149,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--backend", choices=BACKENDS, default=compose_backend(),
                    help="the experts' inference backend (default %(default)s: compose.yaml's, which flew the "
                         "recordings; another backend's boxes differ by up to 1e-4 px)")
+    p.add_argument("--device", choices=DEVICES, default="cpu",
+                   help="where the experts run (default cpu; cuda is refused in one line on a machine without it)")
     p.add_argument("--smoothing", choices=SMOOTHINGS, default="ma5", help="fusion's smoothing (default ma5)")
     p.add_argument("--window", type=number("--window", int, 1), default=5, help="moving-average length, frames, >= 1")
     p.add_argument("--namespace", default=None, help="the recorded namespace (default: the file's first)")
@@ -170,7 +172,8 @@ def load_experts(mode: str, a: argparse.Namespace) -> dict:
     weights = {"far": a.weights_far, "near": a.weights_near}
     names = ("far", "near") if mode == "dual" else (mode,)
     return {n: ExpertCore(n, load_detector(n, SimpleNamespace(weights=weights[n], conf=a.conf, nms_iou=a.nms_iou,
-                                                              backend=a.backend, threads=1))) for n in names}
+                                                              backend=a.backend, threads=1, device=a.device)))
+            for n in names}
 
 
 def main(a: argparse.Namespace) -> int:

@@ -14,7 +14,7 @@ import pytest
 
 from common.keys import Keys
 from common.messages import Event, Frame
-from experiments.landing.replay_mcap import Replay, differences, parse_args, recorded
+from experiments.landing.replay_mcap import Replay, differences, load_experts, parse_args, recorded
 from services.expert.node import ExpertCore
 from services.fusion.core import Fusion, FusionConfig
 from services.recorder.core import RecorderCore
@@ -105,3 +105,9 @@ def test_a_missing_file_is_named(capsys):
     with pytest.raises(SystemExit):
         parse_args(["/nonexistent.mcap"])
     assert "no such file" in capsys.readouterr().err
+
+
+def test_the_default_options_load_the_shipped_experts_as_their_services_do(recording):
+    # every option services.expert.node.load_detector reads must come from replay's parser (CI once failed on one)
+    cores = load_experts("near", parse_args([str(recording), "--model", "near"]))
+    assert list(cores) == ["near"] and cores["near"].detector.input_size == 512
