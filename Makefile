@@ -21,12 +21,16 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/python -m experiments.main
 
-test: $(STAMP)
-	$(BIN)/python -m pytest tests
+# Two workers, one test file each at a time (a file's module fixtures stay in one worker): the live tests
+# wait on lock-step stacks much of the time, so two files share the two cores well. XDIST= runs serially.
+XDIST ?= -n 2 --dist loadfile
 
-# The unit lane only (pure cores, in-process shells; no router, no processes): about a minute.
+test: $(STAMP)
+	$(BIN)/python -m pytest $(XDIST) tests
+
+# The unit lane only (pure cores, in-process shells; no router, no processes).
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest tests/unit -m unit
+	$(BIN)/python -m pytest $(XDIST) tests/unit -m unit
 
 # The experts from nothing (datasets, training, mining, calibration, export, evaluation, model card);
 # steps already up to date are skipped, a killed run continues: python -m experiments.pipeline --help

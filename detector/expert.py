@@ -197,6 +197,8 @@ class Expert:
         device: ``cpu``, or ``cuda`` (the network on the GPU; resize before and
             decoding and NMS after stay on the CPU, as on every backend).
             :func:`check_device` refuses a device this machine lacks.
+        trace: False runs the network eagerly (same outputs): for a handful of
+            frames, where tracing (seconds) costs more than it saves.
     """
 
     backend = "torch"  # what runs the network (detector.backends has the others)
@@ -212,6 +214,7 @@ class Expert:
         model: Detector | None = None,
         cfg: DetectorConfig | None = None,
         device: str = "cpu",
+        trace: bool = True,
     ):
         self.meta: dict = {}
         self.device = check_device(device)
@@ -231,7 +234,7 @@ class Expert:
         if threads is not None:
             torch.set_num_threads(int(threads))
         self.model.to(self.device)
-        self.net = frozen(self.model, self.input_size, self.device)
+        self.net = frozen(self.model, self.input_size, self.device) if trace else self.model.eval()
 
     @staticmethod
     def _model_without_file(model, cfg):
@@ -296,7 +299,7 @@ def frozen(model: Detector, input_size: int, device: str = "cpu"):
     try:
         with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the tracer's notes on the decode's shape arithmetic
-            return torch.jit.freeze(torch.jit.trace(model.eval(), x))
+            return torch.jit.freeze(torch.jit.trace(model.eval(), x, check_trace=False))  # bit-equality: tested
     except Exception as exc:  # noqa: BLE001 - eager is always correct, only slower
         log.warning("could not trace the detector (%s); running it eagerly", _one_line(exc))
         return model

@@ -189,7 +189,8 @@ class ModelEMA:
 
 def validate(model, input_size: int, images, boxes, conf: float = 0.001) -> dict:
     """COCO mAP of a model (full-size inference, as live) on frames with boxes."""
-    expert = Expert(model=model, cfg=model.cfg, input_size=input_size, conf_threshold=conf, threads=torch.get_num_threads())
+    expert = Expert(model=model, cfg=model.cfg, input_size=input_size, conf_threshold=conf,
+                    threads=torch.get_num_threads(), trace=len(images) > 20)  # tracing pays off only over many
     dets = [expert.detect(im) for im in images]
     m = coco_map(boxes, dets)
     m.pop("precision_curve", None)
