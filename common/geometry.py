@@ -47,3 +47,17 @@ def pixel_of(point, pose, fx: float, fy: float, cx: float, cy: float) -> tuple[f
     if pc[2] <= 1e-3:
         return None
     return float(fx * pc[0] / pc[2] + cx), float(fy * pc[1] / pc[2] + cy), float(pc[2])
+
+
+def ground_point(u: float, v: float, pose, fx: float, fy: float, cx: float, cy: float,
+                 depth_m: float) -> tuple[float, float] | None:
+    """Where the ray through pixel (u, v) of the camera at ``pose`` meets the horizontal plane ``depth_m`` (m)
+    below the camera: world (x, y), m; None if that ray does not point down. The inverse of :func:`pixel_of`
+    for a point on that plane: the attitude is taken out, so a tilted camera gives the same point."""
+    x, y, _, roll, pitch, yaw = pose
+    r_wc = rotation_world_body(roll, pitch, yaw) @ R_CAM_BODY.T  # camera -> world
+    ray = r_wc @ np.array([(u - cx) / fx, (v - cy) / fy, 1.0])
+    if not ray[2] < -1e-6:  # level or upward (or NaN): it never meets the plane below
+        return None
+    s = depth_m / -ray[2]
+    return float(x + s * ray[0]), float(y + s * ray[1])

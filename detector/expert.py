@@ -117,7 +117,8 @@ def _read_payload(path) -> dict:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for bad bytes: UnpicklingError, RuntimeError, EOFError...
-        raise WeightsError(f"{path}: not a readable torch weights file (corrupt, truncated or not from torch.save): {_one_line(exc)}") from exc
+        raise WeightsError(f"{path}: not a readable torch weights file (corrupt, truncated or not from torch.save): "
+                           f"{_one_line(exc)}") from exc
     if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise WeightsError(f"{path}: wrong format {found!r}, expected {WEIGHTS_FORMAT!r}")
@@ -154,7 +155,8 @@ def _load_state(path, model: Detector, state) -> None:
     if missing or unexpected or bad_shape:
         problems = [
             f"{len(lst)} {what} (e.g. {lst[0]})"
-            for lst, what in ((missing, "missing keys"), (unexpected, "unexpected keys"), (bad_shape, "shape mismatches"))
+            for lst, what in ((missing, "missing keys"), (unexpected, "unexpected keys"),
+                              (bad_shape, "shape mismatches"))
             if lst
         ]
         raise WeightsError(f"{path}: state_dict does not match the architecture: {'; '.join(problems)}")

@@ -26,8 +26,8 @@ COMMANDS = {
         "export", "calibrate", "train_gate", "pipeline")},
     **{name: f"experiments.landing.{name}" for name in
        ("runner", "trials", "land", "replay", "main", "replay_mcap", "render_descent", "benchmark", "chaos",
-        "worker", "soak")},
-    **{name: f"experiments.analysis.{name}" for name in ("stats", "report", "figures", "video", "worlds")},
+        "worker", "soak", "control")},
+    **{name: f"experiments.analysis.{name}" for name in ("stats", "report", "figures", "video", "worlds", "before_after")},
 }
 
 

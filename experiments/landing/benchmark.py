@@ -1,7 +1,7 @@
 """The robustness benchmark: every scenario of a suite, flown by every model it names, paired trials.
 
     python -m experiments.benchmark --suite experiments/suites/standard.yaml --out runs/benchmark \\
-        [--trials N] [--models LIST] [--parallel N] [--resume]
+        [--trials N] [--models LIST] [--scenarios LIST] [--parallel N] [--resume]
 
 A suite (:mod:`experiments.landing.suite`) is checked whole before anything
 flies. Each scenario is one ``experiments.trials`` run under
@@ -49,6 +49,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="trials per scenario and model (default: the suite's)")
     p.add_argument("--models", default=None, metavar="LIST",
                    help="only these of the suite's models, comma-separated model strings (e.g. dual,dual:tracked)")
+    p.add_argument("--scenarios", default=None, metavar="LIST",
+                   help="only these of the suite's scenarios, comma-separated (e.g. nominal,wind8: a family again "
+                        "after a change, paired with the full run's trials)")
     p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
                    help="vehicles flying at once in a lock-step scenario (results do not depend on N)")
     p.add_argument("--resume", action="store_true", help="continue the run in OUT")
@@ -59,21 +62,31 @@ def parse_args(argv=None) -> argparse.Namespace:
     if a.workers and not a.connect:
         p.error("--workers: give the network's router with --connect ENDPOINT")
     try:
-        a.plan = plan(load_suite(a.suite), a.trials, a.models)
+        a.plan = plan(load_suite(a.suite), a.trials, a.models, a.scenarios)
     except SuiteError as e:
         p.error(str(e))
     return a
 
 
-def plan(suite: Suite, n_trials: int | None, models: str | None) -> list[Scenario]:
-    """The scenarios to fly: the suite's, with ``--trials`` and ``--models`` applied."""
-    wanted = [m.strip() for m in models.split(",") if m.strip()] if models else None
-    if wanted is not None:
-        unknown = [m for m in wanted if m not in suite.models()]
-        if unknown or not wanted:
-            raise SuiteError(f"--models: {unknown or models!r} not among the suite's models {suite.models()}")
+def _only(option: str, value: str | None, known: list[str]) -> list[str] | None:
+    """The names a comma-separated ``--models`` / ``--scenarios`` value keeps (None: all); unknown ones refused."""
+    if value is None:
+        return None
+    wanted = [m.strip() for m in value.split(",") if m.strip()]
+    unknown = [m for m in wanted if m not in known]
+    if unknown or not wanted:
+        raise SuiteError(f"{option}: {unknown or value!r} not among the suite's {option[2:]} {known}")
+    return wanted
+
+
+def plan(suite: Suite, n_trials: int | None, models: str | None, scenarios: str | None = None) -> list[Scenario]:
+    """The scenarios to fly: the suite's, with ``--trials``, ``--models`` and ``--scenarios`` applied."""
+    wanted = _only("--models", models, suite.models())
+    names = _only("--scenarios", scenarios, list(suite.scenarios))
     out = []
     for sc in suite.scenarios.values():
+        if names is not None and sc.name not in names:
+            continue
         ms = tuple(m for m in sc.models if wanted is None or m in wanted)
         if ms:
             out.append(dataclasses.replace(sc, models=ms, trials=n_trials or sc.trials))
@@ -95,7 +108,7 @@ def run_record(a) -> dict:
     """What the run's numbers depend on: the suite as planned (each scenario's trials options)."""
     text = a.suite.read_bytes()
     return {"suite": str(a.suite), "suite_sha256": hashlib.sha256(text).hexdigest(),
-            "trials": a.trials, "models": a.models,
+            "trials": a.trials, "models": a.models, "only_scenarios": a.scenarios,
             "scenarios": {sc.name: sc.argv() for sc in a.plan}}
 
 

@@ -271,7 +271,8 @@ def train(args) -> dict:
         entry = {"epoch": epoch + 1, "loss": {k: float(v) for k, v in parts.items()}}
         if val and ((epoch + 1) % args.val_every == 0 or epoch + 1 == args.epochs):
             entry["val"] = validate(ema.ema, size, *val)
-            log.info("epoch %d: val mAP50 %.3f mAP50-95 %.3f", epoch + 1, entry["val"]["map50"], entry["val"]["map50_95"])
+            log.info("epoch %d: val mAP50 %.3f mAP50-95 %.3f", epoch + 1, entry["val"]["map50"],
+                     entry["val"]["map50_95"])
         t_spent += time.time() - t0
         history.append(entry)
         torch.save({"model": model.state_dict(), "ema": ema.ema.state_dict(), "ema_updates": ema.updates,
@@ -288,7 +289,8 @@ def lineage(path: Path, meta: dict) -> dict:
 
 def _save(args, model, cfg, size, crop, history, t_spent, n_train):
     meta = {"expert": args.expert, "epochs": len(history), "batch": args.batch, "crop": crop, "lr": args.lr,
-            "optimizer": "SGD nesterov", "seed": args.seed, "train_images": n_train, "data": " ".join(map(str, args.data)),
+            "optimizer": "SGD nesterov", "seed": args.seed, "train_images": n_train,
+            "data": " ".join(map(str, args.data)),
             "val": str(args.val), "train_time_s": round(t_spent, 1), "history": history,
             "command": "python -m experiments.train_expert " + " ".join(sys.argv[1:])}
     if getattr(args, "init_meta", None):
@@ -312,8 +314,10 @@ def parse_args(argv=None):
     p.add_argument("--crop", type=non_negative_int("--crop"), default=0,
                    help="training crop side in input px (0 = expert default)")
     p.add_argument("--lr", type=positive_float("--lr"), default=0.01, help="peak SGD learning rate")
-    p.add_argument("--lrf", type=unit_interval("--lrf"), default=0.02, help="final learning rate as a fraction of --lr, 0..1")
-    p.add_argument("--momentum", type=unit_interval("--momentum", closed_high=False), default=0.937, help="0..1 (not 1)")
+    p.add_argument("--lrf", type=unit_interval("--lrf"), default=0.02,
+                   help="final learning rate as a fraction of --lr, 0..1")
+    p.add_argument("--momentum", type=unit_interval("--momentum", closed_high=False), default=0.937,
+                   help="0..1 (not 1)")
     p.add_argument("--weight-decay", type=non_negative("--weight-decay"), default=5e-4)
     p.add_argument("--warmup-iters", type=non_negative_int("--warmup-iters"), default=200)
     p.add_argument("--threads", type=positive_int("--threads"), default=2, help="torch threads")

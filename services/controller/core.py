@@ -63,8 +63,8 @@ linearly to 0 (hold height) at ``sigma_stop_rel``; a Target without sigma
 |           |                                           | lost after ``t_lost_s`` without target     |
 | descend   | lateral PI + descent while aligned        | final when ``A >= A_ref``; align when the  |
 |           |                                           | error exceeds ``realign_tol``; lost        |
-| final     | lateral PI + ``final_descent_mps``; with  | lost only if the target vanished while     |
-|           | no target the last lateral command decays | still small (``final_blind_frac``)         |
+| final     | lateral PI + ``final_descent_mps``; once  | lost only if the target vanished while     |
+|           | blind, steer onto the pad fix (padfix.py) | still small (``final_blind_frac``)         |
 | lost      | hover ``lost_hover_s``, then climb slowly | align after ``reacquire_frames`` valid;    |
 |           |                                           | abort after ``lost_timeout_s``             |
 | abort     | hover (terminal until reset)              | --                                         |
@@ -72,9 +72,12 @@ linearly to 0 (hold height) at ``sigma_stop_rel``; a Target without sigma
 Entering lost emits Event ``lost``; a lost entry beyond ``max_retries``, or a
 lost episode that times out, goes to abort and emits Event ``abort``.
 
-**Safety** (the only use of VehicleState; never the pad's position): descent
-is capped at ``agl_descent_gain * agl`` (not below ``final_descent_mps``) and
-stopped while the tilt exceeds ``max_tilt_descend_deg``.
+**Safety**: descent is capped at ``agl_descent_gain * agl`` (not below
+``final_descent_mps``) and stopped while the tilt exceeds ``max_tilt_descend_deg``.
+
+VehicleState is used for those limits and for the pad fix (the vehicle's own
+pose turns trusted boxes into the pad's place on the ground); the pad's true
+position is never read.
 """
 from __future__ import annotations
 
@@ -87,6 +90,7 @@ from common.geometry import tilt_rad
 from common.messages import Event, Target, VehicleState, VelocityCommand, box_within_reach
 from common.params import check, param
 from common.trial_gate import TrialGate
+from services.controller.padfix import PadFix
 
 log = logging.getLogger("controller")
 
@@ -168,8 +172,13 @@ class ControllerConfig:
                             option="--t-lost-s")
     gap_hold_tau_s: float = param(0.5, "during a short gap the last lateral command decays with this time constant",
                                   "s", above=0.0)
-    final_hold_tau_s: float = param(1.5, "in FINAL without target the last lateral command decays with this", "s",
-                                    above=0.0)
+    final_hold_tau_s: float = param(1.5, "in FINAL without target or pad fix the last lateral command decays with "
+                                         "this", "s", above=0.0)
+    final_hold_gain_per_s: float = param(1.0, "blind in FINAL, the lateral command is this x the offset from the pad "
+                                              "fix (where trusted boxes put the pad on the ground; 0: the last "
+                                              "command decays instead, as in the runs published before it)", "1/s",
+                                         lo=0.0)
+    pad_fix_tau_s: float = param(0.3, "time constant of the pad fix's average over trusted boxes", "s", lo=0.0)
     final_blind_frac: float = param(0.7, "FINAL keeps descending blind if the last box side was >= this fraction of "
                                          "the frame width", "frame widths", lo=0.0, hi=1.0)
     final_trust_frac: float = param(0.55, "in FINAL, boxes this large (side / frame width) are no longer trusted: "
@@ -278,6 +287,7 @@ class Controller:
         # The trial, the trials left behind, the last seq answered; Targets not answered, by kind (whole run).
         self.gate = TrialGate(log)
         self.counts = self.gate.counts
+        self.fix = PadFix(cfg.pad_fix_tau_s)
         self.reset()
 
     @property
@@ -335,6 +345,7 @@ class Controller:
         self._valid_run = 0           # consecutive valid targets
         self._aligned_run = 0         # consecutive aligned targets
         self._blind = False           # FINAL: the pad filled the frame, lateral boxes ignored
+        self.fix.clear()              # where trusted boxes put the pad on the ground
 
     # -- the step -----------------------------------------------------------
 
@@ -358,6 +369,8 @@ class Controller:
         self._state_now, self._t, self._dt = state, t, dt
         m = measure(target)
         self._note(m)
+        if m is not None and not self._blind and m.size_px < self.cfg.final_trust_frac * m.width_px:
+            self.fix.observe(target, state, dt)
         vx, vy, vz = self._runs[self.state](m)
         vz = self._limit_descent(vz, state)
         cmd = VelocityCommand(vx=vx, vy=vy, vz=vz, yaw_rate=0.0, phase=self.state.value)
@@ -461,12 +474,12 @@ class Controller:
             vx, vy = self._lateral(m)
             return vx, vy, (0.0 if m.norm_err > c.final_stop_tol else -c.final_descent_mps)
         if self._blind:
-            vx, vy = self._decay_held(c.final_hold_tau_s)
+            vx, vy = self._hold_fix()
             return vx, vy, -c.final_descent_mps
         if self._last_size_frac < c.final_blind_frac and self._lost_for() > c.t_lost_s:
             self._switch_to(LOST, f"no target for {self._lost_for():.1f} s in final while the pad was small")
             return 0.0, 0.0, 0.0
-        vx, vy = self._decay_held(c.final_hold_tau_s)
+        vx, vy = self._hold_fix()
         return vx, vy, -c.final_descent_mps
 
     def _run_lost(self, m: Measurement | None) -> tuple[float, float, float]:
@@ -492,6 +505,16 @@ class Controller:
             return 0.0, 0.0, 0.0
         vx, vy = self._decay_held(self.cfg.gap_hold_tau_s)
         return vx, vy, 0.0
+
+    def _hold_fix(self) -> tuple[float, float]:
+        """FINAL without a usable box: steer onto the pad fix, or (no fix, gain 0) let the last command decay."""
+        c = self.cfg
+        v = self.fix.velocity(self._state_now, c.final_hold_gain_per_s, c.max_lateral_mps) \
+            if c.final_hold_gain_per_s > 0 else None
+        if v is None:
+            return self._decay_held(c.final_hold_tau_s)
+        self._held = v
+        return v
 
     def _decay_held(self, tau_s: float) -> tuple[float, float]:
         k = math.exp(-self._dt / tau_s) if tau_s > 0 else 0.0

@@ -33,6 +33,8 @@ def test_trials_and_models_options_narrow_the_plan(tmp_path):
         ("rt", ("dual", "dual:tracked"), 4)]
     near = benchmark.plan(suite, 2, "near")
     assert [(sc.name, sc.models, sc.trials) for sc in near] == [("nominal", ("near",), 2)]
+    assert [(sc.name, sc.models) for sc in benchmark.plan(suite, None, "dual", "night,nominal")] == [
+        ("nominal", ("dual",)), ("night", ("dual",))]  # the suite's order; the same trials as the full plan's
     rt = next(sc for sc in full if sc.name == "rt")
     argv = benchmark.scenario_argv(rt, tmp_path / "rt", parallel=4)
     assert argv[argv.index("--parallel") + 1] == "1"  # real time: one vehicle at a time
@@ -40,7 +42,8 @@ def test_trials_and_models_options_narrow_the_plan(tmp_path):
 
 
 @pytest.mark.parametrize("argv, phrase", [
-    (["--models", "dual:oracle"], "--models"), (["--trials", "0"], "--trials"), (["--parallel", "x"], "--parallel")])
+    (["--models", "dual:oracle"], "--models"), (["--trials", "0"], "--trials"), (["--parallel", "x"], "--parallel"),
+    (["--scenarios", "nominal,wind99"], "--scenarios"), (["--scenarios", ","], "--scenarios")])
 def test_bad_options_are_one_line_naming_the_option(tmp_path, argv, phrase, capsys):
     with pytest.raises(SystemExit):
         benchmark.parse_args(["--suite", str(write_suite(tmp_path)), "--out", str(tmp_path / "o"), *argv])

@@ -215,6 +215,58 @@ def test_final_continues_lateral_correction_and_holds_it_decaying_when_the_pad_o
     assert all(abs(a.vy) >= abs(b.vy) for a, b in zip(lost, lost[1:]))
 
 
+def test_blind_final_steers_onto_where_trusted_boxes_put_the_pad_not_the_wind():
+    cfg = ControllerConfig()
+    c = Controller(cfg)
+    big = math.sqrt(cfg.a_ref_px2) + 10.0
+
+    def step(k, state, **box):
+        tg = target(seq=k, t=k * DT, **box)
+        tg.fx, tg.fy, tg.cx, tg.cy = 300.0, 300.0, 224.0, 224.0
+        return c.update(tg, state, k * DT)[0]
+
+    over_pad = VehicleState(x=10.0, y=20.0, z=16.0, agl=6.0, yaw=0.4)
+    k = 0
+    while c.state != FINAL:  # the pad straight below, in the frame's centre
+        step(k, over_pad, w=big, h=big)
+        k += 1
+    assert c.fix.xy == pytest.approx((10.0, 20.0))
+    # The pad overflows the frame, and a gust has carried the vehicle 1 m east and 0.5 m south.
+    drifted = VehicleState(x=11.0, y=19.5, z=15.0, agl=5.0, yaw=0.4)
+    cmd = step(k, drifted, w=400.0, h=400.0)
+    east, north = -cfg.final_hold_gain_per_s * 1.0, cfg.final_hold_gain_per_s * 0.5  # back onto the fix
+    cy, sy = math.cos(0.4), math.sin(0.4)
+    assert (cmd.vx, cmd.vy) == pytest.approx((cy * east + sy * north, -sy * east + cy * north))
+    assert cmd.vz == -cfg.final_descent_mps and c.state == FINAL
+    after = step(k + 1, over_pad, valid=False)  # back over the fix: nothing left to correct
+    assert (after.vx, after.vy) == pytest.approx((0.0, 0.0), abs=1e-9)
+
+
+def test_a_tilted_camera_gives_the_same_pad_fix():
+    level, tilted = Controller(), Controller()
+    for c, roll in ((level, 0.0), (tilted, 0.1)):
+        tg = target(u=224.0 + 300.0 * math.tan(roll), w=60.0, h=60.0)  # rolled right: the pad seems to the right
+        tg.fx, tg.fy, tg.cx, tg.cy = 300.0, 300.0, 224.0, 224.0
+        c.update(tg, VehicleState(x=1.0, y=2.0, z=30.0, agl=30.0, roll=roll), 0.0)
+    assert tilted.fix.xy == pytest.approx(level.fix.xy, abs=1e-9) and level.fix.xy == pytest.approx((1.0, 2.0))
+
+
+def test_without_intrinsics_or_with_gain_zero_blind_final_lets_the_last_command_decay():
+    for cfg, with_fx in ((ControllerConfig(), False), (ControllerConfig(final_hold_gain_per_s=0.0), True)):
+        c = Controller(cfg)
+        big = math.sqrt(cfg.a_ref_px2) + 10.0
+        state = VehicleState(x=0.0, y=0.0, z=10.0, agl=6.0)
+        k = 0
+        while c.state != FINAL or k < 20:
+            tg = target(seq=k, t=k * DT, u=250.0, w=big, h=big)
+            if with_fx:
+                tg.fx, tg.fy, tg.cx, tg.cy = 300.0, 300.0, 224.0, 224.0
+            held = c.update(tg, state, k * DT)[0]
+            k += 1
+        blind = [c.update(target(seq=k + i, t=(k + i) * DT, valid=False), state, (k + i) * DT)[0] for i in range(5)]
+        assert held.vy < 0 and all(held.vy < b.vy < 0 for b in blind)  # decaying toward 0, never reversed
+
+
 def test_final_goes_lost_if_the_target_vanishes_while_still_small():
     cfg = ControllerConfig(a_ref_px2=10000.0)
     r = Run(cfg)

@@ -1,0 +1,39 @@
+"""experiments.before_after: paired trials of two benchmark runs, per scenario."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from experiments.analysis import before_after
+
+
+def write(run, scenario, rows):
+    d = run / "scenarios" / scenario
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def row(trial, error, model="dual", success=True):
+    return {"trial": trial, "model": model, "outcome": "touchdown" if success else "abort", "success": success,
+            "error_m": error}
+
+
+def test_trials_are_paired_by_name_and_only_scenarios_of_both_runs_count(tmp_path, capsys):
+    before, after = tmp_path / "before", tmp_path / "after"
+    write(before, "wind8", [row(f"t{i:03d}", 1.0 + i) for i in range(10)] + [row("t000", 9.0, model="near")])
+    write(before, "night", [row("t000", 12.0, success=False)])
+    write(after, "wind8", [row(f"t{i:03d}", 0.2) for i in range(8)])  # two trials not flown again
+    result = before_after.main(before_after.parse_args(["--before", str(before), "--after", str(after)]))
+    assert list(result) == ["wind8"]
+    w = result["wind8"]
+    assert w["n"] == 8 and w["before"]["mean_error_m"] == pytest.approx(4.5) and w["after"]["max_error_m"] == 0.2
+    assert w["wilcoxon_p"] == pytest.approx(2 / 2 ** 8)  # eight same-sign differences, exact
+    assert json.loads((after / "before_after.json").read_text())["scenarios"]["wind8"]["n"] == 8
+    assert "| wind8 | 8 | 8 / 8 | 4.50 / 0.20 |" in capsys.readouterr().out
+
+
+def test_a_folder_that_is_no_benchmark_run_is_named(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        before_after.parse_args(["--before", str(tmp_path), "--after", str(tmp_path)])
+    assert "not a benchmark output folder" in capsys.readouterr().err
