@@ -105,6 +105,19 @@ def wait_alive(runner: LandingRunner, services, timeout_s: float) -> float:
     return time.monotonic() - t0
 
 
+def kill_and_wait_back(runner: LandingRunner, name: str, timeout_s: float, hold_s: float = 0.0) -> float:
+    """SIGKILL ``name`` and wait until its restarted process (a new pid) holds its token: seconds after the kill.
+    Waiting for the token alone can return at once: on a busy host the dead process's token outlives it briefly."""
+    old = runner.stack.pids()[name]
+    t0 = time.monotonic()
+    runner.stack.kill(name, hold_s=hold_s)
+    while runner.stack.pids()[name] in (old, None) or not alive(runner, name):
+        if time.monotonic() - t0 > timeout_s:
+            raise AssertionError(f"{name} not back within {timeout_s} s of its kill")
+        time.sleep(0.05)
+    return time.monotonic() - t0
+
+
 def fly_with(runner: LandingRunner, req: ResetRequest, fault) -> tuple:
     """Fly ``req``; ``fault(watch)`` runs beside the flight (it waits for its moment)."""
     watch = Watch(runner)
@@ -144,9 +157,8 @@ def realtime(tmp_path_factory):
 def test_far_expert_killed_low_near_expert_lands_and_far_rejoins(lockstep):
     def fault(watch):
         watch.wait_agl_below(18.0)
-        lockstep.stack.kill("far_expert")
         t_kill = time.monotonic()
-        back_s = wait_alive(lockstep, ["far_expert"], 120.0)  # torch and the weights: 10 s idle, far more on a busy host
+        back_s = kill_and_wait_back(lockstep, "far_expert", 120.0)  # its start-up: 10 s idle, far more on a busy host
         t_token = time.monotonic()
         while not [t for t in list(watch.detections) if t > t_token] and time.monotonic() - t_token < 10:
             time.sleep(0.02)
@@ -169,8 +181,7 @@ def test_far_expert_killed_high_vehicle_holds_then_reacquires(lockstep):
     def fault(watch):
         while (st := watch.latest()) is None or st.t < 1.0:
             time.sleep(0.02)
-        lockstep.stack.kill("far_expert", hold_s=4.0)
-        wait_alive(lockstep, ["far_expert"], 120.0)
+        kill_and_wait_back(lockstep, "far_expert", 120.0, hold_s=4.0)
         with watch.lock:
             t_back = watch.states[-1][1].t
         return st, t_back
@@ -203,11 +214,9 @@ def test_near_expert_killed_low_landing_survives(lockstep):
 def test_controller_then_fusion_killed_lockstep_sim_reports_and_landing_resumes(lockstep):
     def fault(watch):
         watch.wait_agl_below(16.0)
-        lockstep.stack.kill("controller", hold_s=4.0)
-        wait_alive(lockstep, ["controller"], 30.0)
+        kill_and_wait_back(lockstep, "controller", 30.0, hold_s=4.0)
         watch.wait_agl_below(9.0)
-        lockstep.stack.kill("fusion", hold_s=4.0)
-        wait_alive(lockstep, ["fusion"], 30.0)
+        kill_and_wait_back(lockstep, "fusion", 30.0, hold_s=4.0)
 
     r, _, _ = fly_with(lockstep, request("fault-ctl-lock", 20.0, dx=1.5, dy=2.0), fault)
     timeouts = [e for e in r.events if e["kind"] == "cmd_timeout"]
@@ -230,8 +239,7 @@ def test_controller_then_fusion_killed_realtime_sim_hovers_and_landing_resumes(r
         for name, agl in (("controller", 14.0), ("fusion", 9.0)):
             watch.wait_agl_below(agl)
             t_kill = time.monotonic()
-            realtime.stack.kill(name, hold_s=3.5)
-            wait_alive(realtime, [name], 30.0)
+            kill_and_wait_back(realtime, name, 30.0, hold_s=3.5)
             out.append((name, *_hover_check(watch, t_kill, time.monotonic())))
         return out
 
