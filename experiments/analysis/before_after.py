@@ -2,7 +2,8 @@
 
     python -m experiments.before_after --before runs/benchmark --after runs/fix [--model dual] [--out DIR]
 
-``--before`` and ``--after`` are benchmark output folders (``scenarios/<name>/trials.jsonl``; the after run
+``--before`` and ``--after`` are benchmark output folders (``scenarios/<name>/trials.jsonl``, or a copy of
+their small files with the scenario folders at the top, as docs/results/benchmark/in_progress; the after run
 is typically ``experiments.benchmark --scenarios ...`` of the same suite, so its trials are the before run's:
 same cities, starts and wind draws). For each scenario in both, the trials flown in both are paired by name:
 success counts, mean error by the paper's rule (a failure counts max(error, 10 m)), mean error where it
@@ -24,10 +25,16 @@ from experiments.analysis import stats
 log = logging.getLogger("before_after")
 
 
+def scenarios_dir(run: Path) -> Path:
+    """Where a run's scenario folders are: ``run/scenarios`` (a benchmark's --out), or ``run`` itself (a copy of
+    its small files, as docs/results/benchmark/in_progress)."""
+    return run / "scenarios" if (run / "scenarios").is_dir() else run
+
+
 def _run_folder(text: str) -> Path:
     path = Path(text)
-    if not (path / "scenarios").is_dir():
-        raise argparse.ArgumentTypeError(f"{text}: not a benchmark output folder (no scenarios/ in it)")
+    if not any(scenarios_dir(path).glob("*/trials.jsonl")):
+        raise argparse.ArgumentTypeError(f"{text}: not a benchmark output folder (no scenarios/NAME/trials.jsonl)")
     return path
 
 
@@ -41,7 +48,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def _rows(run: Path, scenario: str, model: str) -> dict[str, dict]:
-    path = run / "scenarios" / scenario / "trials.jsonl"
+    path = scenarios_dir(run) / scenario / "trials.jsonl"
     return {r["trial"]: r for r in stats.load_rows(path) if r["model"] == model} if path.exists() else {}
 
 
@@ -56,7 +63,7 @@ def _side(rows: list[dict]) -> dict:
 def compare(before: Path, after: Path, model: str) -> dict:
     """{scenario: {n, before: {...}, after: {...}, wilcoxon_p}} over the scenarios both runs flew."""
     out = {}
-    for folder in sorted(p for p in (after / "scenarios").iterdir() if p.is_dir()):
+    for folder in sorted(p for p in scenarios_dir(after).iterdir() if p.is_dir()):
         a, b = _rows(before, folder.name, model), _rows(after, folder.name, model)
         trials, ea, eb = stats.paired_errors(a, b)
         if trials:

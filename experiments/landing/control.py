@@ -153,4 +153,6 @@ def _numbers(rows: list[dict]) -> dict:
 
 if __name__ == "__main__":
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    for noisy in ("controller", "sim"):  # a line per state change and per trial: hundreds of landings
+        logging.getLogger(noisy).setLevel(logging.WARNING)
     main(parse_args())

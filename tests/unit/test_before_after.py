@@ -37,3 +37,13 @@ def test_a_folder_that_is_no_benchmark_run_is_named(tmp_path, capsys):
     with pytest.raises(SystemExit):
         before_after.parse_args(["--before", str(tmp_path), "--after", str(tmp_path)])
     assert "not a benchmark output folder" in capsys.readouterr().err
+
+
+def test_a_copy_with_the_scenarios_at_the_top_reads_as_the_run(tmp_path):
+    run, copy = tmp_path / "run", tmp_path / "copy"
+    write(run, "wind4", [row("t000", 0.3)])
+    (copy / "wind4").mkdir(parents=True)
+    (copy / "wind4" / "trials.jsonl").write_text((run / "scenarios" / "wind4" / "trials.jsonl").read_text())
+    result = before_after.main(before_after.parse_args(["--before", str(copy), "--after", str(run),
+                                                        "--out", str(tmp_path / "o")]))
+    assert result["wind4"]["n"] == 1 and result["wind4"]["wilcoxon_p"] == 1.0
