@@ -178,7 +178,10 @@ def test_sim_shell_answers_a_reset_and_steps_in_lock_step(peers):
     frames, events = Inbox(b, KEYS.frame, Frame), Inbox(b, KEYS.event, Event)
     try:
         req = ResetRequest(trial="r", x=-80.0, y=75.0, z=60.0, scene_seed=3)
-        replies = list(b.get(KEYS.reset, payload=req.encode(), timeout=WAIT_S))
+        # Ask once the sim's queryable is known to this peer (its declaration travels as a put's would).
+        querier = b.declare_querier(KEYS.reset, timeout=WAIT_S)
+        assert _eventually(lambda: querier.matching_status.matching), "the sim's reset queryable never matched"
+        replies = list(querier.get(payload=req.encode()))
         assert ResetReply.decode(replies[0].ok.payload.to_bytes()).ok
         first = frames.wait(1)[0]
         assert (first.seq, first.trial, first.width) == (0, "r", 64)
