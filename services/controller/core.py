@@ -369,7 +369,7 @@ class Controller:
         self._state_now, self._t, self._dt = state, t, dt
         m = measure(target)
         self._note(m)
-        if m is not None and not self._blind and m.size_px < self.cfg.final_trust_frac * m.width_px:
+        if self._trusted(m):
             self.fix.observe(target, state, dt)
         vx, vy, vz = self._runs[self.state](m)
         vz = self._limit_descent(vz, state)
@@ -461,10 +461,10 @@ class Controller:
         s = self._state_now
         if s is not None and s.on_ground:
             return 0.0, 0.0, -c.final_descent_mps
-        if m is not None and (self._blind or m.size_px >= c.final_trust_frac * m.width_px):
+        if m is not None and not self._trusted(m):
             # The pad is about to overflow the frame: its box no longer says where
             # the pad's centre is (clipped, or a close-up the detector guesses at).
-            # From here on descend blind, holding the last good correction.
+            # From here on descend blind, steering onto the pad fix (_hold_fix).
             if not self._blind:
                 log.info("final: box %.0f px >= %.0f%% of the frame; descending blind", m.size_px,
                          100 * c.final_trust_frac)
@@ -505,6 +505,10 @@ class Controller:
             return 0.0, 0.0, 0.0
         vx, vy = self._decay_held(self.cfg.gap_hold_tau_s)
         return vx, vy, 0.0
+
+    def _trusted(self, m: Measurement | None) -> bool:
+        """A box that still locates the pad: not blind yet, and smaller than final_trust_frac of the frame."""
+        return m is not None and not self._blind and m.size_px < self.cfg.final_trust_frac * m.width_px
 
     def _hold_fix(self) -> tuple[float, float]:
         """FINAL without a usable box: steer onto the pad fix, or (no fix, gain 0) let the last command decay."""
