@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import json
 import logging
 import math
@@ -30,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from common import params
 from common.argtypes import non_negative, non_negative_int, positive_int
 from common.messages import ResetRequest, Target
 from services.controller.core import Controller, ControllerConfig
@@ -76,22 +76,22 @@ def fly(core: SimCore, req: ResetRequest, cfg: ControllerConfig) -> dict:
             return {"outcome": events[0].kind, "error_m": round(events[0].error_m, 4), "sim_time_s": core.t}
 
 
-def _assignment(text: str) -> tuple[str, float]:
-    field, sep, value = text.partition("=")
-    names = {f.name for f in dataclasses.fields(ControllerConfig)}
-    if not sep or field not in names:
+def _assignment(text: str) -> tuple[str, object]:
+    """``FIELD=VALUE`` as (field, value), VALUE converted and range-checked as the controller's own option."""
+    field, sep, raw = text.partition("=")
+    declared = {o.dest: o for o in params.options(ControllerConfig, "CONTROLLER")}
+    if not sep or field not in declared:
         raise argparse.ArgumentTypeError(f"{text!r}: expected FIELD=VALUE with FIELD a ControllerConfig field")
     try:
-        return field, float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: {value!r} is not a number") from None
+        return field, params.convert(declared[field], raw)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: {e}") from None
 
 
-def config(assignments: list[tuple[str, float]], option: str) -> ControllerConfig:
-    fields = {f.name: f.type for f in dataclasses.fields(ControllerConfig)}
-    kw = {k: int(v) if fields[k] in ("int", int) else v for k, v in assignments}
+def config(assignments: list[tuple[str, object]], option: str) -> ControllerConfig:
+    """The controller's configuration with ``assignments``; one that its checks refuse exits naming ``option``."""
     try:
-        return ControllerConfig(**kw)
+        return ControllerConfig(**dict(assignments))
     except ValueError as e:
         raise SystemExit(f"{option}: {e}") from None
 

@@ -21,6 +21,8 @@ def test_the_same_trial_is_drawn_for_every_configuration_and_lands_on_the_pad():
 
 @pytest.mark.parametrize("argv, phrase", [(["--set", "no_such=1"], "ControllerConfig field"),
                                           (["--set", "kp_lat_mps=fast"], "not a number"),
+                                          (["--set", "max_retries=1.5"], "not an integer"),
+                                          (["--set", "kp_lat_mps=-1"], "CONTROLLER_KP_LAT_MPS"),
                                           (["--winds", "4,x"], "--winds"), (["--winds", "40"], "--winds"),
                                           (["--trials", "0"], "--trials")])
 def test_bad_options_are_one_line_errors(argv, phrase, capsys):
@@ -32,4 +34,5 @@ def test_bad_options_are_one_line_errors(argv, phrase, capsys):
 def test_a_configuration_the_controller_refuses_is_named():
     with pytest.raises(SystemExit, match="--set: ControllerConfig"):
         control.config([("align_tol", 5.0)], "--set")  # above realign_tol
-    assert control.config([("max_retries", 2.0)], "--set").max_retries == 2  # an int field stays an int
+    (_, retries), = control.parse_args(["--set", "max_retries=2"]).set
+    assert retries == 2 and isinstance(retries, int)  # an int field stays an int
