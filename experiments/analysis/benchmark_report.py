@@ -7,7 +7,7 @@ from typing import Mapping
 
 import numpy as np
 
-from experiments.analysis import stats
+from experiments.analysis import gating_report, stats
 from experiments.landing.diagnosis import CAUSES
 
 GOAL_SUCCESS = 0.95  # dual's success rate in every family but the excused ones
@@ -109,6 +109,8 @@ def write(out: Path, res: dict, rows: Mapping[str, list[dict]]) -> None:
              "## What breaks", "",
              "Causes from each failed trial's frames against the sim's truth (`experiments.landing.diagnosis`).", "",
              *cause_lines(res, models), "", "### dual's failures", "", *worst_lines(res, rows), ""]
+    if gating_report.applies(models):
+        lines += gating_report.lines(res, models)
     (out / "report.md").write_text("\n".join(lines))
     heatmap(out / "heatmap.png", res, models)
 

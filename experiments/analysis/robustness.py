@@ -12,6 +12,8 @@ Per model (the keys of results.json's ``scenarios.NAME.models.MODEL``):
 | ``decoy_landings`` | touchdowns on or within the radius of a second pad (outcome ``decoy_landing``) |
 | ``aborts``, ``timeouts``, ``crashes`` | failures by outcome (``hang`` counts as a timeout) |
 | ``mean_time_to_land_s`` | mean sim time of the successes, s (None without any) |
+| ``gate_agreement`` | mean over the trials of the share of frames where the gate picked the oracle's expert |
+| ``gate_regret_px`` | mean over the trials of the chosen box's centre error minus the oracle box's, px |
 | ``failure_causes`` | failed trials by cause (:mod:`experiments.landing.diagnosis`), from :func:`add_causes` |
 
 Against dual: the paired two-sided Wilcoxon signed-rank p of the statistical
@@ -64,6 +66,8 @@ def model_numbers(rows: Sequence[dict]) -> dict:
         "timeouts": outcome.count("timeout") + outcome.count("hang"),
         "crashes": outcome.count("crash"),
         "mean_time_to_land_s": _mean([float(r["sim_time_s"]) for r in wins if r.get("sim_time_s") is not None]),
+        "gate_agreement": _mean([float(r["gate_agreement"]) for r in rows if r.get("gate_agreement") is not None]),
+        "gate_regret_px": _mean([float(r["gate_regret_px"]) for r in rows if r.get("gate_regret_px") is not None]),
     }
 
 

@@ -1,7 +1,7 @@
 """The robustness benchmark: every scenario of a suite, flown by every model it names, paired trials.
 
     python -m experiments.benchmark --suite experiments/suites/standard.yaml --out runs/benchmark \\
-        [--trials N] [--models LIST] [--scenarios LIST] [--parallel N] [--resume]
+        [--trials N] [--models LIST] [--scenarios LIST] [--parallel N] [--resume] [--report-only]
 
 A suite (:mod:`experiments.landing.suite`) is checked whole before anything
 flies. Each scenario is one ``experiments.trials`` run under
@@ -12,7 +12,8 @@ a long suite may be split across sessions: ``OUT/run.json`` lists them.
 
 Out: ``OUT/results.json`` (per scenario and model, :mod:`experiments.analysis.robustness`),
 ``OUT/report.md`` (the table, and what breaks) and ``OUT/heatmap.png``, written
-again after every scenario: an interrupted run still has the table so far.
+again after every scenario: an interrupted run still has the table so far;
+``--report-only`` writes them again from OUT without flying (e.g. after the report's code changed).
 Scenarios in real time are flown one vehicle at a time whatever ``--parallel``
 says: two stacks on one host would share its cores, and latency is what they measure.
 """
@@ -55,6 +56,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
                    help="vehicles flying at once in a lock-step scenario (results do not depend on N)")
     p.add_argument("--resume", action="store_true", help="continue the run in OUT")
+    p.add_argument("--report-only", action="store_true",
+                   help="fly nothing: rebuild results.json, report.md and heatmap.png from the trials in OUT")
     p.add_argument("--workers", choices=("auto",), default=None,
                    help="auto: also fly on every experiments.worker on the network of --connect")
     p.add_argument("--connect", default=None, metavar="ENDPOINT", help="the network's router, for --workers")
@@ -112,6 +115,16 @@ def run_record(a) -> dict:
             "scenarios": {sc.name: sc.argv() for sc in a.plan}}
 
 
+def _unchanged(a, old: dict, record: dict) -> None:
+    """Refuse to go on with a run in OUT that was planned from another suite or plan."""
+    changed = ["the suite file"] if old.get("suite_sha256") != record["suite_sha256"] else []
+    was, now = old.get("scenarios", {}), record["scenarios"]
+    changed += [f"scenario {n}" for n in sorted(set(was) | set(now)) if was.get(n) != now.get(n)]
+    if changed:
+        raise SystemExit(f"--resume: {a.out} was run with another suite or plan ({', '.join(changed)} changed: "
+                         "its trials, models or settings); choose another --out")
+
+
 def open_run(a) -> dict:
     """``OUT/run.json``: written at the start; resuming, refused when the suite or its plan changed."""
     path = a.out / "run.json"
@@ -120,12 +133,7 @@ def open_run(a) -> dict:
         if not a.resume:
             raise SystemExit(f"--out: {a.out} holds a benchmark run; pass --resume to continue it or choose another --out")
         old = json.loads(path.read_text())
-        changed = ["the suite file"] if old.get("suite_sha256") != record["suite_sha256"] else []
-        was, now = old.get("scenarios", {}), record["scenarios"]
-        changed += [f"scenario {n}" for n in sorted(set(was) | set(now)) if was.get(n) != now.get(n)]
-        if changed:
-            raise SystemExit(f"--resume: {a.out} was run with another suite or plan ({', '.join(changed)} changed: "
-                             "its trials, models or settings); choose another --out")
+        _unchanged(a, old, record)
         record["sessions"] = old.get("sessions", [])
     else:
         record["sessions"] = []
@@ -134,6 +142,16 @@ def open_run(a) -> dict:
     a.out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1) + "\n")
     return record
+
+
+def report_only(a) -> dict:
+    """results.json, report.md and heatmap.png again from what OUT holds (run.json left as it is)."""
+    path = a.out / "run.json"
+    if not path.is_file():
+        raise SystemExit(f"--report-only: {path} not found: no benchmark run in {a.out}")
+    record = json.loads(path.read_text())
+    _unchanged(a, record, run_record(a))
+    return write_outputs(a, record)
 
 
 def _commit() -> str | None:
@@ -207,6 +225,10 @@ class SessionClock:
 
 
 def main(a) -> dict:
+    if a.report_only:
+        res = report_only(a)
+        print(f"results: {a.out / 'results.json'}\nreport: {a.out / 'report.md'}")
+        return res
     record = open_run(a)
     res = {}
     with SessionClock(a, record) as clock:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.analysis import benchmark_report, robustness
+from experiments.analysis import benchmark_report, gating_report, robustness
 from experiments.landing import benchmark
 from experiments.landing.suite import parse_suite
 
@@ -121,3 +121,57 @@ def test_the_report_names_the_goal_and_what_breaks(tmp_path):
     assert report.index("t001 (z0 80 m, city 1): abort, 14.0 m off: why 1") < report.index("t002")  # worst first
     assert "2.0 h of wall time over 2 session(s)" in report
     assert (tmp_path / "heatmap.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def gate_rows(model, errors, agreement):
+    out = rows(model, ["touchdown" if e < 10 else "abort" for e in errors], errors)
+    for r in out:
+        r.update(gate_agreement=agreement, gate_regret_px=round(1.0 - agreement, 3))
+    return out
+
+
+def test_the_gates_section_says_who_beats_the_paper_and_checks_the_targets():
+    paper = [0.4, 0.5, 0.6, 0.5, 0.7, 0.4, 0.6, 0.5]
+    scen = {"twin": ({"twin_pad": True}, {"dual": paper, "dual:prior": [e - 0.3 for e in paper],
+                                          "dual:uncertainty": [e + 0.4 for e in paper],
+                                          "dual:oracle": [0.1] * 8}),
+            "night": ({"weather": "night"}, {"dual": [12.0] * 8, "dual:prior": [12.0] * 8,
+                                             "dual:uncertainty": [12.0] * 8, "dual:oracle": [12.0] * 8})}
+    res = {"scenarios": {}}
+    for name, (settings, by_model) in scen.items():
+        rs = [r for m, errs in by_model.items() for r in gate_rows(m, errs, 0.9 if m == "dual:prior" else 0.5)]
+        nums = robustness.scenario_numbers(rs, list(by_model))
+        res["scenarios"][name] = {"settings": settings, **nums}
+    twin = res["scenarios"]["twin"]
+    assert twin["models"]["dual:prior"]["gate_agreement"] == 0.9  # the frame-level means reach results.json
+    assert gating_report.verdict(twin, "dual:prior") == "better"
+    assert gating_report.verdict(twin, "dual:uncertainty") == "worse"
+    assert gating_report.verdict(res["scenarios"]["night"], "dual:prior") == "same"  # all failed alike: p = 1
+    models = ["dual", "dual:prior", "dual:uncertainty", "dual:oracle"]
+    assert gating_report.best_deployable(res, models) == "dual:prior"
+    text = "\n".join(gating_report.lines(res, models))
+    assert "(night or rain, twin pad): NOT met; wins: twin pad: twin (dual:prior)" in text  # night won nowhere
+    assert "significantly worse: twin (dual:uncertainty)" in text
+    assert "`dual:prior` lands on the right pad in >= 95% of twin-pad trials: 8/8, met." in text
+    assert ("`dual:prior`, is within 25% of the oracle's mean error in every scenario: "
+            "NOT met: twin (0.23 against 0.10 m)") in text
+    assert "| twin | 0.90 / 0.1 |" not in text and "0.90 / 0.1" in text  # the prior's agreement / regret column
+
+
+def test_report_only_rebuilds_the_outputs_from_out_without_a_session(tmp_path, monkeypatch):
+    monkeypatch.setattr(benchmark, "_commit", lambda: "c0ffee")
+    out = tmp_path / "o"
+    args = ["--suite", str(write_suite(tmp_path)), "--out", str(out)]
+    with pytest.raises(SystemExit, match="run.json not found"):
+        benchmark.main(benchmark.parse_args([*args, "--report-only"]))
+    benchmark.open_run(benchmark.parse_args(args))
+    nominal = out / "scenarios" / "nominal"
+    nominal.mkdir(parents=True)
+    (nominal / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows("dual", ["touchdown"] * 2,
+                                                                                      [0.1, 0.3])))
+    before = (out / "run.json").read_text()
+    res = benchmark.main(benchmark.parse_args([*args, "--report-only"]))
+    assert res["scenarios"]["nominal"]["models"]["dual"]["n"] == 2
+    assert (out / "report.md").is_file() and (out / "run.json").read_text() == before  # no session added
+    with pytest.raises(SystemExit, match="scenario"):
+        benchmark.main(benchmark.parse_args([*args, "--report-only", "--trials", "2"]))
