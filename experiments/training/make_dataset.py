@@ -55,9 +55,18 @@ class Sample:
     meta: dict
 
 
-def random_weather(rng: np.random.Generator) -> tuple[str, Weather]:
-    """Lighting, haze, noise, blur and exposure drawn for one frame."""
-    kind = rng.choice(["clear", "haze", "dusk", "noise"], p=[0.4, 0.2, 0.2, 0.2])
+WEATHER_KINDS = ("clear", "haze", "dusk", "noise", "night", "rain")  # what a frame's conditions may be drawn as
+DEFAULT_WEATHERS = ("clear", "haze", "dusk", "noise")  # the shipped sets' mix, drawn 0.4 / 0.2 / 0.2 / 0.2
+DEFAULT_P = (0.4, 0.2, 0.2, 0.2)
+NIGHT_LIGHTS = (0, 8, 12, 16, 20, 24)  # lit perimeter lights a night frame's pad has (0: unlit), drawn uniformly
+
+
+def random_weather(rng: np.random.Generator, kinds: tuple[str, ...] = DEFAULT_WEATHERS) -> tuple[str, Weather]:
+    """Lighting, haze, noise, blur and exposure drawn for one frame, its kind from ``kinds`` (the default
+    mix at its own odds, any other list uniformly). Night and rain are drawn around, not at, the benchmark's
+    presets (world.camera.WEATHER_PRESETS): darker and brighter nights, lit and unlit pads, light and heavy rain."""
+    p = DEFAULT_P if tuple(kinds) == DEFAULT_WEATHERS else None
+    kind = rng.choice(list(kinds), p=p)
     w = Weather(light=rng.uniform(0.8, 1.15), noise=rng.uniform(0.5, 4), exposure=rng.uniform(0.85, 1.2),
                 blur_px=rng.choice([0.0, rng.uniform(1.5, 4.0)], p=[0.7, 0.3]), shadow=rng.uniform(0.25, 0.55))
     if kind == "haze":
@@ -66,7 +75,25 @@ def random_weather(rng: np.random.Generator) -> tuple[str, Weather]:
         w = Weather(**{**asdict(w), "light": rng.uniform(0.45, 0.7), "tint": (1.08, 0.86, 0.7)})
     elif kind == "noise":
         w = Weather(**{**asdict(w), "noise": rng.uniform(6, 12)})
+    elif kind == "night":
+        w = Weather(**{**asdict(w), "light": rng.uniform(0.08, 0.3),
+                       "tint": (rng.uniform(0.7, 0.95), rng.uniform(0.82, 0.98), rng.uniform(1.0, 1.25)),
+                       "noise": rng.uniform(6, 14), "exposure": rng.uniform(1.1, 1.8), "shadow": rng.uniform(0.05, 0.2),
+                       "pad_lights": int(rng.choice(NIGHT_LIGHTS))})
+    elif kind == "rain":
+        w = Weather(**{**asdict(w), "light": rng.uniform(0.65, 0.95), "haze": rng.uniform(2, 9),
+                       "haze_rgb": (150, 155, 160), "noise": rng.uniform(2, 6), "contrast": rng.uniform(0.5, 0.85),
+                       "rain": int(rng.integers(40, 261)), "droplets": int(rng.integers(0, 9))})
     return str(kind), w
+
+
+def weather_kinds(text: str) -> tuple[str, ...]:
+    """``--weathers`` as a tuple of kinds; ValueError naming a kind that is not one."""
+    kinds = tuple(k.strip() for k in text.split(","))
+    bad = [k for k in kinds if k not in WEATHER_KINDS]
+    if bad or not kinds:
+        raise ValueError(f"{text!r}: expected a comma-separated list of {', '.join(WEATHER_KINDS)}")
+    return kinds
 
 
 class SampleSource:
@@ -74,12 +101,12 @@ class SampleSource:
 
     def __init__(self, regime: str, first_seed: int, rng: np.random.Generator, cam: CameraModel = CameraModel(),
                  altitude_m: tuple[float, float] | None = None, negative_fraction: float = NEGATIVE_FRACTION,
-                 decoy_share: float = DECOY_SHARE):
+                 decoy_share: float = DECOY_SHARE, weathers: tuple[str, ...] = DEFAULT_WEATHERS):
         if regime not in REGIMES and altitude_m is None:
             raise ValueError(f"unknown regime {regime!r}; expected one of {tuple(REGIMES)}")
         self.regime, self.rng, self.cam = regime, rng, cam
         self.altitude_m = altitude_m or REGIMES[regime]
-        self.negative_fraction, self.decoy_share = negative_fraction, decoy_share
+        self.negative_fraction, self.decoy_share, self.weathers = negative_fraction, decoy_share, tuple(weathers)
         self.seed, self.used = first_seed - 1, IMAGES_PER_SCENE
         self.renderer = None
 
@@ -104,7 +131,7 @@ class SampleSource:
             partial |= box is not None and pad_hidden(r.scene, pose[:3])
             if (box is None) == negative and not partial:
                 break
-        kind, weather = random_weather(rng)
+        kind, weather = random_weather(rng, self.weathers)
         img = r.render(pose, weather, rng)
         meta = {"regime": self.regime, "scene_seed": self.seed, "altitude_m": round(h, 3), "weather": kind,
                 "pose": [round(float(p), 4) for p in pose], "pad_style": r.scene.pad.style,
@@ -179,16 +206,18 @@ def split_range(split: str) -> tuple[int, int]:
 
 def write_dataset(regime: str, n: int, out: Path, split: str = "train", seed: int = 0, first_scene_seed: int | None = None,
                   altitude_m: tuple[float, float] | None = None, negative_fraction: float = NEGATIVE_FRACTION,
-                  decoy_share: float = DECOY_SHARE) -> Path:
+                  decoy_share: float = DECOY_SHARE, weathers: tuple[str, ...] = DEFAULT_WEATHERS) -> Path:
     """Render ``n`` frames of ``regime`` into ``out`` (YOLO layout); returns ``out``.
 
     ``altitude_m`` overrides the regime's height range (m above the pad);
     ``negative_fraction`` and ``decoy_share`` set how many frames are
-    pad-free and how many of those look at a decoy (1 and 1: a hard-negative set).
+    pad-free and how many of those look at a decoy (1 and 1: a hard-negative set);
+    ``weathers`` the kinds of conditions drawn (:func:`random_weather`).
     """
     cam = CameraModel()
     first = SPLIT_SEEDS[split] + (0 if regime == "far" else 50_000) if first_scene_seed is None else first_scene_seed
-    src = SampleSource(regime, first, np.random.default_rng([seed, first]), cam, altitude_m, negative_fraction, decoy_share)
+    src = SampleSource(regime, first, np.random.default_rng([seed, first]), cam, altitude_m, negative_fraction,
+                       decoy_share, weathers)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
     with open(out / "manifest.jsonl", "w") as manifest:
@@ -202,7 +231,8 @@ def write_dataset(regime: str, n: int, out: Path, split: str = "train", seed: in
         f"# {regime} regime, {split} split, scene seeds {first}..{src.seed}\n"
         f"path: {out.resolve()}\n{split}: images\nnames:\n  0: helipad\nnc: 1\n"
         f"frame_size: [{cam.width}, {cam.height}]\nregime: {regime}\naltitude_m: {list(src.altitude_m)}\n"
-        f"negative_fraction: {negative_fraction}\ndecoy_share: {decoy_share}\n")
+        f"negative_fraction: {negative_fraction}\ndecoy_share: {decoy_share}\n"
+        + ("" if tuple(weathers) == DEFAULT_WEATHERS else f"weathers: [{', '.join(weathers)}]\n"))
     log.info("wrote %d images to %s (scene seeds %d..%d)", n, out, first, src.seed)
     return out
 
@@ -222,7 +252,14 @@ def parse_args(argv=None):
                    help="share of pad-free frames, 0..1")
     p.add_argument("--decoy-share", type=unit_interval("--decoy-share"), default=DECOY_SHARE,
                    help="share of the pad-free frames aimed at a decoy roof, 0..1")
+    p.add_argument("--weathers", default=",".join(DEFAULT_WEATHERS), metavar="LIST",
+                   help=f"kinds of conditions drawn per frame, comma-separated, of {', '.join(WEATHER_KINDS)} "
+                        "(default clear,haze,dusk,noise at 0.4/0.2/0.2/0.2; any other list uniformly)")
     a = p.parse_args(argv)
+    try:
+        a.weathers = weather_kinds(a.weathers)
+    except ValueError as e:
+        p.error(f"--weathers: {e}")
     lo, hi = split_range(a.split)
     if a.first_scene_seed is not None and not lo <= a.first_scene_seed < hi:
         p.error(f"--first-scene-seed {a.first_scene_seed} is outside the {a.split} split's scene seeds {lo}..{hi - 1}")
@@ -234,7 +271,7 @@ def parse_args(argv=None):
 def main(argv=None) -> None:
     a = parse_args(argv)
     write_dataset(a.regime, a.n, a.out, a.split, a.seed, a.first_scene_seed, a.altitude_m, a.negative_fraction,
-                  a.decoy_share)
+                  a.decoy_share, a.weathers)
 
 
 if __name__ == "__main__":

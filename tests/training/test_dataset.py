@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from experiments.training.make_dataset import (REGIMES, SPLIT_SEEDS, TRIAL_SEEDS_END, SampleSource, parse_args,
-                                      write_dataset)
+                                               random_weather, write_dataset)
 from world.camera import CameraModel, Renderer, Weather, pad_box
 
 CAM = CameraModel()
@@ -232,3 +232,51 @@ def test_cli_rejects_bad_values(argv, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert ("--n" in err) if "medium" not in argv else ("--regime" in err)
+
+
+def _old_default_weather(rng):
+    """random_weather as it was before night and rain: the shipped sets' draws must stay these."""
+    kind = rng.choice(["clear", "haze", "dusk", "noise"], p=[0.4, 0.2, 0.2, 0.2])
+    w = Weather(light=rng.uniform(0.8, 1.15), noise=rng.uniform(0.5, 4), exposure=rng.uniform(0.85, 1.2),
+                blur_px=rng.choice([0.0, rng.uniform(1.5, 4.0)], p=[0.7, 0.3]), shadow=rng.uniform(0.25, 0.55))
+    extra = {"haze": lambda: {"haze": rng.uniform(4, 14)},
+             "dusk": lambda: {"light": rng.uniform(0.45, 0.7), "tint": (1.08, 0.86, 0.7)},
+             "noise": lambda: {"noise": rng.uniform(6, 12)}}.get(str(kind), dict)()
+    return str(kind), dataclasses.replace(w, **extra)
+
+
+def test_the_default_weather_mix_draws_what_it_always_drew():
+    new, old = np.random.default_rng(5), np.random.default_rng(5)
+    for _ in range(200):
+        assert random_weather(new) == _old_default_weather(old)
+
+
+def test_night_and_rain_frames_are_darker_and_flatter_and_night_pads_may_be_lit():
+    scene_src = SampleSource("near", SPLIT_SEEDS["val"] + 50_000, np.random.default_rng(0), CAM)
+    renderer = scene_src._scene()
+    pad = renderer.scene.pad
+    pose = (pad.x, pad.y, pad.z + 20.0, 0.0, 0.0, 0.3)
+    clear = renderer.render(pose, CLEAN, np.random.default_rng(1)).astype(float)
+    rng = np.random.default_rng(2)
+    nights = [random_weather(rng, ("night",)) for _ in range(30)]
+    assert {k for k, _ in nights} == {"night"} and any(w.pad_lights for _, w in nights)
+    assert any(w.pad_lights == 0 for _, w in nights)  # unlit pads too: lights are not the only cue
+    for _, w in nights[:3]:
+        img = renderer.render(pose, w, np.random.default_rng(3)).astype(float)
+        assert img.mean() < 0.5 * clear.mean()
+    kinds = {random_weather(rng, ("night", "rain"))[0] for _ in range(40)}
+    assert kinds == {"night", "rain"}  # any other list is drawn uniformly
+    _, rain = random_weather(np.random.default_rng(4), ("rain",))
+    wet = renderer.render(pose, rain, np.random.default_rng(3)).astype(float)
+    assert rain.rain > 0 and rain.contrast < 1 and wet.std() < clear.std()
+
+
+def test_weathers_option_is_checked_and_recorded(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        parse_args(["--regime", "far", "--n", "2", "--out", "x", "--weathers", "night,fog"])
+    assert "--weathers" in capsys.readouterr().err
+    assert parse_args(["--regime", "far", "--n", "2", "--out", "x", "--weathers", "night,rain"]).weathers == (
+        "night", "rain")
+    out = write_dataset("near", 3, tmp_path / "d", split="val", weathers=("night",))
+    assert "weathers: [night]" in (out / "data.yaml").read_text()
+    assert {m["weather"] for m in read_manifest(out)} == {"night"}
