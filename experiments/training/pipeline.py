@@ -160,8 +160,8 @@ def graph(z: Sizes) -> Graph:
     # under drops on the lens): one gentle epoch on frames drawn around those conditions, beside the sets
     # that need no intermediate checkpoint (the clear frames and the decoy hard negatives), so as not to forget.
     w = ["--val-n", tune_n, "--lr", 0.001, "--warmup-iters", 50, "--threads", 2]
-    _train(g, "far_weather_tune", "far", ["far_train", "far_hard", "far_hard_low", "far_high", "far_high2",
-                                          "far_weather", "far_weather"], weather, [*w, "--crop", 384],
+    _train(g, "far_weather_tune", "far", ["far_train", "far_hard", "far_high", "far_weather", "far_weather"], weather,
+           [*w, "--crop", 384],
            "@ckpt/far_final.pt", "@ckpt/far.pt")
     _train(g, "near_weather_tune", "near", ["near_train", "near_hard", "near_weather", "near_weather"], weather,
            [*w, "--crop", 512], "@ckpt/near_final.pt", "@ckpt/near.pt")
