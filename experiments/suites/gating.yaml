@@ -3,8 +3,8 @@
 # The same seed and scenario settings as standard.yaml, so each scenario's trials (city, start, wind draw) are
 # the standard table's; every gate flies the same trials (paired), the prior gate with a 5 m prior error.
 # Scenarios: nominal and the twin pad, and every standard scenario where dual lands below 100 % or above 0.3 m mean
-# error (so far: night 0/10, rain 6 of 8 flown, wind8 1.21 m, wind12 9/10; wind4, haze and dusk leave: 10/10 within
-# 0.3 m), with the families the issue names (unseen styles) until the standard table says otherwise.
+# error (so far: night 0/10, rain 7/10, glare 2 of its first 4, wind8 1.21 m, wind12 9/10; wind4, haze and dusk
+# leave: 10/10 within 0.3 m), with the families the issue names (unseen styles) until the standard table says otherwise.
 trials: 10
 seed: 0
 models: [dual, "dual:confidence", "dual:tracked", "dual:uncertainty", "dual:learned", "dual:prior", "dual:oracle"]
@@ -18,5 +18,6 @@ scenarios:
   style_tlof: {pad_style: tlof_number}
   night: {weather: night}
   rain: {weather: rain}
+  glare: {weather: glare}
   wind8: {wind: 8, gust: 2}
   wind12: {wind: 12, gust: 3}
