@@ -50,17 +50,15 @@ class Sizes:
     hard: int = 1500     # hard-negative frames per set
     pool: int = 4000     # frames of a pool to mine
     high: int = 1500     # the far expert's frames with the pad high up
-    weather: int = 1500  # frames per expert at night and in rain (drawn around the benchmark's presets)
     base_epochs: int = 20
-    tune_epochs: tuple[int, ...] = (3, 2, 2, 1, 2, 1)  # far: hn, hn2, hn3, loc, final, weather (near: hn, hn2,
-    # final, weather)
+    tune_epochs: tuple[int, ...] = (3, 2, 2, 1, 2)  # far: hn, hn2, hn3, loc, final (near takes hn, hn2, final)
     val_n: tuple[int, int, int] = (150, 200, 100)   # validation frames used: far base, near base, fine-tunes
     calib: tuple[int, int] = (1000, 600)            # calibration fit and held-out frames
     eval: tuple[int, int] = (60, 100)               # test frames per band, pad-free test frames
 
 
 FULL = Sizes()
-QUICK = Sizes(train=16, val=4, hard=4, pool=8, high=4, weather=4, base_epochs=1, tune_epochs=(1, 1, 1, 1, 1, 1),
+QUICK = Sizes(train=16, val=4, hard=4, pool=8, high=4, base_epochs=1, tune_epochs=(1, 1, 1, 1, 1),
               val_n=(2, 2, 2), calib=(8, 4), eval=(1, 2))
 
 
@@ -126,15 +124,13 @@ def graph(z: Sizes) -> Graph:
     _data(g, "near_pool2", "near", z.pool, *H, "--first-scene-seed", 172000)
     _data(g, "far_high", "far", z.high, "--first-scene-seed", 123000, "--altitude-m", "90,135")
     _data(g, "far_high2", "far", z.high, "--first-scene-seed", 124000, "--altitude-m", "95,135")
-    _data(g, "far_weather", "far", z.weather, "--first-scene-seed", 125000, "--weathers", "night,rain")
-    _data(g, "near_weather", "near", z.weather, "--first-scene-seed", 173000, "--weathers", "night,rain")
     far_n, near_n, tune_n = z.val_n
     _train(g, "far_base", "far", ["far_train"], z.base_epochs, ["--val-n", far_n, "--val-every", 2, "--threads", 1])
     _train(g, "near_base", "near", ["near_train"], z.base_epochs,
            ["--val-n", near_n, "--val-every", 2, "--threads", 1])
     f = ["--val-n", tune_n, "--lr", 0.002, "--warmup-iters", 50, "--threads", 1]
     f2 = ["--val-n", tune_n, "--lr", 0.002, "--warmup-iters", 50, "--threads", 2]
-    hn, hn2, hn3, loc, final, weather = z.tune_epochs
+    hn, hn2, hn3, loc, final = z.tune_epochs
     _train(g, "far_hn", "far", ["far_train", "far_hard"], hn, [*f, "--crop", 384], "@ckpt/far_base.pt")
     _train(g, "far_hn2", "far", ["far_train", "far_hard", "far_hard_low"], hn2, [*f, "--crop", 384],
            "@ckpt/far_hn.pt")
@@ -146,7 +142,7 @@ def graph(z: Sizes) -> Graph:
            "@ckpt/far_hn3.pt")
     _mine(g, "far_mined2", "@ckpt/far_loc.pt", "far_pool")
     _train(g, "far_final", "far", ["far_train", "far_hard", "far_hard_low", "far_mined2", "far_mined2", "far_high",
-                                   "far_high2"], final, [*f2, "--crop", 384], "@ckpt/far_loc.pt", "@ckpt/far_final.pt")
+                                   "far_high2"], final, [*f2, "--crop", 384], "@ckpt/far_loc.pt", "@ckpt/far.pt")
     _train(g, "near_hn", "near", ["near_train", "near_hard"], hn, [*f, "--crop", 512], "@ckpt/near_base.pt")
     _mine(g, "near_mined", "@ckpt/near_hn.pt", "near_pool")
     _train(g, "near_hn2", "near", ["near_train", "near_hard", "near_mined", "near_mined"], hn2,
@@ -155,16 +151,7 @@ def graph(z: Sizes) -> Graph:
     _mine(g, "near_mined_b", "@ckpt/near_hn2.pt", "near_pool2")
     m = ["near_mined_a", "near_mined_b"]
     _train(g, "near_final", "near", ["near_train", "near_hard", *m, *m], final, [*f2, "--crop", 512],
-           "@ckpt/near_hn2.pt", "@ckpt/near_final.pt")
-    # Night and rain (the benchmark's first table: both experts blind at night, the near one losing the pad
-    # under drops on the lens): one gentle epoch on frames drawn around those conditions, beside the sets
-    # that need no intermediate checkpoint (the clear frames and the decoy hard negatives), so as not to forget.
-    w = ["--val-n", tune_n, "--lr", 0.001, "--warmup-iters", 50, "--threads", 2]
-    _train(g, "far_weather_tune", "far", ["far_train", "far_hard", "far_high", "far_weather", "far_weather"], weather,
-           [*w, "--crop", 384],
-           "@ckpt/far_final.pt", "@ckpt/far.pt")
-    _train(g, "near_weather_tune", "near", ["near_train", "near_hard", "near_weather", "near_weather"], weather,
-           [*w, "--crop", 512], "@ckpt/near_final.pt", "@ckpt/near.pt")
+           "@ckpt/near_hn2.pt", "@ckpt/near.pt")
     fit, held = z.calib
     g.add("calibrate", "calibrate", ["--weights-dir", "@ckpt", "--backend", "torch", "--write-to", "@weights", "--n-fit", fit,
                                      "--n-held", held, "--out", "@docs/results/calibration"],
