@@ -45,7 +45,8 @@ def excused(settings: Mapping) -> bool:
 
 
 def goal_lines(res: dict) -> list[str]:
-    lines = ["| scenario | dual success | mean error where it lands, m | decoy landings | goal |", "|---|---|---|---|---|"]
+    lines = ["| scenario | dual success | mean error where it lands, m | decoy landings | goal |",
+             "|---|---|---|---|---|"]
     for name, sc in res["scenarios"].items():
         d = sc["models"].get("dual")
         if not d or not d["n"]:
@@ -61,7 +62,8 @@ def goal_lines(res: dict) -> list[str]:
 
 def cause_lines(res: dict, models: list[str]) -> list[str]:
     keys = [*CAUSES, "unknown"]
-    lines = ["| model | failures | " + " | ".join(CAUSES.get(k, k) for k in keys) + " |", "|---" * (len(keys) + 2) + "|"]
+    lines = ["| model | failures | " + " | ".join(CAUSES.get(k, k) for k in keys) + " |",
+             "|---" * (len(keys) + 2) + "|"]
     for m in models:
         total = {k: 0 for k in keys}
         for sc in res["scenarios"].values():

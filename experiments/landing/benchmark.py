@@ -131,7 +131,8 @@ def open_run(a) -> dict:
     record = run_record(a)
     if path.exists():
         if not a.resume:
-            raise SystemExit(f"--out: {a.out} holds a benchmark run; pass --resume to continue it or choose another --out")
+            raise SystemExit(f"--out: {a.out} holds a benchmark run; pass --resume to continue it "
+                             "or choose another --out")
         old = json.loads(path.read_text())
         _unchanged(a, old, record)
         record["sessions"] = old.get("sessions", [])
