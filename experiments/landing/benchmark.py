@@ -115,13 +115,13 @@ def run_record(a) -> dict:
             "scenarios": {sc.name: sc.argv() for sc in a.plan}}
 
 
-def _unchanged(a, old: dict, record: dict) -> None:
-    """Refuse to go on with a run in OUT that was planned from another suite or plan."""
+def _unchanged(a, old: dict, record: dict, option: str = "--resume") -> None:
+    """Refuse (naming ``option``) to go on with a run in OUT that was planned from another suite or plan."""
     changed = ["the suite file"] if old.get("suite_sha256") != record["suite_sha256"] else []
     was, now = old.get("scenarios", {}), record["scenarios"]
     changed += [f"scenario {n}" for n in sorted(set(was) | set(now)) if was.get(n) != now.get(n)]
     if changed:
-        raise SystemExit(f"--resume: {a.out} was run with another suite or plan ({', '.join(changed)} changed: "
+        raise SystemExit(f"{option}: {a.out} was run with another suite or plan ({', '.join(changed)} changed: "
                          "its trials, models or settings); choose another --out")
 
 
@@ -151,7 +151,7 @@ def report_only(a) -> dict:
     if not path.is_file():
         raise SystemExit(f"--report-only: {path} not found: no benchmark run in {a.out}")
     record = json.loads(path.read_text())
-    _unchanged(a, record, run_record(a))
+    _unchanged(a, record, run_record(a), "--report-only")
     return write_outputs(a, record)
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -70,20 +70,20 @@ def random_weather(rng: np.random.Generator, kinds: tuple[str, ...] = DEFAULT_WE
     w = Weather(light=rng.uniform(0.8, 1.15), noise=rng.uniform(0.5, 4), exposure=rng.uniform(0.85, 1.2),
                 blur_px=rng.choice([0.0, rng.uniform(1.5, 4.0)], p=[0.7, 0.3]), shadow=rng.uniform(0.25, 0.55))
     if kind == "haze":
-        w = Weather(**{**asdict(w), "haze": rng.uniform(4, 14)})
+        w = replace(w, haze=rng.uniform(4, 14))
     elif kind == "dusk":
-        w = Weather(**{**asdict(w), "light": rng.uniform(0.45, 0.7), "tint": (1.08, 0.86, 0.7)})
+        w = replace(w, light=rng.uniform(0.45, 0.7), tint=(1.08, 0.86, 0.7))
     elif kind == "noise":
-        w = Weather(**{**asdict(w), "noise": rng.uniform(6, 12)})
+        w = replace(w, noise=rng.uniform(6, 12))
     elif kind == "night":
-        w = Weather(**{**asdict(w), "light": rng.uniform(0.08, 0.3),
-                       "tint": (rng.uniform(0.7, 0.95), rng.uniform(0.82, 0.98), rng.uniform(1.0, 1.25)),
-                       "noise": rng.uniform(6, 14), "exposure": rng.uniform(1.1, 1.8), "shadow": rng.uniform(0.05, 0.2),
-                       "pad_lights": int(rng.choice(NIGHT_LIGHTS))})
+        w = replace(w, light=rng.uniform(0.08, 0.3),
+                    tint=(rng.uniform(0.7, 0.95), rng.uniform(0.82, 0.98), rng.uniform(1.0, 1.25)),
+                    noise=rng.uniform(6, 14), exposure=rng.uniform(1.1, 1.8), shadow=rng.uniform(0.05, 0.2),
+                    pad_lights=int(rng.choice(NIGHT_LIGHTS)))
     elif kind == "rain":
-        w = Weather(**{**asdict(w), "light": rng.uniform(0.65, 0.95), "haze": rng.uniform(2, 9),
-                       "haze_rgb": (150, 155, 160), "noise": rng.uniform(2, 6), "contrast": rng.uniform(0.5, 0.85),
-                       "rain": int(rng.integers(40, 261)), "droplets": int(rng.integers(0, 9))})
+        w = replace(w, light=rng.uniform(0.65, 0.95), haze=rng.uniform(2, 9), haze_rgb=(150, 155, 160),
+                    noise=rng.uniform(2, 6), contrast=rng.uniform(0.5, 0.85), rain=int(rng.integers(40, 261)),
+                    droplets=int(rng.integers(0, 9)))
     return str(kind), w
 
 
