@@ -2,8 +2,8 @@
 
     python -m experiments.before_after --before runs/benchmark --after runs/fix [--model dual] [--out DIR]
 
-``--before`` and ``--after`` are benchmark output folders (``scenarios/<name>/trials.jsonl``, or a copy of
-their small files with the scenario folders at the top, as docs/results/benchmark/in_progress; the after run
+``--before`` and ``--after`` are benchmark output folders (``scenarios/<name>/trials.jsonl``, as
+docs/results/benchmark/in_progress too, or a copy with the scenario folders at the top; the after run
 is typically ``experiments.benchmark --scenarios ...`` of the same suite, so its trials are the before run's:
 same cities, starts and wind draws). For each scenario in both, the trials flown in both are paired by name:
 success counts, mean error by the paper's rule (a failure counts max(error, 10 m)), mean error where it
@@ -27,7 +27,7 @@ log = logging.getLogger("before_after")
 
 def scenarios_dir(run: Path) -> Path:
     """Where a run's scenario folders are: ``run/scenarios`` (a benchmark's --out), or ``run`` itself (a copy of
-    its small files, as docs/results/benchmark/in_progress)."""
+    its small files with the scenario folders at the top)."""
     return run / "scenarios" if (run / "scenarios").is_dir() else run
 
 

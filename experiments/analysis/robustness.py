@@ -21,6 +21,7 @@ errors (:func:`experiments.analysis.stats.wilcoxon_p`), by trial.
 """
 from __future__ import annotations
 
+import gzip
 import json
 import math
 from pathlib import Path
@@ -85,15 +86,20 @@ def scenario_numbers(rows: Iterable[dict], models: Sequence[str], baseline: str 
 
 def failure_cause(row: dict, scenario_dir: Path, settings: dict) -> str:
     """The cause (:data:`experiments.landing.diagnosis.CAUSES` key) of one failed trial, from its diagnosis file;
-    ``unknown`` when the trial has none (flown before the sim published its truth)."""
+    ``unknown`` when the trial has none (flown before the sim published its truth). The file may be gzipped
+    (``.json.gz``, as the run's copy in docs/results/benchmark/in_progress keeps them)."""
     from experiments.landing.diagnosis import cause
     from experiments.landing.trials import slug
 
     path = scenario_dir / "diagnosis" / f"{slug(row['model'])}_{row['trial']}.json"
-    if not path.exists():
+    if path.exists():
+        diagnosis = json.loads(path.read_text())
+    elif path.with_suffix(".json.gz").exists():
+        diagnosis = json.loads(gzip.decompress(path.with_suffix(".json.gz").read_bytes()))
+    else:
         return "unknown"
     latency = float(settings.get("camera_latency_ms", 0) or 0) > 0 or settings.get("clock") == "realtime"
-    return cause(row.get("outcome", ""), json.loads(path.read_text()), latency)
+    return cause(row.get("outcome", ""), diagnosis, latency)
 
 
 def add_causes(numbers: dict, rows: Iterable[dict], scenario_dir: Path, settings: dict) -> None:

@@ -2,6 +2,7 @@
 experiments.analysis.benchmark_report); tests/live/test_benchmark.py flies it."""
 from __future__ import annotations
 
+import gzip
 import json
 import time
 from pathlib import Path
@@ -112,6 +113,9 @@ def test_the_report_names_the_goal_and_what_breaks(tmp_path):
         robustness.add_causes(nums, rs, tmp_path / "scenarios" / name, settings)
         res["scenarios"][name] = {"settings": settings, "models": nums["models"]}
     assert res["scenarios"]["night"]["models"]["dual"]["failure_causes"] == {"detector": 1, "unknown": 1}
+    (diag / "dual_t002.json.gz").write_bytes(gzip.compress(json.dumps(  # a kept copy's file, gzipped
+        {"hit": 10, "wrong_pick": 50, "miss": 5, "out_of_view": 0}).encode()))
+    assert robustness.failure_cause(night[2], diag.parent, {"weather": "night"}) == "gate"
     benchmark_report.write(tmp_path, res, {"nominal": nominal, "night": night, "twin": twin})
     report = (tmp_path / "report.md").read_text()
     assert "| night | 50 % | 0.15 | 0 | NOT met |" in report
