@@ -306,7 +306,13 @@ def test_stack_runs_a_real_service_restarts_it_and_leaves_nothing_behind():
             assert "alive" in health.stdout
 
             changes: list[zenoh.SampleKind] = []
-            watch = client.liveliness().declare_subscriber(key, lambda sample: changes.append(sample.kind))
+            watch = client.liveliness().declare_subscriber(key, lambda sample: changes.append(sample.kind),
+                                                           history=True)
+            # the token's present state first: the router has the subscription, so it cannot miss the DELETE
+            deadline = time.monotonic() + TOKEN_WAIT_S
+            while not changes and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert changes == [zenoh.SampleKind.PUT], f"token history: {changes}"
             first_pid = stack.pids()[name]
             stack.kill(name)  # a crash: compose says unless-stopped, so it comes back
             assert stack.alive()[name] is False
@@ -314,7 +320,7 @@ def test_stack_runs_a_real_service_restarts_it_and_leaves_nothing_behind():
             while changes[-2:] != [zenoh.SampleKind.DELETE, zenoh.SampleKind.PUT] and time.monotonic() < deadline:
                 time.sleep(0.1)
             watch.undeclare()
-            assert changes == [zenoh.SampleKind.DELETE, zenoh.SampleKind.PUT], f"token changes after the kill: {changes}"
+            assert changes[1:] == [zenoh.SampleKind.DELETE, zenoh.SampleKind.PUT], f"token changes: {changes}"
             assert stack.pids()[name] != first_pid and stack.alive()[name]
         pgids = {pid for pid in stack.pids().values() if pid}
     assert stack.alive() == {"router": False, name: False}

@@ -197,7 +197,8 @@ def test_router_restart_the_recorder_reconnects_and_records_what_follows(tmp_pat
             stop_process(proc)
         stop_process(router)
     frames = [m.data for _, _, m in by_topic(out)[keys.frame]]
-    assert frames == before[keys.frame] + after[keys.frame]
+    seqs = [Frame.decode(f).seq for f in frames]  # what a failure names: which frames are missing
+    assert frames == before[keys.frame] + after[keys.frame], f"recorded {seqs}; recorder:\n{log.read_text()[-2000:]}"
 
 
 N_FUZZ = 3_000  # payloads per key (frames: N_FUZZ_FRAMES); the services' own fuzz sends 100,000

@@ -14,7 +14,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
+from onnx import numpy_helper
 
 from detector.backends import load_expert
 from experiments.training.export import export, validation_frames
@@ -55,5 +57,17 @@ def test_onnxruntime_gives_torchs_boxes_on_validation_frames(frames, expert, con
 def test_the_shipped_exported_file_is_what_export_writes(tmp_path, expert):
     out, diff = export(expert, ROOT / "weights" / f"{expert}.pt", tmp_path / f"{expert}.onnx")
     assert diff < 1e-3
-    assert out.read_bytes() == (ROOT / "weights" / f"{expert}.onnx").read_bytes(), \
-        f"weights/{expert}.onnx is stale: python -m experiments.export --expert {expert}"
+    stale = f"weights/{expert}.onnx is stale: python -m experiments.export --expert {expert}"
+    fresh, shipped = onnx.load(str(out)), onnx.load(str(ROOT / "weights" / f"{expert}.onnx"))
+    assert fresh.metadata_props == shipped.metadata_props, stale  # the source weights' sha256, calibration, ...
+    assert list(fresh.graph.node) == list(shipped.graph.node), stale
+    assert list(fresh.graph.input) == list(shipped.graph.input), stale
+    assert list(fresh.graph.output) == list(shipped.graph.output), stale
+    # BatchNorm folded on another CPU rounds a weight or bias an ulp apart: the same tensors, not the same bytes
+    # (a folded bias is a difference of larger terms: its rounding is relative to the tensor's scale)
+    got = {i.name: numpy_helper.to_array(i) for i in fresh.graph.initializer}
+    want = {i.name: numpy_helper.to_array(i) for i in shipped.graph.initializer}
+    assert got.keys() == want.keys(), stale
+    for name, w in want.items():
+        assert got[name].dtype == w.dtype and got[name].shape == w.shape, f"{stale} ({name})"
+        assert np.abs(got[name] - w).max(initial=0) <= 1e-6 * np.abs(w).max(initial=1), f"{stale} ({name})"

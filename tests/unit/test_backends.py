@@ -46,7 +46,9 @@ def test_numpy_decode_equals_the_torch_postprocess(conf, max_candidates):
         got = decode([o.numpy() for o in outs], reg_max=16, conf_threshold=conf, nms_iou=0.5,
                      max_candidates=max_candidates)
         assert got.dtype == np.float32 and got.shape == want.shape and len(want) > 0
-        assert np.abs(got - want).max() <= 1e-4  # same boxes, same order: float rounding only
+        # same boxes, same order: float rounding only (boxes of up to ~500 px whose float32 ulp is 3e-5 px; the
+        # CPU's kernels sum the DFL bins in an order of their own, which differs between CPUs)
+        assert np.abs(got - want).max() <= 5e-4
 
 
 def test_numpy_input_is_torchs_bit_for_bit():
