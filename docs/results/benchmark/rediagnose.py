@@ -1,0 +1,79 @@
+"""Fly again, for their diagnosis, the failed trials of a benchmark scenario whose diagnosis file was lost.
+
+The failed trials of sessions 8-12 lost their per-frame diagnosis (``diagnosis/*.json``, from which the
+report reads a failure's cause) with the worktree; their rows survived in in_progress/. Lock-step trials are
+deterministic, so flying one again at the run's pinned commit gives its row again, and its diagnosis. This
+script does that in a scratch folder, checks each new row against the recorded one (outcome, touchdown,
+error, frames, sim time, choices, reason) and copies the diagnosis file of every identical one into the
+scenario's ``diagnosis/``; a row that differs is reported and its file not copied.
+
+    cd /work/bench-run && python docs/results/benchmark/rediagnose.py runs/benchmark SCENARIO [--models LIST]
+
+Run it from the pinned worktree (``experiments.trials`` is the pinned commit's), with ``--parallel`` as the
+run's (2). Not a tool of the package: a record of how the published causes of those trials were obtained.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+log = logging.getLogger("rediagnose")
+SAME = ("outcome", "touchdown", "error_m", "frames", "sim_time_s", "selections", "reason")
+
+
+def slug(model: str) -> str:
+    return model.replace(":", "-").replace("=", "-")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=Path, help="the benchmark's --out folder")
+    p.add_argument("scenario", help="a scenario of the run")
+    p.add_argument("--models", default="", help="comma-separated models to fly again (default: every failed one)")
+    p.add_argument("--parallel", type=int, default=2, help="vehicles at once (default 2)")
+    a = p.parse_args()
+    sc = a.run / "scenarios" / a.scenario
+    if not (sc / "trials.jsonl").is_file():
+        p.error(f"{sc / 'trials.jsonl'}: no such file")
+    wanted = {m for m in a.models.split(",") if m}
+    rows = [json.loads(line) for line in (sc / "trials.jsonl").read_text().splitlines() if line.strip()]
+    todo = [r for r in rows if not r["success"] and (not wanted or r["model"] in wanted)
+            and not (sc / "diagnosis" / f"{slug(r['model'])}_{r['trial']}.json").exists()]
+    log.info("%s: %d failed trials without a diagnosis", a.scenario, len(todo))
+    if not todo:
+        return 0
+    keys = {(r["model"], r["trial"]) for r in todo}
+    tmp = a.run.parent / "rediagnose" / a.scenario
+    tmp.mkdir(parents=True, exist_ok=True)
+    for name in ("run.json", "starts.json"):
+        shutil.copy(sc / name, tmp / name)
+    if not (tmp / "trials.jsonl").exists():  # else a stopped run of this script: --resume goes on with it
+        kept = [r for r in rows if (r["model"], r["trial"]) not in keys]
+        (tmp / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in kept))
+    argv = json.loads((a.run / "run.json").read_text())["scenarios"][a.scenario]
+    subprocess.run([sys.executable, "-m", "experiments.trials", *argv, "--out", str(tmp),
+                    "--namespace", f"rediagnose/{a.scenario}", "--parallel", str(a.parallel), "--resume"], check=True)
+    again = {(r["model"], r["trial"]): r for r in map(json.loads, (tmp / "trials.jsonl").read_text().splitlines())}
+    (sc / "diagnosis").mkdir(exist_ok=True)
+    differing = 0
+    for r in todo:
+        new = again[(r["model"], r["trial"])]
+        diff = [f for f in SAME if new.get(f) != r.get(f)]
+        if diff:
+            differing += 1
+            log.warning("%s %s: DIFFERS in %s", r["model"], r["trial"], ", ".join(diff))
+            continue
+        shutil.copy(tmp / "diagnosis" / f"{slug(r['model'])}_{r['trial']}.json", sc / "diagnosis")
+        log.info("%s %s: identical row, diagnosis kept", r["model"], r["trial"])
+    log.info("%s: flown again %d, identical %d, differing %d", a.scenario, len(todo), len(todo) - differing, differing)
+    return 1 if differing else 0
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(main())
