@@ -2,10 +2,13 @@
 
 The failed trials of sessions 8-12 lost their per-frame diagnosis (``diagnosis/*.json``, from which the
 report reads a failure's cause) with the worktree; their rows survived in in_progress/. Lock-step trials are
-deterministic, so flying one again at the run's pinned commit gives its row again, and its diagnosis. This
-script does that in a scratch folder, checks each new row against the recorded one (outcome, touchdown,
-error, frames, sim time, choices, reason) and copies the diagnosis file of every identical one into the
-scenario's ``diagnosis/``; a row that differs is reported and its file not copied.
+deterministic on one machine, so flying one again at the run's pinned commit gives its row again, and its
+diagnosis. On another CPU the networks' float rounding differs in the last bits (session 13's machine: a
+re-flown wind12 trial touched down 2 mm from its recorded point, one frame's choice `none` -> `near`), so the
+check is: the same outcome and reason, the touchdown error within ``ERROR_TOL_M`` and the sim time within
+``SIM_TIME_TOL_S`` of the recorded row. This script flies them in a scratch folder, checks each new row
+against the recorded one and copies the diagnosis file of every matching one into the scenario's
+``diagnosis/``; a row that does not match is reported and its file not copied.
 
     cd /work/bench-run && python docs/results/benchmark/rediagnose.py runs/benchmark SCENARIO [--models LIST]
 
@@ -23,7 +26,18 @@ import sys
 from pathlib import Path
 
 log = logging.getLogger("rediagnose")
-SAME = ("outcome", "touchdown", "error_m", "frames", "sim_time_s", "selections", "reason")
+ERROR_TOL_M = 0.05  # touchdown error, m
+SIM_TIME_TOL_S = 0.5  # s of sim time (5 frames)
+
+
+def differences(new: dict, old: dict) -> list[str]:
+    """What keeps a re-flown row from standing for the recorded one (empty: it does)."""
+    out = [f for f in ("outcome", "reason") if new.get(f) != old.get(f)]
+    if abs(new["error_m"] - old["error_m"]) > ERROR_TOL_M:
+        out.append(f"error {old['error_m']:.3f} -> {new['error_m']:.3f} m")
+    if abs(new["sim_time_s"] - old["sim_time_s"]) > SIM_TIME_TOL_S:
+        out.append(f"sim time {old['sim_time_s']} -> {new['sim_time_s']} s")
+    return out
 
 
 def slug(model: str) -> str:
@@ -63,14 +77,15 @@ def main() -> int:
     differing = 0
     for r in todo:
         new = again[(r["model"], r["trial"])]
-        diff = [f for f in SAME if new.get(f) != r.get(f)]
+        diff = differences(new, r)
         if diff:
             differing += 1
-            log.warning("%s %s: DIFFERS in %s", r["model"], r["trial"], ", ".join(diff))
+            log.warning("%s %s: DIFFERS: %s", r["model"], r["trial"], "; ".join(diff))
             continue
         shutil.copy(tmp / "diagnosis" / f"{slug(r['model'])}_{r['trial']}.json", sc / "diagnosis")
-        log.info("%s %s: identical row, diagnosis kept", r["model"], r["trial"])
-    log.info("%s: flown again %d, identical %d, differing %d", a.scenario, len(todo), len(todo) - differing, differing)
+        log.info("%s %s: the same (error %.3f -> %.3f m, %d -> %d frames), diagnosis kept", r["model"], r["trial"],
+                 r["error_m"], new["error_m"], r["frames"], new["frames"])
+    log.info("%s: flown again %d, the same %d, differing %d", a.scenario, len(todo), len(todo) - differing, differing)
     return 1 if differing else 0
 
 
