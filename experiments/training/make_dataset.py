@@ -55,7 +55,7 @@ class Sample:
     meta: dict
 
 
-WEATHER_KINDS = ("clear", "haze", "dusk", "noise", "night", "rain")  # what a frame's conditions may be drawn as
+WEATHER_KINDS = ("clear", "haze", "dusk", "noise", "night", "rain", "glare")  # what a frame may be drawn as
 DEFAULT_WEATHERS = ("clear", "haze", "dusk", "noise")  # the shipped sets' mix, drawn 0.4 / 0.2 / 0.2 / 0.2
 DEFAULT_P = (0.4, 0.2, 0.2, 0.2)
 NIGHT_LIGHTS = (0, 8, 12, 16, 20, 24)  # lit perimeter lights a night frame's pad has (0: unlit), drawn uniformly
@@ -63,8 +63,9 @@ NIGHT_LIGHTS = (0, 8, 12, 16, 20, 24)  # lit perimeter lights a night frame's pa
 
 def random_weather(rng: np.random.Generator, kinds: tuple[str, ...] = DEFAULT_WEATHERS) -> tuple[str, Weather]:
     """Lighting, haze, noise, blur and exposure drawn for one frame, its kind from ``kinds`` (the default
-    mix at its own odds, any other list uniformly). Night and rain are drawn around, not at, the benchmark's
-    presets (world.camera.WEATHER_PRESETS): darker and brighter nights, lit and unlit pads, light and heavy rain."""
+    mix at its own odds, any other list uniformly). Night, rain and glare are drawn around, not at, the
+    benchmark's presets (world.camera.WEATHER_PRESETS): darker and brighter nights, lit and unlit pads, light
+    and heavy rain, weaker and stronger flare, shadow bands across the pad or none."""
     p = DEFAULT_P if tuple(kinds) == DEFAULT_WEATHERS else None
     kind = rng.choice(list(kinds), p=p)
     w = Weather(light=rng.uniform(0.8, 1.15), noise=rng.uniform(0.5, 4), exposure=rng.uniform(0.85, 1.2),
@@ -84,6 +85,10 @@ def random_weather(rng: np.random.Generator, kinds: tuple[str, ...] = DEFAULT_WE
         w = replace(w, light=rng.uniform(0.65, 0.95), haze=rng.uniform(2, 9), haze_rgb=(150, 155, 160),
                     noise=rng.uniform(2, 6), contrast=rng.uniform(0.5, 0.85), rain=int(rng.integers(40, 261)),
                     droplets=int(rng.integers(0, 9)))
+    elif kind == "glare":
+        w = replace(w, light=rng.uniform(0.95, 1.2), exposure=rng.uniform(1.0, 1.4), shadow=rng.uniform(0.45, 0.7),
+                    flare=rng.uniform(0.3, 1.0),
+                    pad_shadow=float(rng.choice([0.0, rng.uniform(0.3, 0.75)], p=[0.25, 0.75])))
     return str(kind), w
 
 

@@ -271,6 +271,21 @@ def test_night_and_rain_frames_are_darker_and_flatter_and_night_pads_may_be_lit(
     assert rain.rain > 0 and rain.contrast < 1 and wet.std() < clear.std()
 
 
+def test_glare_frames_have_flare_and_mostly_a_shadow_band_across_the_pad():
+    rng = np.random.default_rng(6)
+    glares = [random_weather(rng, ("glare",))[1] for _ in range(40)]
+    assert all(0.3 <= w.flare <= 1.0 and w.exposure >= 1.0 for w in glares)
+    banded = [w.pad_shadow > 0 for w in glares]
+    assert any(banded) and not all(banded)  # the band is one cue of a low sun, not always there
+    scene_src = SampleSource("near", SPLIT_SEEDS["val"] + 50_000, np.random.default_rng(0), CAM)
+    renderer = scene_src._scene()
+    pad = renderer.scene.pad
+    pose = (pad.x, pad.y, pad.z + 20.0, 0.0, 0.0, 0.3)
+    clear = renderer.render(pose, CLEAN, np.random.default_rng(1))
+    glare = renderer.render(pose, glares[0], np.random.default_rng(3))
+    assert (glare == 255).mean() > (clear == 255).mean() + 0.01  # over-exposed patches
+
+
 def test_weathers_option_is_checked_and_recorded(tmp_path, capsys):
     with pytest.raises(SystemExit):
         parse_args(["--regime", "far", "--n", "2", "--out", "x", "--weathers", "night,fog"])
