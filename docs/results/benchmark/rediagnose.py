@@ -44,6 +44,10 @@ def slug(model: str) -> str:
     return model.replace(":", "-").replace("=", "-")
 
 
+def _rows(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=Path, help="the benchmark's --out folder")
@@ -55,7 +59,7 @@ def main() -> int:
     if not (sc / "trials.jsonl").is_file():
         p.error(f"{sc / 'trials.jsonl'}: no such file")
     wanted = {m for m in a.models.split(",") if m}
-    rows = [json.loads(line) for line in (sc / "trials.jsonl").read_text().splitlines() if line.strip()]
+    rows = _rows(sc / "trials.jsonl")
     todo = [r for r in rows if not r["success"] and (not wanted or r["model"] in wanted)
             and not (sc / "diagnosis" / f"{slug(r['model'])}_{r['trial']}.json").exists()]
     log.info("%s: %d failed trials without a diagnosis", a.scenario, len(todo))
@@ -66,13 +70,16 @@ def main() -> int:
     tmp.mkdir(parents=True, exist_ok=True)
     for name in ("run.json", "starts.json"):
         shutil.copy(sc / name, tmp / name)
-    if not (tmp / "trials.jsonl").exists():  # else a stopped run of this script: --resume goes on with it
-        kept = [r for r in rows if (r["model"], r["trial"]) not in keys]
-        (tmp / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in kept))
+    # The recorded rows but those to fly again, plus those an earlier run of this script flew again already
+    # (their diagnosis is in the scratch folder): --resume then flies exactly the rest.
+    done = [r for r in _rows(tmp / "trials.jsonl") if (r["model"], r["trial"]) in keys
+            and (tmp / "diagnosis" / f"{slug(r['model'])}_{r['trial']}.json").exists()]
+    kept = [r for r in rows if (r["model"], r["trial"]) not in keys] + done
+    (tmp / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in kept))
     argv = json.loads((a.run / "run.json").read_text())["scenarios"][a.scenario]
     subprocess.run([sys.executable, "-m", "experiments.trials", *argv, "--out", str(tmp),
                     "--namespace", f"rediagnose/{a.scenario}", "--parallel", str(a.parallel), "--resume"], check=True)
-    again = {(r["model"], r["trial"]): r for r in map(json.loads, (tmp / "trials.jsonl").read_text().splitlines())}
+    again = {(r["model"], r["trial"]): r for r in _rows(tmp / "trials.jsonl")}
     (sc / "diagnosis").mkdir(exist_ok=True)
     differing = 0
     for r in todo:
