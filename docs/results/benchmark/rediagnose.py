@@ -54,6 +54,9 @@ def main() -> int:
     p.add_argument("scenario", help="a scenario of the run")
     p.add_argument("--models", default="", help="comma-separated models to fly again (default: every failed one)")
     p.add_argument("--parallel", type=int, default=2, help="vehicles at once (default 2)")
+    p.add_argument("--keep-diverged", action="store_true",
+                   help="also keep the diagnosis of a re-flown trial with the recorded outcome and reason whose error "
+                        "or sim time moved further (a failure's flight diverging in the last bits); logged by name")
     a = p.parse_args()
     sc = a.run / "scenarios" / a.scenario
     if not (sc / "trials.jsonl").is_file():
@@ -86,9 +89,12 @@ def main() -> int:
         new = again[(r["model"], r["trial"])]
         diff = differences(new, r)
         if diff:
-            differing += 1
-            log.warning("%s %s: DIFFERS: %s", r["model"], r["trial"], "; ".join(diff))
-            continue
+            diverged = a.keep_diverged and all(new.get(f) == r.get(f) for f in ("outcome", "reason"))
+            log.warning("%s %s: DIFFERS: %s%s", r["model"], r["trial"], "; ".join(diff),
+                        " (same outcome and reason: diagnosis kept, --keep-diverged)" if diverged else "")
+            if not diverged:
+                differing += 1
+                continue
         shutil.copy(tmp / "diagnosis" / f"{slug(r['model'])}_{r['trial']}.json", sc / "diagnosis")
         log.info("%s %s: the same (error %.3f -> %.3f m, %d -> %d frames), diagnosis kept", r["model"], r["trial"],
                  r["error_m"], new["error_m"], r["frames"], new["frames"])
