@@ -84,7 +84,7 @@ def main() -> int:
                     "--namespace", f"rediagnose/{a.scenario}", "--parallel", str(a.parallel), "--resume"], check=True)
     again = {(r["model"], r["trial"]): r for r in _rows(tmp / "trials.jsonl")}
     (sc / "diagnosis").mkdir(exist_ok=True)
-    differing = 0
+    differing = diverged_n = 0
     for r in todo:
         new = again[(r["model"], r["trial"])]
         diff = differences(new, r)
@@ -95,10 +95,12 @@ def main() -> int:
             if not diverged:
                 differing += 1
                 continue
+            diverged_n += 1
         shutil.copy(tmp / "diagnosis" / f"{slug(r['model'])}_{r['trial']}.json", sc / "diagnosis")
-        log.info("%s %s: the same (error %.3f -> %.3f m, %d -> %d frames), diagnosis kept", r["model"], r["trial"],
-                 r["error_m"], new["error_m"], r["frames"], new["frames"])
-    log.info("%s: flown again %d, the same %d, differing %d", a.scenario, len(todo), len(todo) - differing, differing)
+        log.info("%s %s: %s (error %.3f -> %.3f m, %d -> %d frames), diagnosis kept", r["model"], r["trial"],
+                 "diverged" if diff else "the same", r["error_m"], new["error_m"], r["frames"], new["frames"])
+    log.info("%s: flown again %d, the same %d, diverged and kept %d, differing %d", a.scenario, len(todo),
+             len(todo) - differing - diverged_n, diverged_n, differing)
     return 1 if differing else 0
 
 
