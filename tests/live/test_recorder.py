@@ -77,9 +77,18 @@ def loop_messages(keys: Keys, k: int, trial: str = "rec") -> list[tuple[str, obj
     return out
 
 
-def publish(client, keys: Keys, frames: range) -> dict[str, list[bytes]]:
-    """Publish the loop's messages for ``frames`` (a reset Event first); returns the payloads per key."""
+def publish(client, keys: Keys, frames: range, matched_within_s: float = 0.0) -> dict[str, list[bytes]]:
+    """Publish the loop's messages for ``frames`` (a reset Event first); returns the payloads per key.
+
+    ``matched_within_s`` > 0: first wait (at most that long) until every publisher sees a subscriber.
+    After a router restart the recorder's liveliness token can reach the router before its
+    subscribers do; a message put in between has nobody to go to (seen once under load)."""
     pubs = {key: client.declare_publisher(key, congestion_control=BLOCK) for key in message_types(keys)}
+    deadline = time.monotonic() + matched_within_s
+    while matched_within_s > 0 and not all(p.matching_status.matching for p in pubs.values()):
+        unmatched = sorted(k for k, p in pubs.items() if not p.matching_status.matching)
+        assert time.monotonic() < deadline, f"no subscriber on {unmatched}"
+        time.sleep(0.05)
     sent: dict[str, list[bytes]] = {}
 
     def put(key, msg):
@@ -188,7 +197,7 @@ def test_router_restart_the_recorder_reconnects_and_records_what_follows(tmp_pat
             deadline = time.monotonic() + 20
             while not any(r.ok is not None for r in s.liveliness().get(keys.alive("recorder"), timeout=1.0)):
                 assert time.monotonic() < deadline, f"recorder not back on the router:\n{log.read_text()[-2000:]}"
-            after = publish(s, keys, range(3, 6))
+            after = publish(s, keys, range(3, 6), matched_within_s=20.0)
         time.sleep(0.5)
         stop(proc, log)
         proc = None
