@@ -49,6 +49,7 @@ from common.argtypes import floats, join_negative_values, non_negative_int, posi
 from common.compose import build_specs, load_compose
 from common.mesh import HOST_A, MESH_PORT, ROUTER_B_CN, SERVICE_PORT
 from common.pki import make_mesh_pki
+from common.signals import stop_on_signals
 from common.supervisor import ProcessSpec, Supervisor
 
 log = logging.getLogger("bench.mesh")
@@ -251,11 +252,7 @@ def role_echo(target: str) -> None:
 
 
 def _wait_for_sigterm() -> None:
-    import threading
-
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals()
     stop.wait(ROLE_TIMEOUT_S)
 
 

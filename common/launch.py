@@ -46,9 +46,7 @@ import argparse
 import atexit
 import logging
 import os
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Iterable, Mapping, TextIO
 
@@ -58,6 +56,7 @@ from common.compose import (DEFAULT_ROUTER_PORT, PYTHONS, ROUTER_IMAGE, ComposeE
                             build_specs, command_argv, compose_env, find_router, is_router, load_compose,
                             rewrite_router_endpoint, router_config_file, router_ports)
 from common.keys import DEFAULT_NAMESPACE, validate_namespace
+from common.signals import stop_on_signals
 from common.supervisor import (BACKOFF_MAX_S, BACKOFF_S, GRACE_S, LOCALHOST, MAX_RESTARTS, POLICIES,  # noqa: F401
                                POLL_S, RESTART_WINDOW_S, RestartPolicy, Sink, Supervisor, describe_exit, free_port,
                                make_sink, port_in_use)
@@ -269,9 +268,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s launch %(levelname)s: %(message)s")
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         stack = Stack(args.compose, port=args.port, env=dict(args.env), only=args.only, namespace=args.namespace,
                       profile=args.profile)

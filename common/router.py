@@ -16,14 +16,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
-import threading
 from pathlib import Path, PurePosixPath
 
 import zenoh
 
 from common.argtypes import endpoints
 from common.session import open_session, setup_logging
+from common.signals import stop_on_signals
 
 log = logging.getLogger("router")
 
@@ -77,9 +76,7 @@ def router_config(listen: list[str], config_file: str | None = None) -> zenoh.Co
 
 
 def main(listen: list[str], config_file: str | None = None) -> None:
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals()
     with open_session(router_config(listen, config_file), max_wait_s=0) as session:
         log.info("router %s listening on %s", session.zid(), ", ".join(listen))
         stop.wait()

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import logging
 import re
-import signal
 import threading
 from collections import Counter
 from typing import Generic, TypeVar
 
 from common.messages import Message, MessageError
+from common.signals import stop_on_signals  # noqa: F401 (the shells import it from here)
 
 T = TypeVar("T")
 _DIGITS = re.compile(r"[-+]?\d[\d.e+-]*")
@@ -84,10 +84,3 @@ class Latest(Generic[T]):
 def payload_bytes(sample) -> bytes:
     return sample.payload.to_bytes()
 
-
-def stop_on_signals() -> threading.Event:
-    """An Event set by SIGINT or SIGTERM (call from the main thread)."""
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    return stop

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import threading
 import time
 from pathlib import Path
@@ -33,6 +32,7 @@ import zenoh
 from common.argtypes import namespace
 from common.keys import WORKERS_ALIVE, Keys
 from common.session import harness_login, make_config, open_session
+from common.signals import stop_on_signals
 
 log = logging.getLogger("worker")
 
@@ -167,9 +167,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     a = parse_args(argv)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     worker = Worker(a.log)
     try:
         with open_session(make_config("client", connect=[a.connect], **harness_login()), stop) as session:
