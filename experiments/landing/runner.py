@@ -77,8 +77,9 @@ class TrialResult:
 class _Recorder:
     """Collects one trial's messages from subscriber callbacks."""
 
-    def __init__(self, trial: str):
+    def __init__(self, trial: str, lockstep: bool = True):
         self.trial = trial
+        self.lockstep = lockstep  # the sim waits for the command of every frame it publishes
         self.done = threading.Event()
         self.lock = threading.Lock()
         self.last_state: VehicleState | None = None
@@ -168,12 +169,18 @@ class _Recorder:
         publisher, so under load the Event may overtake them (seen as a missing last frame, phase or choice
         in 3 of 30 rows). A sim Event is the sim's own last word (its seq is the step after the last frame),
         but fusion's Target of the last commanded frame may still be on its way (the controller answered
-        it, so fusion sent it): wait for it, or a choice goes uncounted (1 of 200 rows of bench.workers)."""
+        it, so fusion sent it): wait for it, or a choice goes uncounted (1 of 200 rows of bench.workers).
+        In lock-step the last frame (the Event's seq - 1), when the camera published it (its Truth, sent before
+        the frame, is in), was commanded, so its Target and command come: wait for both (the newest command's
+        Target alone missed one choice in 13 of 430 benchmark rows, when that command was late too)."""
         with self.lock:
             ev = self.result_event
             if ev is None:
                 return False
             if ev.source != "controller":
+                last = ev.seq - 1
+                if self.lockstep and ev.kind != "cmd_timeout" and last in self.truth:
+                    return self.last_cmd_seq >= last and self.last_target_seq >= last
                 return self.last_target_seq >= self.last_cmd_seq
             return ev.seq in self.by_seq and self.last_cmd_seq >= ev.seq and self.last_target_seq >= ev.seq
 
@@ -328,7 +335,7 @@ class LandingRunner:
         With ``record_frames`` (a directory), its frames are kept for a video;
         with ``record_mcap`` (a file), services.recorder records the trial's namespace there;
         ``prior`` (the mission's prior of the pad, for the prior gate) is sent before the reset."""
-        rec = _Recorder(req.trial)
+        rec = _Recorder(req.trial, lockstep=req.mode == "lockstep")
         self.rec = rec
         subs = []
         if record_frames is not None:

@@ -68,6 +68,37 @@ def test_a_sim_event_settles_once_the_last_commanded_frames_target_is_in():
     assert rec.settled() and rec.selections == {"near": 8, "none": 1}
 
 
+def test_in_lock_step_a_sim_event_waits_for_the_last_published_frames_command_and_target():
+    """The last frame (seq 8) was published (its Truth is in), so the sim waited for its command: when the
+    Event overtakes both its command and its Target, the trial waits for them instead of counting one choice
+    too few (13 of 430 benchmark rows, and four vehicles on one router against each alone)."""
+    from common.messages import Event, Target, Truth, VelocityCommand
+
+    def flown(lockstep: bool) -> _Recorder:
+        rec = _Recorder("u", lockstep=lockstep)
+        for k in range(9):
+            rec.on_truth(Truth(seq=k, trial="u"))
+        for k in range(8):
+            rec.on_target(Target(seq=k, trial="u", expert="near"))
+            rec.on_cmd(VelocityCommand(seq=k, trial="u", phase="descend"))
+        rec.on_event(Event(kind="touchdown", seq=9, trial="u", source="sim"))
+        return rec
+
+    rec = flown(lockstep=True)
+    assert rec.done.is_set() and not rec.settled()
+    rec.on_target(Target(seq=8, trial="u", expert="none"))
+    assert not rec.settled()  # its command too
+    rec.on_cmd(VelocityCommand(seq=8, trial="u", phase="final"))
+    assert rec.settled() and rec.selections == {"near": 8, "none": 1}
+    assert flown(lockstep=False).settled()  # real time: the sim waits for no command, nor does the harness
+    dropped = _Recorder("d")  # the last frame lost by the camera (frame_drop): no Truth, nothing to wait for
+    dropped.on_truth(Truth(seq=7, trial="d"))
+    dropped.on_target(Target(seq=7, trial="d"))
+    dropped.on_cmd(VelocityCommand(seq=7, trial="d"))
+    dropped.on_event(Event(kind="touchdown", seq=9, trial="d", source="sim"))
+    assert dropped.settled()
+
+
 def test_the_recorder_diagnoses_each_frame_against_the_sims_truth():
     from common.messages import Detections, Target, Truth
 
