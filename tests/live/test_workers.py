@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -29,6 +30,23 @@ def _wait_for(path: Path, text: str, timeout_s: float = 300.0) -> None:
     while text not in (path.read_text() if path.exists() else ""):
         assert time.monotonic() < deadline, f"{path}: no {text!r} within {timeout_s} s"
         time.sleep(0.2)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+    return state != "Z"  # a zombie has exited (its reaper is not the test)
+
+
+def _wait_gone(pids: list[int], log: Path, timeout_s: float = 40.0) -> None:
+    """The stack of a SIGKILLed worker gets the parent-death SIGTERM: all of it exits (a controller once hung
+    in its own signal handler and lived on)."""
+    deadline = time.monotonic() + timeout_s
+    while (left := [p for p in pids if _alive(p)]) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not left, f"alive {timeout_s:.0f} s after their worker's kill: pids {left}\n{log.read_text()[-2000:]}"
 
 
 def _rows(out: Path) -> list[dict]:
@@ -57,6 +75,9 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_the_rows_are_the_local_ones
                                            "--connect", endpoint, "--namespace", "wt/remote"]))
             chaos.join(5)
             assert procs["wk/a"].poll() is not None  # it died during the run
+            stack_a = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)\)", logs["wk/a"].read_text())]
+            assert len(stack_a) >= 6, logs["wk/a"].read_text()[-2000:]  # router, sim, experts, fusion, controller
+            _wait_gone(stack_a, logs["wk/a"])
         finally:
             for p in procs.values():
                 if p.poll() is None:
