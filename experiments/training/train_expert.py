@@ -5,7 +5,8 @@
 As the paper: SGD, batch 16, flips / random crops / rotation / colour jitter;
 plus a linear warm-up, a cosine learning-rate schedule, an EMA of the
 weights (what is saved and validated), a fixed seed, a checkpoint after every
-epoch (``--resume`` continues from it), a tqdm bar with the losses, and
+epoch and every ``--checkpoint-every-s`` inside one (``--resume`` continues
+from it as the uninterrupted run would), a tqdm bar with the losses, and
 COCO mAP on the validation set after each epoch.
 
 Frames (448x448) are resized to the expert's input (832 far, 512 near) with
@@ -21,6 +22,7 @@ import copy
 import json
 import logging
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -238,7 +240,7 @@ def train(args) -> dict:
     total = per_epoch * args.epochs
     warmup = min(args.warmup_iters, total // 3)
     ckpt_path = Path(str(args.out) + ".ckpt")
-    start_epoch, history, t_spent = 0, [], 0.0
+    start_epoch, history, t_spent, within = 0, [], 0.0, None
     if args.resume and ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False)
         model.load_state_dict(ck["model"])
@@ -246,15 +248,23 @@ def train(args) -> dict:
         ema.updates = ck["ema_updates"]
         opt.load_state_dict(ck["opt"])
         start_epoch, history, t_spent = ck["epoch"], ck["history"], ck.get("time_s", 0.0)
-        rng = np.random.default_rng([args.seed, start_epoch])
-        torch.manual_seed(args.seed + start_epoch)
-        log.info("resumed from %s at epoch %d", ckpt_path, start_epoch)
+        within = ck.get("within")  # saved inside an epoch: its order, position and random state
+        if within is not None:
+            rng.bit_generator.state = within["rng"]
+            torch.set_rng_state(within["torch_rng"])
+        else:
+            rng = np.random.default_rng([args.seed, start_epoch])
+            torch.manual_seed(args.seed + start_epoch)
+        log.info("resumed from %s at epoch %d%s", ckpt_path, start_epoch + (within is not None),
+                 f", step {within['iter']} of {per_epoch}" if within else "")
     aug = Augment(size, crop, rng)
     for epoch in range(start_epoch, args.epochs):
-        t0 = time.time()
+        t0, saved = time.time(), time.monotonic()
         model.train()
-        order = rng.permutation(len(images))
-        bar = tqdm(range(per_epoch), desc=f"{args.expert} epoch {epoch + 1}/{args.epochs}", unit="it")
+        order, first = (within["order"], within["iter"]) if within else (rng.permutation(len(images)), 0)
+        within = None
+        bar = tqdm(range(first, per_epoch), initial=first, total=per_epoch,
+                   desc=f"{args.expert} epoch {epoch + 1}/{args.epochs}", unit="it")
         for k in bar:
             it = epoch * per_epoch + k
             for g in opt.param_groups:
@@ -268,17 +278,33 @@ def train(args) -> dict:
             ema.update(model)
             bar.set_postfix(box=f"{parts['box']:.3f}", cls=f"{parts['cls']:.3f}", dfl=f"{parts['dfl']:.3f}",
                             lr=f"{opt.param_groups[0]['lr']:.4f}")
-        entry = {"epoch": epoch + 1, "loss": {k: float(v) for k, v in parts.items()}}
+            if 0 < args.checkpoint_every_s <= time.monotonic() - saved and k + 1 < per_epoch:
+                t_spent, t0, saved = t_spent + time.time() - t0, time.time(), time.monotonic()
+                _checkpoint(ckpt_path, model, ema, opt, epoch, history, t_spent,
+                            within={"iter": k + 1, "order": order, "rng": rng.bit_generator.state,
+                                    "torch_rng": torch.get_rng_state()})
+        entry = {"epoch": epoch + 1, "loss": {k: float(v) for k, v in parts.items()}}  # (first < per_epoch)
         if val and ((epoch + 1) % args.val_every == 0 or epoch + 1 == args.epochs):
             entry["val"] = validate(ema.ema, size, *val)
             log.info("epoch %d: val mAP50 %.3f mAP50-95 %.3f", epoch + 1, entry["val"]["map50"],
                      entry["val"]["map50_95"])
         t_spent += time.time() - t0
         history.append(entry)
-        torch.save({"model": model.state_dict(), "ema": ema.ema.state_dict(), "ema_updates": ema.updates,
-                    "opt": opt.state_dict(), "epoch": epoch + 1, "history": history, "time_s": t_spent}, ckpt_path)
+        _checkpoint(ckpt_path, model, ema, opt, epoch + 1, history, t_spent)
         _save(args, ema.ema, cfg, size, crop, history, t_spent, len(images))
     return {"history": history, "time_s": t_spent}
+
+
+def _checkpoint(path: Path, model, ema, opt, epoch: int, history: list, t_spent: float, within=None) -> None:
+    """Everything ``--resume`` needs, written whole or not at all (a kill mid-write keeps the last one).
+    ``within``: saved inside epoch ``epoch + 1`` (its next step, sample order and random state)."""
+    state = {"model": model.state_dict(), "ema": ema.ema.state_dict(), "ema_updates": ema.updates,
+             "opt": opt.state_dict(), "epoch": epoch, "history": history, "time_s": t_spent}
+    if within is not None:
+        state["within"] = within
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
 
 
 def lineage(path: Path, meta: dict) -> dict:
@@ -323,6 +349,9 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=positive_int("--threads"), default=2, help="torch threads")
     p.add_argument("--seed", type=non_negative_int("--seed"), default=0)
     p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
+    p.add_argument("--checkpoint-every-s", type=non_negative("--checkpoint-every-s"), default=300.0,
+                   help="also write OUT.ckpt inside an epoch this often, s of wall time (0: at epoch ends only); "
+                        "a killed run resumed from it trains on as the uninterrupted one would")
     p.add_argument("--init", type=Path, default=None, metavar="WEIGHTS",
                    help="start from these weights instead of random ones (fine-tuning; same architecture)")
     a = p.parse_args(argv)

@@ -54,3 +54,32 @@ def test_fine_tuning_records_what_it_started_from(data):
     parent = load_weights(root / "a.pt")[3]
     assert meta["init"]["weights"] == str(root / "a.pt")
     assert meta["init"]["epochs"] == parent["epochs"] and meta["init"]["command"] == parent["command"]
+
+
+def test_a_run_killed_inside_an_epoch_resumes_to_the_uninterrupted_weights(data, monkeypatch):
+    """12 images, batch 4: 3 steps per epoch. The killed run saves after every step and dies in epoch 2's
+    second step; resumed, it ends with the weights of a run that was never killed (same order, same draws)."""
+    from experiments.training import train_expert as te
+
+    root, pads, hard = data
+    train(_args(root, pads, hard, "whole.pt", "--epochs", "2"))
+    real, calls = te.make_batch, []
+
+    def dies_on_the_fifth_step(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 5:
+            raise KeyboardInterrupt  # as a kill would, after the save of step 4
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(te, "make_batch", dies_on_the_fifth_step)
+    with pytest.raises(KeyboardInterrupt):
+        train(_args(root, pads, hard, "killed.pt", "--epochs", "2", "--checkpoint-every-s", "1e-9"))
+    ck = torch.load(root / "killed.pt.ckpt", weights_only=False)
+    assert ck["epoch"] == 1 and ck["within"]["iter"] == 1 and len(ck["history"]) == 1
+    assert not (root / "killed.pt.ckpt.tmp").exists()
+    monkeypatch.setattr(te, "make_batch", real)
+    resumed = train(_args(root, pads, hard, "killed.pt", "--epochs", "2", "--resume"))
+    assert [h["epoch"] for h in resumed["history"]] == [1, 2]
+    want, got = load_weights(root / "whole.pt")[0].state_dict(), load_weights(root / "killed.pt")[0].state_dict()
+    assert want.keys() == got.keys()
+    assert all(torch.equal(want[k], got[k]) for k in want), "the resumed run trained otherwise"
