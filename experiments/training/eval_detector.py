@@ -28,7 +28,8 @@ from tqdm import tqdm
 
 from common.argtypes import non_negative_int, positive_int
 from experiments.training.coco import coco_map, iou
-from experiments.training.make_dataset import DEFAULT_WEATHERS, SPLIT_SEEDS, WEATHER_KINDS, SampleSource, weather_kinds
+from experiments.training.make_dataset import (DEFAULT_WEATHERS, MAX_OCCLUSION, SPLIT_SEEDS, WEATHER_KINDS,
+                                               SampleSource, occlusion_range, weather_kinds)
 
 log = logging.getLogger("eval_detector")
 
@@ -37,18 +38,20 @@ BANDS = {"0-10": (3.0, 10.0), "10-30": (10.0, 30.0), "30-60": (30.0, 60.0), "60-
 IOU_MATCH = 0.5
 
 
-def render_test_set(seed: int, n_per_band: int, n_negative: int, weathers=DEFAULT_WEATHERS) -> list[dict]:
+def render_test_set(seed: int, n_per_band: int, n_negative: int, weathers=DEFAULT_WEATHERS,
+                    occlusion=None) -> list[dict]:
     """Frames with their boxes and bands, drawn from scene seeds ``seed...`` in the conditions ``weathers``
-    (:func:`experiments.training.make_dataset.random_weather`)."""
+    (:func:`experiments.training.make_dataset.random_weather`), the pads partly covered by ``occlusion``
+    (lo, hi share; None: uncovered)."""
     items = []
     for b, (name, rng_m) in enumerate(BANDS.items()):
         src = SampleSource("test", seed + 1000 * b, np.random.default_rng([seed, b]), altitude_m=rng_m,
-                           weathers=weathers)
+                           weathers=weathers, occlusion=occlusion)
         for _ in range(n_per_band):
             s = src.draw(negative=False)
             items.append({"image": s.image, "gt": [s.box], "band": name, "meta": s.meta})
     src = SampleSource("test", seed + 9000, np.random.default_rng([seed, 99]), altitude_m=(3.0, 130.0),
-                       weathers=weathers)
+                       weathers=weathers, occlusion=occlusion)
     for _ in range(n_negative):
         s = src.draw(negative=True)
         items.append({"image": s.image, "gt": [], "band": "negative", "meta": s.meta})
@@ -137,6 +140,8 @@ def parse_args(argv=None):
     p.add_argument("--conf", type=float, default=0.5, help="operating confidence threshold (the services' default)")
     p.add_argument("--weathers", default=",".join(DEFAULT_WEATHERS), metavar="LIST",
                    help=f"conditions of the test frames, of {', '.join(WEATHER_KINDS)} (default: the training mix)")
+    p.add_argument("--occlusion", type=occlusion_range("--occlusion"), default=None, metavar="LO,HI",
+                   help=f"share of each test city's pad covered, 0..{MAX_OCCLUSION} (default: none)")
     a = p.parse_args(argv)
     try:
         a.weathers = weather_kinds(a.weathers)
@@ -151,11 +156,13 @@ def parse_args(argv=None):
 
 def main(a=None) -> dict:
     a = a if isinstance(a, argparse.Namespace) else parse_args(a)
-    items = render_test_set(a.test_seed, a.n_per_band, a.n_negative, a.weathers)
+    items = render_test_set(a.test_seed, a.n_per_band, a.n_negative, a.weathers, a.occlusion)
     metrics, curve = evaluate(a.expert, a.weights, items, a.conf)
     metrics["test_seed"] = a.test_seed
     if a.weathers != DEFAULT_WEATHERS:
         metrics["weathers"] = list(a.weathers)
+    if a.occlusion:
+        metrics["occlusion"] = list(a.occlusion)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     if curve:

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from common.argtypes import interval, non_negative_int, positive_int, unit_interval
 from world.camera import CameraModel, Renderer, Weather, pad_box
-from world.scene import make_scene
+from world.scene import SceneConfig, make_scene
 
 log = logging.getLogger("make_dataset")
 
@@ -45,6 +45,7 @@ SPLIT_SEEDS = {"train": 100_000, "val": 200_000, "test": 300_000}  # first scene
 NEGATIVE_FRACTION = 0.25  # share of pad-free frames (decoys and clutter only)
 DECOY_SHARE = 0.6  # share of pad-free frames aimed at a decoy roof (the rest: clutter away from the pad)
 IMAGES_PER_SCENE = 12
+MAX_OCCLUSION = 0.5  # the scene's bound on the covered share of the pad (world.scene.SceneConfig.occlusion)
 MIN_VISIBLE = 0.3  # a pad cut by the frame edge is labelled if this much of its box is inside
 
 
@@ -101,25 +102,42 @@ def weather_kinds(text: str) -> tuple[str, ...]:
     return kinds
 
 
+def occlusion_range(name: str):
+    """A parser of ``LO,HI``: the range of the pad's covered share, within 0..MAX_OCCLUSION."""
+    pair = interval(name)
+
+    def parse(text: str) -> list[float]:
+        lo, hi = pair(text)
+        if lo < 0 or hi > MAX_OCCLUSION:
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is outside 0..{MAX_OCCLUSION}")
+        return [lo, hi]
+    return parse
+
+
 class SampleSource:
     """Draws frames of one regime from a stream of scene seeds."""
 
     def __init__(self, regime: str, first_seed: int, rng: np.random.Generator, cam: CameraModel = CameraModel(),
                  altitude_m: tuple[float, float] | None = None, negative_fraction: float = NEGATIVE_FRACTION,
-                 decoy_share: float = DECOY_SHARE, weathers: tuple[str, ...] = DEFAULT_WEATHERS):
+                 decoy_share: float = DECOY_SHARE, weathers: tuple[str, ...] = DEFAULT_WEATHERS,
+                 occlusion: tuple[float, float] | None = None):
         if regime not in REGIMES and altitude_m is None:
             raise ValueError(f"unknown regime {regime!r}; expected one of {tuple(REGIMES)}")
         self.regime, self.rng, self.cam = regime, rng, cam
         self.altitude_m = altitude_m or REGIMES[regime]
         self.negative_fraction, self.decoy_share, self.weathers = negative_fraction, decoy_share, tuple(weathers)
-        self.seed, self.used = first_seed - 1, IMAGES_PER_SCENE
+        self.occlusion = occlusion  # share of the pad covered, drawn per city from this range (None: uncovered)
+        self.seed, self.used, self.share = first_seed - 1, IMAGES_PER_SCENE, 0.0
         self.renderer = None
 
     def _scene(self):
         if self.used >= IMAGES_PER_SCENE:
             self.seed += 1
             pad_xy = tuple(self.rng.uniform(-150, 150, 2))
-            self.renderer = Renderer(make_scene(self.seed, pad_xy), self.cam, noise_seed=self.seed)
+            # drawn only when asked: without it every other set's frames stay what they were, bit for bit
+            self.share = float(self.rng.uniform(*self.occlusion)) if self.occlusion else 0.0
+            cfg = SceneConfig(occlusion=self.share) if self.occlusion else None
+            self.renderer = Renderer(make_scene(self.seed, pad_xy, cfg), self.cam, noise_seed=self.seed)
             self.used = 0
         self.used += 1
         return self.renderer
@@ -142,6 +160,8 @@ class SampleSource:
                 "pose": [round(float(p), 4) for p in pose], "pad_style": r.scene.pad.style,
                 "box_px": None if box is None else [round(float(b), 2) for b in box],
                 "decoy_boxes_px": [[round(float(b), 2) for b in d] for d in decoy_boxes(r.scene, pose, self.cam)]}
+        if self.occlusion:
+            meta["occlusion"] = round(self.share, 4)
         return Sample(img, box, meta)
 
     def _pose(self, scene, lo, hi, negative):
@@ -211,18 +231,20 @@ def split_range(split: str) -> tuple[int, int]:
 
 def write_dataset(regime: str, n: int, out: Path, split: str = "train", seed: int = 0, first_scene_seed: int | None = None,
                   altitude_m: tuple[float, float] | None = None, negative_fraction: float = NEGATIVE_FRACTION,
-                  decoy_share: float = DECOY_SHARE, weathers: tuple[str, ...] = DEFAULT_WEATHERS) -> Path:
+                  decoy_share: float = DECOY_SHARE, weathers: tuple[str, ...] = DEFAULT_WEATHERS,
+                  occlusion: tuple[float, float] | None = None) -> Path:
     """Render ``n`` frames of ``regime`` into ``out`` (YOLO layout); returns ``out``.
 
     ``altitude_m`` overrides the regime's height range (m above the pad);
     ``negative_fraction`` and ``decoy_share`` set how many frames are
     pad-free and how many of those look at a decoy (1 and 1: a hard-negative set);
-    ``weathers`` the kinds of conditions drawn (:func:`random_weather`).
+    ``weathers`` the kinds of conditions drawn (:func:`random_weather`);
+    ``occlusion`` (lo, hi): the share of each city's pad covered by parked vehicles or equipment.
     """
     cam = CameraModel()
     first = SPLIT_SEEDS[split] + (0 if regime == "far" else 50_000) if first_scene_seed is None else first_scene_seed
     src = SampleSource(regime, first, np.random.default_rng([seed, first]), cam, altitude_m, negative_fraction,
-                       decoy_share, weathers)
+                       decoy_share, weathers, occlusion)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
     with open(out / "manifest.jsonl", "w") as manifest:
@@ -237,7 +259,8 @@ def write_dataset(regime: str, n: int, out: Path, split: str = "train", seed: in
         f"path: {out.resolve()}\n{split}: images\nnames:\n  0: helipad\nnc: 1\n"
         f"frame_size: [{cam.width}, {cam.height}]\nregime: {regime}\naltitude_m: {list(src.altitude_m)}\n"
         f"negative_fraction: {negative_fraction}\ndecoy_share: {decoy_share}\n"
-        + ("" if tuple(weathers) == DEFAULT_WEATHERS else f"weathers: [{', '.join(weathers)}]\n"))
+        + ("" if tuple(weathers) == DEFAULT_WEATHERS else f"weathers: [{', '.join(weathers)}]\n")
+        + ("" if not occlusion else f"occlusion: [{occlusion[0]}, {occlusion[1]}]\n"))
     log.info("wrote %d images to %s (scene seeds %d..%d)", n, out, first, src.seed)
     return out
 
@@ -260,6 +283,9 @@ def parse_args(argv=None):
     p.add_argument("--weathers", default=",".join(DEFAULT_WEATHERS), metavar="LIST",
                    help=f"kinds of conditions drawn per frame, comma-separated, of {', '.join(WEATHER_KINDS)} "
                         "(default clear,haze,dusk,noise at 0.4/0.2/0.2/0.2; any other list uniformly)")
+    p.add_argument("--occlusion", type=occlusion_range("--occlusion"), default=None, metavar="LO,HI",
+                   help=f"share of the pad covered by parked vehicles or equipment, drawn per city, 0..{MAX_OCCLUSION} "
+                        "(default: none)")
     a = p.parse_args(argv)
     try:
         a.weathers = weather_kinds(a.weathers)
@@ -276,7 +302,7 @@ def parse_args(argv=None):
 def main(argv=None) -> None:
     a = parse_args(argv)
     write_dataset(a.regime, a.n, a.out, a.split, a.seed, a.first_scene_seed, a.altitude_m, a.negative_fraction,
-                  a.decoy_share, a.weathers)
+                  a.decoy_share, a.weathers, a.occlusion)
 
 
 if __name__ == "__main__":

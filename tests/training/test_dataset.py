@@ -295,3 +295,27 @@ def test_weathers_option_is_checked_and_recorded(tmp_path, capsys):
     out = write_dataset("near", 3, tmp_path / "d", split="val", weathers=("night",))
     assert "weathers: [night]" in (out / "data.yaml").read_text()
     assert {m["weather"] for m in read_manifest(out)} == {"night"}
+
+
+def test_occlusion_option_covers_each_citys_pad_and_is_checked_and_recorded(tmp_path, capsys):
+    for bad in ("0.2,0.7", "-0.1,0.2", "0.3,0.2"):
+        with pytest.raises(SystemExit):
+            parse_args(["--regime", "near", "--n", "2", "--out", "x", "--occlusion", bad])
+        assert "--occlusion" in capsys.readouterr().err
+    assert parse_args(["--regime", "near", "--n", "2", "--out", "x", "--occlusion", "0.1,0.3"]).occlusion == [0.1, 0.3]
+    first = SPLIT_SEEDS["val"] + 50_000
+    covered = SampleSource("near", first, np.random.default_rng(0), CAM, occlusion=(0.2, 0.3))._scene()
+    plain = SampleSource("near", first, np.random.default_rng(0), CAM)._scene()
+    pad = plain.scene.pad
+    assert covered.scene.pad.x == pad.x and covered.scene.occluders and not plain.scene.occluders
+    pose = (pad.x, pad.y, pad.z + 15.0, 0.0, 0.0, 0.3)
+    u, v, w, h = pad_box(pad, pose, CAM, 0.3)
+    inside = (slice(int(v - h / 2), int(v + h / 2)), slice(int(u - w / 2), int(u + w / 2)))
+    a = covered.render(pose, CLEAN, np.random.default_rng(1)).astype(int)[inside]
+    b = plain.render(pose, CLEAN, np.random.default_rng(1)).astype(int)[inside]
+    changed = (np.abs(a - b).sum(-1) > 30).mean()
+    assert 0.05 < changed < 0.6, f"{changed:.2f} of the pad's box changed"
+    out = write_dataset("near", 3, tmp_path / "occ", split="val", occlusion=(0.2, 0.3))
+    assert "occlusion: [0.2, 0.3]" in (out / "data.yaml").read_text()
+    assert all(0.2 <= m["occlusion"] <= 0.3 for m in read_manifest(out))
+    assert "occlusion" not in read_manifest(write_dataset("near", 2, tmp_path / "plain", split="val"))[0]
