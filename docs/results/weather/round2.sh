@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# The experts' second night/rain/glare round (docs/model_card_preamble.md, "round 2"), as one resumable script:
+# The experts' second night/rain/glare round, with partly covered pads (docs/model_card_preamble.md, "round 2"), as one resumable script:
 #   bash docs/results/weather/round2.sh            # from the repository root; logs to runs/weather_round2/log.txt
 # Each step is skipped when its output is complete (a .done file beside it); a killed training step goes on from
 # its own checkpoint (--resume). Round 1's files (session 12) were lost with that session's machine, so the chain
 # starts again from the shipped weights:
 #   near: one weather epoch (night, rain, glare) -> mine both pools with it -> one epoch with the mined frames
 #         (round 1's near expert fired on 12 of 100 decoy roofs: its epoch lacked the mined negatives);
-#   far:  one weather epoch (round 1 met the criterion for far), glare added.
+#   far:  one weather epoch (round 1 met the criterion for far), glare added;
+#   both: pads partly covered by parked vehicles and equipment (make_dataset --occlusion) in every epoch.
 # Then every candidate and the shipped files on the same test frames (clear mix and each weather), and
 # compare.py prints the criterion set before round 1: in-regime mAP50 on the clear test set within 0.02 of the
 # shipped file, decoy false positives at most 2 per 100. Nothing here touches weights/.
@@ -60,17 +61,21 @@ dataset near_weather --regime near --n 1500 --first-scene-seed 173000 --weathers
 dataset near_glare   --regime near --n 750 --first-scene-seed 175000 --weathers glare
 dataset far_weather  --regime far --n 1500 --first-scene-seed 125000 --weathers night,rain
 dataset far_glare    --regime far --n 750 --first-scene-seed 127000 --weathers glare
+# pads partly covered by parked vehicles and equipment (the benchmark's occlusion: 1 of 10 landed, every failure a
+# detector miss), around its 10-30 % share
+dataset near_occluded --regime near --n 750 --first-scene-seed 176000 --occlusion 0.05,0.4
+dataset far_occluded  --regime far --n 750 --first-scene-seed 128000 --occlusion 0.05,0.4
 
 W=(--val-n 100 --lr 0.001 --warmup-iters 50 --threads 2 --epochs 1)
 train ckpt/near_w1.pt --expert near --data data/near_train data/near_hard data/near_weather data/near_weather \
-  data/near_glare --val data/near_val "${W[@]}" --crop 512 --init weights/near.pt
+  data/near_glare data/near_occluded --val data/near_val "${W[@]}" --crop 512 --init weights/near.pt
 mine near_w1_mined_a data/near_pool
 mine near_w1_mined_b data/near_pool2
 M=(data/near_w1_mined_a data/near_w1_mined_b)
 train ckpt/near_w2.pt --expert near --data data/near_train data/near_hard "${M[@]}" "${M[@]}" data/near_weather \
-  data/near_glare --val data/near_val "${W[@]}" --crop 512 --init ckpt/near_w1.pt
+  data/near_glare data/near_occluded --val data/near_val "${W[@]}" --crop 512 --init ckpt/near_w1.pt
 train ckpt/far_w2.pt --expert far --data data/far_train data/far_hard data/far_high data/far_weather \
-  data/far_weather data/far_glare --val data/far_val "${W[@]}" --crop 384 --init weights/far.pt
+  data/far_weather data/far_glare data/far_occluded --val data/far_val "${W[@]}" --crop 384 --init weights/far.pt
 
 # the same test frames for the shipped files and the candidates
 evaluate() {  # evaluate EXPERT WEIGHTS TAG
@@ -81,6 +86,8 @@ evaluate() {  # evaluate EXPERT WEIGHTS TAG
     step "eval $tag $weather" "$OUT/$tag/$weather" "$PY" -m experiments.eval_detector --expert "$e" --weights "$w" \
       --out "$OUT/$tag/$weather" --n-per-band 20 --n-negative 20 --weathers "$weather"
   done
+  step "eval $tag occluded" "$OUT/$tag/occluded" "$PY" -m experiments.eval_detector --expert "$e" --weights "$w" \
+    --out "$OUT/$tag/occluded" --n-per-band 20 --n-negative 20 --occlusion 0.1,0.3
 }
 evaluate near weights/near.pt near_shipped
 evaluate near ckpt/near_w1.pt near_w1
