@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The experts' second night/rain/glare round, with partly covered pads (docs/model_card_preamble.md, "round 2"), as one resumable script:
 #   bash docs/results/weather/round2.sh            # from the repository root; logs to runs/weather_round2/log.txt
+#   bash docs/results/weather/round2.sh sets       # only the datasets (rendering: about 1 core for 15-30 min)
 # Each step is skipped when its output is complete (a .done file beside it); a killed training step goes on from
 # its own checkpoint (--resume). Round 1's files (session 12) were lost with that session's machine, so the chain
 # starts again from the shipped weights:
@@ -65,6 +66,8 @@ dataset far_glare    --regime far --n 750 --first-scene-seed 127000 --weathers g
 # detector miss), around its 10-30 % share
 dataset near_occluded --regime near --n 750 --first-scene-seed 176000 --occlusion 0.05,0.4
 dataset far_occluded  --regime far --n 750 --first-scene-seed 128000 --occlusion 0.05,0.4
+
+[ "${1:-}" = sets ] && { echo "$(date -u +%FT%TZ) sets done" | tee -a "$LOG"; exit 0; }
 
 W=(--val-n 100 --lr 0.001 --warmup-iters 50 --threads 2 --epochs 1)
 train ckpt/near_w1.pt --expert near --data data/near_train data/near_hard data/near_weather data/near_weather \
