@@ -17,6 +17,7 @@ from collections import defaultdict  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+import zenoh  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from common.launch import free_port  # noqa: E402
@@ -205,7 +206,9 @@ def test_the_bridge_survives_fuzz_on_every_key_it_reads_and_still_answers(bridge
              (KEYS.cmd, Mutator(VelocityCommand, command_bases(), command_faults))]
     bad = 0
     for key, mut in kinds:
-        pub = client.declare_publisher(key)
+        # BLOCK, once matched: with the default (DROP) a busy machine lost 25 of 6,000 payloads before the bridge
+        pub = client.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        assert _wait(lambda: pub.matching_status.matching, 20), f"no bridge subscriber on {key}"
         payloads = mut.payloads(n, draws)
         msgs = [decodes(mut.cls, p) for p in payloads]
         bad += sum(m is None or (mut.cls is VelocityCommand and not command_is_sane(m)) for m in msgs)
