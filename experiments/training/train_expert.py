@@ -283,7 +283,8 @@ def train(args) -> dict:
                 _checkpoint(ckpt_path, model, ema, opt, epoch, history, t_spent,
                             within={"iter": k + 1, "order": order, "rng": rng.bit_generator.state,
                                     "torch_rng": torch.get_rng_state()})
-        entry = {"epoch": epoch + 1, "loss": {k: float(v) for k, v in parts.items()}}  # (first < per_epoch)
+        # parts is the epoch's last step: a mid-epoch checkpoint is only taken before that step, so it always runs
+        entry = {"epoch": epoch + 1, "loss": {k: float(v) for k, v in parts.items()}}
         if val and ((epoch + 1) % args.val_every == 0 or epoch + 1 == args.epochs):
             entry["val"] = validate(ema.ema, size, *val)
             log.info("epoch %d: val mAP50 %.3f mAP50-95 %.3f", epoch + 1, entry["val"]["map50"],

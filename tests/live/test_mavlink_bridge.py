@@ -107,7 +107,8 @@ def bridge(router, client, tmp_path, request):
 def test_landing_targets_heartbeats_state_and_a_link_that_comes_and_goes(bridge, client):
     ap, proc, log = bridge
     states, events = [], []
-    subs = [client.declare_subscriber(KEYS.mavlink_state, lambda s: states.append(VehicleState.decode(s.payload.to_bytes()))),
+    subs = [client.declare_subscriber(KEYS.mavlink_state,
+                                      lambda s: states.append(VehicleState.decode(s.payload.to_bytes()))),
             client.declare_subscriber(KEYS.mavlink_event, lambda s: events.append(Event.decode(s.payload.to_bytes())))]
     pub = client.declare_publisher(KEYS.target)
     try:
@@ -195,7 +196,8 @@ def test_allow_arm_asks_once_for_offboard_mode_and_arming(bridge):
 @pytest.mark.bridge_args("--offboard")
 def test_the_bridge_survives_fuzz_on_every_key_it_reads_and_still_answers(bridge, client):
     """Random and mutated Targets, states and commands (tests/test_fuzz_services.py's mutators): dropped and
-    counted as decoding (and the bridge's limit on commands) predicts; no crash; nothing it could not decode reaches the autopilot; a good Target still does."""
+    counted as decoding (and the bridge's limit on commands) predicts; no crash; nothing it could not decode
+    reaches the autopilot; a good Target still does."""
     from tests.live.test_fuzz_services import (Draws, Mutator, command_bases, command_faults, decodes, state_bases,
                                           state_faults, target_bases, target_faults)
 
