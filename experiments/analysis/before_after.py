@@ -3,7 +3,7 @@
     python -m experiments.before_after --before runs/benchmark --after runs/fix [--model dual] [--out DIR]
 
 ``--before`` and ``--after`` are benchmark output folders (``scenarios/<name>/trials.jsonl``, as
-docs/results/benchmark/in_progress too, or a copy with the scenario folders at the top; the after run
+docs/results/benchmark too, or a copy with the scenario folders at the top; the after run
 is typically ``experiments.benchmark --scenarios ...`` of the same suite, so its trials are the before run's:
 same cities, starts and wind draws). For each scenario in both, the trials flown in both are paired by name:
 success counts, mean error by the paper's rule (a failure counts max(error, 10 m)), mean error where it

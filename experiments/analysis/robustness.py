@@ -87,7 +87,7 @@ def scenario_numbers(rows: Iterable[dict], models: Sequence[str], baseline: str 
 def failure_cause(row: dict, scenario_dir: Path, settings: dict) -> str:
     """The cause (:data:`experiments.landing.diagnosis.CAUSES` key) of one failed trial, from its diagnosis file;
     ``unknown`` when the trial has none (flown before the sim published its truth). The file may be gzipped
-    (``.json.gz``, as the run's copy in docs/results/benchmark/in_progress keeps them)."""
+    (``.json.gz``, as docs/results/benchmark/scenarios keeps them)."""
     from experiments.landing.diagnosis import cause
     from experiments.landing.trials import slug
 

@@ -1,14 +1,14 @@
 """Fly again, for their diagnosis, the failed trials of a benchmark scenario whose diagnosis file was lost.
 
-The failed trials of sessions 8-12 lost their per-frame diagnosis (``diagnosis/*.json``, from which the
-report reads a failure's cause) with the worktree; their rows survived in in_progress/. Lock-step trials are
-deterministic on one machine, so flying one again at the run's pinned commit gives its row again, and its
-diagnosis. On another CPU the networks' float rounding differs in the last bits (session 13's machine: a
-re-flown wind12 trial touched down 2 mm from its recorded point, one frame's choice `none` -> `near`), so the
-check is: the same outcome and reason, the touchdown error within ``ERROR_TOL_M`` and the sim time within
-``SIM_TIME_TOL_S`` of the recorded row. This script flies them in a scratch folder, checks each new row
-against the recorded one and copies the diagnosis file of every matching one into the scenario's
-``diagnosis/``; a row that does not match is reported and its file not copied.
+The failed trials of sessions 8-12 lost their per-frame diagnosis (``diagnosis/*.json``, from which the report
+reads a failure's cause) with the worktree; their rows survived in the repository's copy (then in_progress/, now
+scenarios/). Lock-step trials are deterministic on one machine, so flying one again at the run's pinned commit
+gives its row again, and its diagnosis. On another CPU the networks' float rounding differs in the last bits
+(session 13's machine: a re-flown wind12 trial touched down 2 mm from its recorded point, one frame's choice `none`
+-> `near`), so the check is: the same outcome and reason, the touchdown error within ``ERROR_TOL_M`` and the sim
+time within ``SIM_TIME_TOL_S`` of the recorded row. This script flies them in a scratch folder, checks each new row
+against the recorded one and copies the diagnosis file of every matching one into the scenario's ``diagnosis/``; a
+row that does not match is reported and its file not copied.
 
     cd /work/bench-run && python docs/results/benchmark/rediagnose.py runs/benchmark SCENARIO [--models LIST]
 
