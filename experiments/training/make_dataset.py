@@ -127,7 +127,8 @@ class SampleSource:
         self.altitude_m = altitude_m or REGIMES[regime]
         self.negative_fraction, self.decoy_share, self.weathers = negative_fraction, decoy_share, tuple(weathers)
         self.occlusion = occlusion  # share of the pad covered, drawn per city from this range (None: uncovered)
-        self.seed, self.used, self.share = first_seed - 1, IMAGES_PER_SCENE, 0.0
+        self.seed, self.used = first_seed - 1, IMAGES_PER_SCENE
+        self.share: float | None = None  # this city's covered share (None: uncovered)
         self.renderer = None
 
     def _scene(self):
@@ -135,8 +136,9 @@ class SampleSource:
             self.seed += 1
             pad_xy = tuple(self.rng.uniform(-150, 150, 2))
             # drawn only when asked: without it every other set's frames stay what they were, bit for bit
-            self.share = float(self.rng.uniform(*self.occlusion)) if self.occlusion else 0.0
-            cfg = SceneConfig(occlusion=self.share) if self.occlusion else None
+            if self.occlusion:
+                self.share = float(self.rng.uniform(*self.occlusion))
+            cfg = None if self.share is None else SceneConfig(occlusion=self.share)
             self.renderer = Renderer(make_scene(self.seed, pad_xy, cfg), self.cam, noise_seed=self.seed)
             self.used = 0
         self.used += 1
@@ -160,7 +162,7 @@ class SampleSource:
                 "pose": [round(float(p), 4) for p in pose], "pad_style": r.scene.pad.style,
                 "box_px": None if box is None else [round(float(b), 2) for b in box],
                 "decoy_boxes_px": [[round(float(b), 2) for b in d] for d in decoy_boxes(r.scene, pose, self.cam)]}
-        if self.occlusion:
+        if self.share is not None:
             meta["occlusion"] = round(self.share, 4)
         return Sample(img, box, meta)
 
