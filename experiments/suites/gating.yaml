@@ -3,8 +3,8 @@
 # The same seed and scenario settings as standard.yaml, so each scenario's trials (city, start, wind draw) are
 # the standard table's; every gate flies the same trials (paired), the prior gate with a 5 m prior error.
 # Scenarios: nominal and the twin pad, and every standard scenario where dual lands below 100 % or above 0.3 m mean
-# error (so far: night 0/10, rain 7/10, glare 2 of its first 4, wind8 1.21 m, wind12 9/10; wind4, haze and dusk
-# leave: 10/10 within 0.3 m), with the families the issue names (unseen styles) until the standard table says otherwise.
+# error in the published table (docs/results/benchmark: night 0/10, occlusion 1/10, style_hospital 0/10, style_tlof
+# 2/10, glare 4/10, rain 7/10, twin 5/10, wind12 9/10, wind8 10/10 but 1.21 m; the other ten land 10/10 within 0.3 m).
 trials: 10
 seed: 0
 models: [dual, "dual:confidence", "dual:tracked", "dual:uncertainty", "dual:learned", "dual:prior", "dual:oracle"]
@@ -16,6 +16,7 @@ scenarios:
   twin: {twin_pad: true}
   style_hospital: {pad_style: hospital}
   style_tlof: {pad_style: tlof_number}
+  occlusion: {occlusion: true}
   night: {weather: night}
   rain: {weather: rain}
   glare: {weather: glare}
