@@ -3,9 +3,10 @@
     python docs/results/weather/compare.py runs/weather_round2 [--json OUT.json]
 
 Reads ``DIR/TAG/CONDITION/metrics.json`` (experiments.eval_detector) for TAG in near_shipped, near_w1, near_w2,
-far_shipped, far_w2 and CONDITION in clear, night, rain, glare, occluded; prints one table per expert and the criterion
-set before round 1 (docs/results/README.md, session 12): on the clear test set the mAP50 of every band in the
-expert's regime within 0.02 of the shipped file's, and decoy false positives at most 2 per 100 frames.
+near_w3, far_shipped, far_w2, far_w3 and CONDITION in clear, night, rain, glare, occluded; prints one table per
+expert and the criterion set before round 1 (docs/results/README.md, session 12): on the clear test set the mAP50
+of every band in the expert's regime within 0.02 of the shipped file's, and decoy false positives at most 2 per 100
+frames.
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import sys
 from pathlib import Path
 
 REGIME = {"near": ("0-10", "10-30", "30-60"), "far": ("30-60", "60-90", "90-130")}  # the bands each expert is for
-CANDIDATES = {"near": ("near_w1", "near_w2"), "far": ("far_w2",)}
+CANDIDATES = {"near": ("near_w1", "near_w2", "near_w3"), "far": ("far_w2", "far_w3")}  # w3: round 2b
 CONDITIONS = ("clear", "night", "rain", "glare", "occluded")
 MAP_DROP = 0.02  # largest allowed fall of a regime band's clear mAP50
 DECOY_FP = 2.0  # most decoy false positives per 100 pad-free frames

@@ -34,10 +34,10 @@ dataset() {  # dataset NAME ARGS...: a make_dataset run into data/NAME, from scr
   step "$name" "data/$name" "$PY" -m experiments.make_dataset --out "data/$name" "$@"
 }
 
-mine() {  # mine NAME POOL: the pool's frames ckpt/near_w1.pt fires on, into data/NAME
-  local name=$1 pool=$2
+mine() {  # mine NAME WEIGHTS POOL: the pool's frames WEIGHTS fires on, into data/NAME
+  local name=$1 weights=$2 pool=$3
   [ -e "data/$name.done" ] || rm -rf "data/$name"
-  step "$name" "data/$name" "$PY" -m experiments.mine_negatives --weights ckpt/near_w1.pt --pool "$pool" \
+  step "$name" "data/$name" "$PY" -m experiments.mine_negatives --weights "$weights" --pool "$pool" \
     --out "data/$name" --min-score 0.1
 }
 
@@ -72,8 +72,8 @@ dataset far_occluded  --regime far --n 750 --first-scene-seed 128000 --occlusion
 W=(--val-n 100 --lr 0.001 --warmup-iters 50 --threads 2 --epochs 1)
 train ckpt/near_w1.pt --expert near --data data/near_train data/near_hard data/near_weather data/near_weather \
   data/near_glare data/near_occluded --val data/near_val "${W[@]}" --crop 512 --init weights/near.pt
-mine near_w1_mined_a data/near_pool
-mine near_w1_mined_b data/near_pool2
+mine near_w1_mined_a ckpt/near_w1.pt data/near_pool
+mine near_w1_mined_b ckpt/near_w1.pt data/near_pool2
 M=(data/near_w1_mined_a data/near_w1_mined_b)
 train ckpt/near_w2.pt --expert near --data data/near_train data/near_hard "${M[@]}" "${M[@]}" data/near_weather \
   data/near_glare data/near_occluded --val data/near_val "${W[@]}" --crop 512 --init ckpt/near_w1.pt
@@ -97,4 +97,22 @@ evaluate near ckpt/near_w1.pt near_w1
 evaluate near ckpt/near_w2.pt near_w2
 evaluate far weights/far.pt far_shipped
 evaluate far ckpt/far_w2.pt far_w2
+"$PY" docs/results/weather/compare.py "$OUT" | tee -a "$LOG"
+
+# Round 2b (session 15): near_w2 and far_w2 met the clear-mAP50 half of the criterion but fired on 6 and 3 of 100
+# decoy roofs (at most 2 allowed): one more mining round each, with the candidate itself, as the shipped chain did
+# until its false positives were 0 (far's pool is the shipped chain's: pad-free, 3-130 m).
+dataset far_pool --regime far --n 4000 --negative-fraction 1 --decoy-share 0.9 --first-scene-seed 122000 \
+  --altitude-m 3,130
+mine near_w2_mined_a ckpt/near_w2.pt data/near_pool
+mine near_w2_mined_b ckpt/near_w2.pt data/near_pool2
+mine far_w2_mined ckpt/far_w2.pt data/far_pool
+M2=(data/near_w2_mined_a data/near_w2_mined_b)
+train ckpt/near_w3.pt --expert near --data data/near_train data/near_hard "${M[@]}" "${M2[@]}" "${M2[@]}" \
+  data/near_weather data/near_glare data/near_occluded --val data/near_val "${W[@]}" --crop 512 --init ckpt/near_w2.pt
+train ckpt/far_w3.pt --expert far --data data/far_train data/far_hard data/far_high data/far_w2_mined \
+  data/far_w2_mined data/far_weather data/far_weather data/far_glare data/far_occluded --val data/far_val "${W[@]}" \
+  --crop 384 --init ckpt/far_w2.pt
+evaluate near ckpt/near_w3.pt near_w3
+evaluate far ckpt/far_w3.pt far_w3
 "$PY" docs/results/weather/compare.py "$OUT" | tee -a "$LOG"
