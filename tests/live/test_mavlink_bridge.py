@@ -17,7 +17,6 @@ from collections import defaultdict  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-import zenoh  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from common.launch import free_port  # noqa: E402
@@ -198,8 +197,8 @@ def test_the_bridge_survives_fuzz_on_every_key_it_reads_and_still_answers(bridge
     """Random and mutated Targets, states and commands (tests/test_fuzz_services.py's mutators): dropped and
     counted as decoding (and the bridge's limit on commands) predicts; no crash; nothing it could not decode
     reaches the autopilot; a good Target still does."""
-    from tests.live.test_fuzz_services import (Draws, Mutator, command_bases, command_faults, decodes, state_bases,
-                                          state_faults, target_bases, target_faults)
+    from tests.live.test_fuzz_services import (BLOCK, Draws, Mutator, command_bases, command_faults, decodes,
+                                               state_bases, state_faults, target_bases, target_faults)
 
     ap, proc, log = bridge
     draws, n = Draws(np.random.default_rng(16)), 2000
@@ -209,7 +208,7 @@ def test_the_bridge_survives_fuzz_on_every_key_it_reads_and_still_answers(bridge
     bad = 0
     for key, mut in kinds:
         # BLOCK, once matched: with the default (DROP) a busy machine lost 25 of 6,000 payloads before the bridge
-        pub = client.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = client.declare_publisher(key, congestion_control=BLOCK)
         assert _wait(lambda: pub.matching_status.matching, 20), f"no bridge subscriber on {key}"
         payloads = mut.payloads(n, draws)
         msgs = [decodes(mut.cls, p) for p in payloads]
