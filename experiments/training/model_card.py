@@ -170,15 +170,17 @@ def gate_section(path: Path) -> list[str]:
     info = model.info or {}
     held = info.get("held_out", {})
     coef = ", ".join(f"{f} {c:+.2f}" for f, c in sorted(zip(FEATURES, model.coef), key=lambda fc: -abs(fc[1])))
+    what = (f"standardised coefficients, largest first: {coef}" if not model.hidden_b else
+            f"{len(model.hidden_b)} hidden tanh units (their weights are in the file)")
     return ["## Learned gate (`gate.json`, fusion `--gate learned`)", "",
-            f"- a logistic regression over {len(FEATURES)} features of every box (services/fusion/learned.py), "
+            f"- a {model.kind} over {len(FEATURES)} features of every box (services/fusion/learned.py), "
             f"trained on {info.get('trials')} recorded flights over validation cities ({info.get('boxes')} boxes, "
             f"{info.get('boxes_on_pad')} on the pad); `{info.get('command')}`",
             f"- held out ({info.get('held_out_trials')} of the flights, {held.get('frames_pad_in_view')} frames with "
             f"the pad in view): a box on the pad in {held.get('learned_hit')} of them (the flown paper gate "
             f"{held.get('flown_hit')}, the oracle {held.get('oracle_hit')}); a box picked where none was on the pad: "
             f"{held.get('false_picks')} of {held.get('frames_without_pad_box')} frames",
-            f"- standardised coefficients, largest first: {coef}; threshold min_p {model.min_p}", ""]
+            f"- {what}; threshold min_p {model.min_p}", ""]
 
 
 def parse_args(argv=None):

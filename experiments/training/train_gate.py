@@ -1,6 +1,7 @@
 """Train the ``learned`` gate (services/fusion/learned.py) on recorded flights over validation cities.
 
     python -m experiments.train_gate --flights DIR [DIR ...] [--out weights/gate.json] [--l2 1.0] [--min-p 0.5]
+        [--hidden H]
 
 Each DIR is the output of ``python -m experiments.trials`` flown with
 ``--scene-seeds`` inside the validation scenes (200000..299999, never a
@@ -25,11 +26,12 @@ import json
 import logging
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from common.argtypes import non_negative, unit_interval
+from common.argtypes import non_negative, non_negative_int, unit_interval
 from experiments.landing.diagnosis import on_box
 from services.fusion.learned import GateModel, features, fit
 
@@ -103,6 +105,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--l2", type=non_negative("--l2"), default=1.0, help="L2 penalty on the coefficients")
     p.add_argument("--min-p", type=unit_interval("--min-p"), default=0.5,
                    help="the gate picks no box below this probability of being the pad")
+    p.add_argument("--hidden", type=non_negative_int("--hidden"), default=0, metavar="H",
+                   help="tanh units of a hidden layer (0: a logistic regression)")
     return p.parse_args(argv)
 
 
@@ -115,14 +119,14 @@ def main(argv=None) -> dict:
     x, y = samples(train)
     if len(y) == 0 or y.all() or not y.any():
         raise SystemExit(f"train_gate: {len(y)} boxes, {int(y.sum())} on the pad: need both kinds to learn from")
-    probe = fit(x, y, a.l2)
-    metrics = evaluate(GateModel(probe.mean, probe.std, probe.coef, probe.intercept, a.min_p), held or train)
+    probe = fit(x, y, a.l2, a.hidden)
+    metrics = evaluate(replace(probe, min_p=a.min_p), held or train)
     x_all, y_all = samples(trials)
-    final = fit(x_all, y_all, a.l2)
+    final = fit(x_all, y_all, a.l2, a.hidden)
     info = {"command": "python -m experiments.train_gate " + shlex.join(argv if argv is not None else sys.argv[1:]),
             "flights": [str(d) for d in a.flights], "trials": len(trials), "held_out_trials": len(held),
             "boxes": int(len(y_all)), "boxes_on_pad": int(y_all.sum()), "held_out": metrics}
-    model = GateModel(final.mean, final.std, final.coef, final.intercept, a.min_p, info)
+    model = replace(final, min_p=a.min_p, info=info)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = a.out.with_name(a.out.name + ".tmp")
     tmp.write_text(model.to_json())

@@ -1,4 +1,5 @@
-"""The ``learned`` gate: a logistic regression that scores every box as "this is the pad".
+"""The ``learned`` gate: a logistic regression (or a one-hidden-layer MLP) that scores every box as "this is the
+pad".
 
 Each box of each expert (its first ``BOXES_SCORED`` by confidence) gets the
 features below; the model, fitted offline on recorded flights over
@@ -25,7 +26,12 @@ pick, its mistakes included: what a gate really has to go on).
 
 The model file (JSON, beside the weights: ``weights/gate.json``) holds the
 feature names, their standardisation, the coefficients, ``min_p``, and how
-it was trained (the command, the flights, the held-out numbers). numpy only.
+it was trained (the command, the flights, the held-out numbers). Version 1
+is the logistic regression; version 2 adds a hidden tanh layer (``hidden``:
+its weights and biases; ``coef`` then weighs the hidden units), for the
+interactions a linear score cannot express (an expert trusted in one size
+range and not another, agreement that matters only when both report).
+Scoring is numpy only; fitting the MLP uses scipy's L-BFGS.
 """
 from __future__ import annotations
 
@@ -40,7 +46,8 @@ import numpy as np
 from detector.calibration import logistic_map
 
 FORMAT = "dual-expert-landing/learned-gate"
-VERSION = 1
+VERSION = 1         # the logistic regression
+VERSION_MLP = 2     # with a hidden layer
 FEATURES = ("is_far", "conf", "p", "log_side", "far_x_size", "rel_sigma", "d_centre", "rank", "other_dist",
             "other_present", "has_prev", "prev_dist")
 BOXES_SCORED = 5  # boxes per expert and frame the gate scores, highest confidence first
@@ -92,10 +99,19 @@ class GateModel:
     intercept: float
     min_p: float = 0.5
     info: dict | None = None  # how it was trained (kept in the file, not used to score)
+    hidden_w: tuple[tuple[float, ...], ...] = ()  # (features, units) of the hidden layer; () = logistic regression
+    hidden_b: tuple[float, ...] = ()
+
+    @property
+    def kind(self) -> str:
+        return f"MLP ({len(self.hidden_b)} tanh units)" if self.hidden_b else "logistic regression"
 
     def prob(self, x: np.ndarray) -> np.ndarray:
         """P(on the pad) of each feature row."""
-        z = ((x - np.asarray(self.mean)) / np.asarray(self.std)) @ np.asarray(self.coef) + self.intercept
+        h = (x - np.asarray(self.mean)) / np.asarray(self.std)
+        if self.hidden_b:
+            h = np.tanh(h @ np.asarray(self.hidden_w).reshape(len(FEATURES), -1) + np.asarray(self.hidden_b))
+        z = h @ np.asarray(self.coef) + self.intercept
         return 0.5 * (1.0 + np.tanh(0.5 * z))
 
     def pick(self, boxes: Mapping[str, Sequence[Sequence[float]]], prev: Sequence[float] | None,
@@ -111,9 +127,12 @@ class GateModel:
     # -- storage -------------------------------------------------------------------
 
     def to_json(self) -> str:
-        return json.dumps({"format": FORMAT, "version": VERSION, "features": list(FEATURES), "mean": list(self.mean),
-                           "std": list(self.std), "coef": list(self.coef), "intercept": self.intercept,
-                           "min_p": self.min_p, "trained": self.info or {}}, indent=1) + "\n"
+        d = {"format": FORMAT, "version": VERSION_MLP if self.hidden_b else VERSION, "features": list(FEATURES),
+             "mean": list(self.mean), "std": list(self.std), "coef": list(self.coef), "intercept": self.intercept,
+             "min_p": self.min_p, "trained": self.info or {}}
+        if self.hidden_b:
+            d["hidden"] = {"w": [list(r) for r in self.hidden_w], "b": list(self.hidden_b)}
+        return json.dumps(d, indent=1) + "\n"
 
     @classmethod
     def load(cls, path) -> "GateModel":
@@ -126,29 +145,72 @@ class GateModel:
             raise ValueError(f"{path}: learned gate model not found (python -m experiments.train_gate)") from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise ValueError(f"{path}: not a readable learned gate model ({type(e).__name__}: {e})") from None
-        if not isinstance(d, dict) or d.get("format") != FORMAT or d.get("version") != VERSION:
-            raise ValueError(f"{path}: not a learned gate model of format {FORMAT!r} version {VERSION}")
+        if not isinstance(d, dict) or d.get("format") != FORMAT or d.get("version") not in (VERSION, VERSION_MLP):
+            raise ValueError(f"{path}: not a learned gate model of format {FORMAT!r} version {VERSION} or "
+                             f"{VERSION_MLP}")
         if d.get("features") != list(FEATURES):
             raise ValueError(f"{path}: its features {d.get('features')} are not this code's {list(FEATURES)}")
         try:
             vals = [tuple(float(v) for v in d[k]) for k in ("mean", "std", "coef")]
-            model = cls(*vals, float(d["intercept"]), float(d.get("min_p", 0.5)), d.get("trained"))
+            hidden = d["hidden"] if d["version"] == VERSION_MLP else {"w": [], "b": []}
+            hw = tuple(tuple(float(v) for v in r) for r in hidden["w"])
+            hb = tuple(float(v) for v in hidden["b"])
+            model = cls(*vals, float(d["intercept"]), float(d.get("min_p", 0.5)), d.get("trained"), hw, hb)
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path}: malformed learned gate model ({type(e).__name__}: {e})") from None
-        n = len(FEATURES)
-        if any(len(v) != n for v in vals) or not all(math.isfinite(x) for v in vals for x in v) or \
-                min(model.std) <= 0 or not 0.0 <= model.min_p <= 1.0 or not math.isfinite(model.intercept):
+        n, units = len(FEATURES), len(hb)
+        lengths_ok = len(vals[0]) == len(vals[1]) == n and len(vals[2]) == (units or n) and \
+            (not units or (len(hw) == n and all(len(r) == units for r in hw)))
+        numbers = [x for v in (*vals, hb, *hw) for x in v]
+        if not lengths_ok or not all(math.isfinite(x) for x in numbers) or min(model.std) <= 0 or \
+                not 0.0 <= model.min_p <= 1.0 or not math.isfinite(model.intercept):
             raise ValueError(f"{path}: malformed learned gate model (lengths, std > 0, min_p in 0..1, finite)")
         return model
 
 
-def fit(x: np.ndarray, y: np.ndarray, l2: float = 1.0) -> GateModel:
+def fit(x: np.ndarray, y: np.ndarray, l2: float = 1.0, hidden: int = 0, seed: int = 0) -> GateModel:
     """Logistic regression on standardised features, an L2 penalty ``l2`` on the coefficients (not the
-    intercept)."""
+    intercept); with ``hidden`` > 0, an MLP with that many tanh units instead (:func:`fit_mlp`)."""
     mean, std = x.mean(0), x.std(0)
     std = np.where(std > 1e-9, std, 1.0)
+    if hidden:
+        return fit_mlp((x - mean) / std, y, tuple(mean), tuple(std), hidden, l2, seed)
     xs = np.hstack([(x - mean) / std, np.ones((len(x), 1))])
     penalty = np.full(xs.shape[1], l2)
     penalty[-1] = 0.0
     theta = logistic_map(xs, y, np.zeros(xs.shape[1]), penalty)
     return GateModel(tuple(mean), tuple(std), tuple(theta[:-1]), float(theta[-1]))
+
+
+def fit_mlp(xs: np.ndarray, y: np.ndarray, mean: tuple, std: tuple, hidden: int, l2: float, seed: int) -> GateModel:
+    """One tanh layer of ``hidden`` units and a logistic output on standardised features ``xs``: the mean
+    log-loss plus ``l2`` / n times half the squared weights (biases free, as in :func:`fit`), by L-BFGS from a
+    seeded start (the same data and seed give the same model)."""
+    from scipy.optimize import minimize  # fitting only: fusion scores with numpy
+
+    n, f = xs.shape
+    y = np.asarray(y, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    sizes = (f * hidden, hidden, hidden, 1)
+
+    def unpack(t):
+        w1, b1, w2, b2 = np.split(t, np.cumsum(sizes)[:-1])
+        return w1.reshape(f, hidden), b1, w2, b2[0]
+
+    def loss(t):
+        w1, b1, w2, b2 = unpack(t)
+        h = np.tanh(xs @ w1 + b1)
+        s = h @ w2 + b2
+        p = 0.5 * (1.0 + np.tanh(0.5 * s))
+        value = np.sum(np.logaddexp(0.0, s) - y * s) + 0.5 * l2 * (np.sum(w1 ** 2) + np.sum(w2 ** 2))
+        ds = p - y
+        dh = np.outer(ds, w2) * (1.0 - h ** 2)
+        grad = np.concatenate([(xs.T @ dh + l2 * w1).ravel(), dh.sum(0), h.T @ ds + l2 * w2, [ds.sum()]])
+        return value / n, grad / n
+
+    t0 = np.concatenate([rng.normal(0, 1 / math.sqrt(f), f * hidden), np.zeros(hidden),
+                         rng.normal(0, 1 / math.sqrt(hidden), hidden), [0.0]])
+    t = minimize(loss, t0, jac=True, method="L-BFGS-B", options={"maxiter": 2000}).x
+    w1, b1, w2, b2 = unpack(t)
+    return GateModel(mean, std, tuple(float(v) for v in w2), float(b2),
+                     hidden_w=tuple(tuple(float(v) for v in r) for r in w1), hidden_b=tuple(float(v) for v in b1))

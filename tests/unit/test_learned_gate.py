@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -132,3 +133,56 @@ def test_train_gate_learns_from_recorded_flights_and_beats_the_flown_gate(tmp_pa
 def test_train_gate_refuses_flights_without_diagnosis(tmp_path):
     with pytest.raises(SystemExit, match="no diagnosis"):
         train_gate.main(["--flights", str(tmp_path), "--out", str(tmp_path / "g.json")])
+
+
+def _interaction(rng, n):
+    """Boxes on the pad exactly when the expert is in its own regime: far boxes small, near boxes large (a sign
+    flip of log_side with is_far, left out of the features as far_x_size would give it away)."""
+    x = np.zeros((n, len(FEATURES)))
+    x[:, FEATURES.index("is_far")] = rng.integers(0, 2, n)
+    x[:, FEATURES.index("log_side")] = rng.uniform(-2, 2, n)
+    x[:, FEATURES.index("conf")] = rng.uniform(0.5, 1, n)
+    y = (x[:, 0] == 1) == (x[:, FEATURES.index("log_side")] < 0)
+    return x, y
+
+
+def test_the_mlp_learns_an_interaction_the_logistic_regression_cannot():
+    rng = np.random.default_rng(1)
+    x, y = _interaction(rng, 600)
+    xt, yt = _interaction(rng, 300)
+    linear, mlp = fit(x, y), fit(x, y, l2=0.1, hidden=6)
+    def acc(m):
+        return ((m.prob(xt) >= 0.5) == yt).mean()
+
+    assert acc(linear) < 0.7 < 0.95 < acc(mlp)
+    assert mlp.kind == "MLP (6 tanh units)" and linear.kind == "logistic regression"
+    assert fit(x, y, l2=0.1, hidden=6) == mlp  # seeded: the same data give the same model
+
+
+def test_an_mlp_file_round_trips_and_a_logistic_file_still_loads(tmp_path):
+    rng = np.random.default_rng(2)
+    x, y = _interaction(rng, 200)
+    mlp = replace(fit(x, y, hidden=3), info={"command": "x"})
+    path = tmp_path / "gate.json"
+    path.write_text(mlp.to_json())
+    assert json.loads(path.read_text())["version"] == 2 and GateModel.load(path) == mlp
+    d = json.loads(path.read_text())
+    for broken in (d | {"hidden": {"w": d["hidden"]["w"][:-1], "b": d["hidden"]["b"]}},
+                   d | {"coef": d["coef"] + [1.0]}, d | {"hidden": {"w": d["hidden"]["w"], "b": [float("nan")] * 3}}):
+        path.write_text(json.dumps(broken))
+        with pytest.raises(ValueError, match="malformed"):
+            GateModel.load(path)
+    path.write_text(json.dumps(d | {"version": 1}))  # a version 1 file never has a hidden layer: it is logistic
+    with pytest.raises(ValueError, match="lengths"):
+        GateModel.load(path)
+    linear = replace(fit(x, y), info={"command": "x"})
+    path.write_text(linear.to_json())
+    assert json.loads(path.read_text())["version"] == 1 and "hidden" not in json.loads(path.read_text())
+    assert GateModel.load(path) == linear
+
+
+def test_train_gate_fits_an_mlp_when_asked(tmp_path):
+    out = tmp_path / "gate.json"
+    info = train_gate.main(["--flights", str(_diagnosis(tmp_path)), "--out", str(out), "--hidden", "4"])
+    assert info["held_out"]["learned_hit"] > 0.95 and len(GateModel.load(out).hidden_b) == 4
+    assert "--hidden 4" in info["command"]

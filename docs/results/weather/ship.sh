@@ -10,6 +10,8 @@ PY=${PY:-.venv/bin/python}
 near=${1:?usage: ship.sh NEAR FAR (each a candidate .pt or shipped)}
 far=${2:?usage: ship.sh NEAR FAR (each a candidate .pt or shipped)}
 OUT=runs/weather_round2/ship
+# the pipeline's own sizes (experiments/training/pipeline.py FULL), so a shipped round is evaluated as the chain is
+read -r fit held band neg < <("$PY" -c "from experiments.training.pipeline import FULL; print(*FULL.calib, *FULL.eval)")
 rm -rf "$OUT" && mkdir -p "$OUT"
 changed=()
 for e in near far; do
@@ -21,13 +23,13 @@ done
 [ ${#changed[@]} -gt 0 ] || { echo "ship.sh: both experts 'shipped': nothing to do" >&2; exit 2; }
 which=${changed[0]}; [ ${#changed[@]} -eq 2 ] && which=both
 "$PY" -m experiments.calibrate --expert "$which" --weights-dir "$OUT" --backend torch --write-to weights \
-  --n-fit 1000 --n-held 600 --out docs/results/calibration
+  --n-fit "$fit" --n-held "$held" --out docs/results/calibration
 for e in "${changed[@]}"; do
   "$PY" -m experiments.export --expert "$e" --weights "weights/$e.pt" --out "weights/$e.onnx"
 done
 for e in far near; do
   "$PY" -m experiments.eval_detector --expert "$e" --weights "weights/$e.pt" --out "docs/results/detectors/$e" \
-    --n-per-band 60 --n-negative 100
+    --n-per-band "$band" --n-negative "$neg"
 done
 "$PY" -m experiments.model_card --weights-dir weights --metrics-dir docs/results/detectors \
   --calibration-dir docs/results/calibration
