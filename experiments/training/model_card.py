@@ -179,7 +179,8 @@ def gate_section(path: Path) -> list[str]:
             f"- held out ({info.get('held_out_trials')} of the flights, {held.get('frames_pad_in_view')} frames with "
             f"the pad in view): a box on the pad in {held.get('learned_hit')} of them (the flown paper gate "
             f"{held.get('flown_hit')}, the oracle {held.get('oracle_hit')}); a box picked where none was on the pad: "
-            f"{held.get('false_picks')} of {held.get('frames_without_pad_box')} frames",
+            f"{held.get('false_picks')} of {held.get('frames_without_pad_box')} frames"
+            + (f" (the flown paper gate {held['flown_false_picks']})" if "flown_false_picks" in held else ""),
             f"- {what}; threshold min_p {model.min_p}", ""]
 
 

@@ -15,8 +15,8 @@ frame by frame on its own picks, as fusion does.
 A quarter of the trials (every fourth, by name) are held out: on their frames
 with the pad in view it reports how often the learned gate, the flown gate
 (the paper's, as recorded) and the oracle (any box on the pad) picked a box on
-the pad, and how often the learned gate picked a box where none was on the
-pad. The model is then refitted on every trial and written with those numbers
+the pad, and how often the learned and the flown gate picked a box where none
+was on the pad. The model is then refitted on every trial and written with those numbers
 and this command. Ends with one line ``learned_hit=<x> flown_hit=<y> oracle_hit=<z> false_picks=<w>``.
 """
 from __future__ import annotations
@@ -75,8 +75,8 @@ def samples(trials: list[dict]) -> tuple[np.ndarray, np.ndarray]:
 
 def evaluate(model: GateModel, trials: list[dict]) -> dict:
     """Frame by frame on its own picks: the shares of frames with the pad in view where each gate's box is on
-    the pad, and the learned gate's picks of a box not on the pad when no box was."""
-    n = learned = flown = oracle = false = none_on_pad = 0
+    the pad, and each gate's picks of a box not on the pad when no box was."""
+    n = learned = flown = oracle = false = flown_false = none_on_pad = 0
     for trial in trials:
         prev = None
         for rec in trial["frames"]:
@@ -92,10 +92,12 @@ def evaluate(model: GateModel, trials: list[dict]) -> dict:
             if not any_on:
                 none_on_pad += 1
                 false += pick is not None
+                flown_false += bool(chosen)
     share = (lambda k: round(k / n, 4) if n else None)
     return {"frames_pad_in_view": n, "learned_hit": share(learned), "flown_hit": share(flown),
             "oracle_hit": share(oracle), "frames_without_pad_box": none_on_pad,
-            "false_picks": round(false / none_on_pad, 4) if none_on_pad else None}
+            "false_picks": round(false / none_on_pad, 4) if none_on_pad else None,
+            "flown_false_picks": round(flown_false / none_on_pad, 4) if none_on_pad else None}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
