@@ -50,15 +50,18 @@ class Sizes:
     hard: int = 1500     # hard-negative frames per set
     pool: int = 4000     # frames of a pool to mine
     high: int = 1500     # the far expert's frames with the pad high up
+    weather: int = 1500  # the far expert's night and rain frames (round 2: docs/results/weather)
+    glare: int = 750     # its glare frames, and its frames with the pad partly covered
     base_epochs: int = 20
     tune_epochs: tuple[int, ...] = (3, 2, 2, 1, 2)  # far: hn, hn2, hn3, loc, final (near takes hn, hn2, final)
+    weather_epochs: tuple[int, int] = (1, 1)        # far's weather round: the weather epoch, the mined one
     val_n: tuple[int, int, int] = (150, 200, 100)   # validation frames used: far base, near base, fine-tunes
     calib: tuple[int, int] = (1000, 600)            # calibration fit and held-out frames
     eval: tuple[int, int] = (60, 100)               # test frames per band, pad-free test frames
 
 
 FULL = Sizes()
-QUICK = Sizes(train=16, val=4, hard=4, pool=8, high=4, base_epochs=1, tune_epochs=(1, 1, 1, 1, 1),
+QUICK = Sizes(train=16, val=4, hard=4, pool=8, high=4, weather=4, glare=4, base_epochs=1, tune_epochs=(1, 1, 1, 1, 1),
               val_n=(2, 2, 2), calib=(8, 4), eval=(1, 2))
 
 
@@ -110,6 +113,22 @@ def _mine(g: Graph, name: str, weights: str, pool: str) -> None:
                                    "--min-score", "0.1"], inputs=[weights, f"@data/{pool}"], outputs=[f"@data/{name}"])
 
 
+def _far_weather(g: Graph, z: Sizes) -> None:
+    """The far expert's weather round (docs/results/weather, rounds 2 and 2b): night, rain, glare and partly
+    covered pads, one gentle epoch; its own false positives mined from the pad-free pool; one more epoch with
+    them replayed (the shipped far.pt). The near expert's round failed its decoy criterion and is not here."""
+    _data(g, "far_weather", "far", z.weather, "--first-scene-seed", 125000, "--weathers", "night,rain")
+    _data(g, "far_glare", "far", z.glare, "--first-scene-seed", 127000, "--weathers", "glare")
+    _data(g, "far_occluded", "far", z.glare, "--first-scene-seed", 128000, "--occlusion", "0.05,0.4")
+    w = ["--val-n", z.val_n[2], "--lr", 0.001, "--warmup-iters", 50, "--threads", 2, "--crop", 384]
+    weather = ["far_weather", "far_weather", "far_glare", "far_occluded"]
+    first, second = z.weather_epochs
+    _train(g, "far_w2", "far", ["far_train", "far_hard", "far_high", *weather], first, w, "@ckpt/far_final.pt")
+    _mine(g, "far_w2_mined", "@ckpt/far_w2.pt", "far_pool")
+    _train(g, "far_w3", "far", ["far_train", "far_hard", "far_high", "far_w2_mined", "far_w2_mined", *weather], second,
+           w, "@ckpt/far_w2.pt", "@ckpt/far.pt")
+
+
 def graph(z: Sizes) -> Graph:
     """The pipeline's steps at sizes ``z`` (paths under the output folder begin with ``@``)."""
     g = Graph()
@@ -142,7 +161,8 @@ def graph(z: Sizes) -> Graph:
            "@ckpt/far_hn3.pt")
     _mine(g, "far_mined2", "@ckpt/far_loc.pt", "far_pool")
     _train(g, "far_final", "far", ["far_train", "far_hard", "far_hard_low", "far_mined2", "far_mined2", "far_high",
-                                   "far_high2"], final, [*f2, "--crop", 384], "@ckpt/far_loc.pt", "@ckpt/far.pt")
+                                   "far_high2"], final, [*f2, "--crop", 384], "@ckpt/far_loc.pt")
+    _far_weather(g, z)
     _train(g, "near_hn", "near", ["near_train", "near_hard"], hn, [*f, "--crop", 512], "@ckpt/near_base.pt")
     _mine(g, "near_mined", "@ckpt/near_hn.pt", "near_pool")
     _train(g, "near_hn2", "near", ["near_train", "near_hard", "near_mined", "near_mined"], hn2,
