@@ -50,11 +50,11 @@ class Sizes:
     hard: int = 1500     # hard-negative frames per set
     pool: int = 4000     # frames of a pool to mine
     high: int = 1500     # the far expert's frames with the pad high up
-    weather: int = 1500  # the far expert's night and rain frames (round 2: docs/results/weather)
+    weather: int = 1500  # each expert's night and rain frames (round 2: docs/results/weather)
     glare: int = 750     # its glare frames, and its frames with the pad partly covered
     base_epochs: int = 20
     tune_epochs: tuple[int, ...] = (3, 2, 2, 1, 2)  # far: hn, hn2, hn3, loc, final (near takes hn, hn2, final)
-    weather_epochs: tuple[int, int] = (1, 1)        # far's weather round: the weather epoch, the mined one
+    weather_epochs: tuple[int, int] = (1, 1)        # each weather round's epochs: near takes w1, w2, w3 (one each)
     val_n: tuple[int, int, int] = (150, 200, 100)   # validation frames used: far base, near base, fine-tunes
     calib: tuple[int, int] = (1000, 600)            # calibration fit and held-out frames
     eval: tuple[int, int] = (60, 100)               # test frames per band, pad-free test frames
@@ -129,6 +129,28 @@ def _far_weather(g: Graph, z: Sizes) -> None:
            w, "@ckpt/far_w2.pt", "@ckpt/far.pt")
 
 
+def _near_weather(g: Graph, z: Sizes, mined: list[str]) -> None:
+    """The near expert's weather round (docs/results/weather, rounds 2 and 2b; judged in closed loop): one
+    weather epoch, both pools mined with it, an epoch with those replayed, both pools mined again, a last epoch
+    with the second mining replayed twice (the shipped near.pt)."""
+    _data(g, "near_weather", "near", z.weather, "--first-scene-seed", 173000, "--weathers", "night,rain")
+    _data(g, "near_glare", "near", z.glare, "--first-scene-seed", 175000, "--weathers", "glare")
+    _data(g, "near_occluded", "near", z.glare, "--first-scene-seed", 176000, "--occlusion", "0.05,0.4")
+    w = ["--val-n", z.val_n[2], "--lr", 0.001, "--warmup-iters", 50, "--threads", 2, "--crop", 512]
+    weather = ["near_weather", "near_glare", "near_occluded"]
+    base = ["near_train", "near_hard"]
+    first, second = z.weather_epochs
+    _train(g, "near_w1", "near", [*base, "near_weather", *weather], first, w, "@ckpt/near_final.pt")
+    _mine(g, "near_w1_mined_a", "@ckpt/near_w1.pt", "near_pool")
+    _mine(g, "near_w1_mined_b", "@ckpt/near_w1.pt", "near_pool2")
+    m1 = ["near_w1_mined_a", "near_w1_mined_b"]
+    _train(g, "near_w2", "near", [*base, *m1, *m1, *weather], first, w, "@ckpt/near_w1.pt")
+    _mine(g, "near_w2_mined_a", "@ckpt/near_w2.pt", "near_pool")
+    _mine(g, "near_w2_mined_b", "@ckpt/near_w2.pt", "near_pool2")
+    m2 = ["near_w2_mined_a", "near_w2_mined_b"]
+    _train(g, "near_w3", "near", [*base, *m1, *m2, *m2, *weather], second, w, "@ckpt/near_w2.pt", "@ckpt/near.pt")
+
+
 def graph(z: Sizes) -> Graph:
     """The pipeline's steps at sizes ``z`` (paths under the output folder begin with ``@``)."""
     g = Graph()
@@ -171,7 +193,8 @@ def graph(z: Sizes) -> Graph:
     _mine(g, "near_mined_b", "@ckpt/near_hn2.pt", "near_pool2")
     m = ["near_mined_a", "near_mined_b"]
     _train(g, "near_final", "near", ["near_train", "near_hard", *m, *m], final, [*f2, "--crop", 512],
-           "@ckpt/near_hn2.pt", "@ckpt/near.pt")
+           "@ckpt/near_hn2.pt")
+    _near_weather(g, z, m)
     fit, held = z.calib
     g.add("calibrate", "calibrate", ["--weights-dir", "@ckpt", "--backend", "torch", "--write-to", "@weights", "--n-fit", fit,
                                      "--n-held", held, "--out", "@docs/results/calibration"],
