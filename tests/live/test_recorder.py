@@ -77,18 +77,34 @@ def loop_messages(keys: Keys, k: int, trial: str = "rec") -> list[tuple[str, obj
     return out
 
 
-def publish(client, keys: Keys, frames: range, matched_within_s: float = 0.0) -> dict[str, list[bytes]]:
-    """Publish the loop's messages for ``frames`` (a reset Event first); returns the payloads per key.
+def seqs_of(frames: list[bytes]) -> list[int | str]:
+    """What a failure names instead of megabytes of pixels: the frames' seqs (or why one does not decode)."""
+    out = []
+    for f in frames:
+        try:
+            out.append(Frame.decode(f).seq)
+        except Exception as e:  # noqa: BLE001 - a failure message must not fail itself
+            out.append(f"undecodable: {e}")
+    return out
 
-    ``matched_within_s`` > 0: first wait (at most that long) until every publisher sees a subscriber.
-    After a router restart the recorder's liveliness token can reach the router before its
-    subscribers do; a message put in between has nobody to go to (seen once under load)."""
-    pubs = {key: client.declare_publisher(key, congestion_control=BLOCK) for key in message_types(keys)}
-    deadline = time.monotonic() + matched_within_s
-    while matched_within_s > 0 and not all(p.matching_status.matching for p in pubs.values()):
+
+def wait_matched(pubs: dict, within_s: float) -> None:
+    """Until every publisher in ``pubs`` (key -> publisher) sees a subscriber, at most ``within_s``."""
+    deadline = time.monotonic() + within_s
+    while not all(p.matching_status.matching for p in pubs.values()):
         unmatched = sorted(k for k, p in pubs.items() if not p.matching_status.matching)
         assert time.monotonic() < deadline, f"no subscriber on {unmatched}"
         time.sleep(0.05)
+
+
+def publish(client, keys: Keys, frames: range, matched_within_s: float = 20.0) -> dict[str, list[bytes]]:
+    """Publish the loop's messages for ``frames`` (a reset Event first); returns the payloads per key.
+
+    First waits (at most ``matched_within_s``) until every publisher sees a subscriber: the recorder's
+    "recording" line and its liveliness token can reach the router before its subscribers do (after a
+    router restart, and once in CI at start-up under load), and a message put in between has nobody to go to."""
+    pubs = {key: client.declare_publisher(key, congestion_control=BLOCK) for key in message_types(keys)}
+    wait_matched(pubs, matched_within_s)
     sent: dict[str, list[bytes]] = {}
 
     def put(key, msg):
@@ -170,7 +186,8 @@ def test_kill_9_leaves_every_flushed_chunk_readable(router, client, tmp_path):
         with open(out, "rb") as f:
             make_reader(f).get_summary().statistics  # noqa: B018
     topics = by_topic(out)
-    assert [m.data for _, _, m in topics[keys.frame]] == sent[keys.frame]
+    frames = [m.data for _, _, m in topics[keys.frame]]
+    assert frames == sent[keys.frame], f"recorded frames {seqs_of(frames)} of {seqs_of(sent[keys.frame])}"
     assert len(topics[IMAGE]) == N_FRAMES
     assert all(s is not None for rows in topics.values() for s, _, _ in rows)  # each chunk names its schemas
 
@@ -197,7 +214,7 @@ def test_router_restart_the_recorder_reconnects_and_records_what_follows(tmp_pat
             deadline = time.monotonic() + 20
             while not any(r.ok is not None for r in s.liveliness().get(keys.alive("recorder"), timeout=1.0)):
                 assert time.monotonic() < deadline, f"recorder not back on the router:\n{log.read_text()[-2000:]}"
-            after = publish(s, keys, range(3, 6), matched_within_s=20.0)
+            after = publish(s, keys, range(3, 6))
         time.sleep(0.5)
         stop(proc, log)
         proc = None
@@ -206,8 +223,8 @@ def test_router_restart_the_recorder_reconnects_and_records_what_follows(tmp_pat
             stop_process(proc)
         stop_process(router)
     frames = [m.data for _, _, m in by_topic(out)[keys.frame]]
-    seqs = [Frame.decode(f).seq for f in frames]  # what a failure names: which frames are missing
-    assert frames == before[keys.frame] + after[keys.frame], f"recorded {seqs}; recorder:\n{log.read_text()[-2000:]}"
+    assert frames == before[keys.frame] + after[keys.frame], \
+        f"recorded {seqs_of(frames)}; recorder:\n{log.read_text()[-2000:]}"
 
 
 N_FUZZ = 3_000  # payloads per key (frames: N_FUZZ_FRAMES); the services' own fuzz sends 100,000
@@ -239,6 +256,7 @@ def flood(client, loads: dict) -> dict[str, int]:
     from tests.live.test_fuzz_services import decodes
 
     pubs = {key: client.declare_publisher(key, congestion_control=BLOCK) for key in loads}
+    wait_matched(pubs, 20.0)
     for key, (_, payloads) in loads.items():
         for p in payloads:
             pubs[key].put(p)
@@ -279,7 +297,8 @@ def test_fuzz_on_every_key_is_dropped_and_counted_and_recording_goes_on(router, 
     assert dropped_by_key(line) == {k: n for k, n in expected.items() if n}, line
     assert "overflow=0" in line, line
     frames = [m.data for _, _, m in by_topic(out)[keys.frame]]
-    assert frames[-3:] == sent[keys.frame]
+    assert frames[-3:] == sent[keys.frame], \
+        f"recorded frames {seqs_of(frames)[-10:]} (the last 10), sent {seqs_of(sent[keys.frame])}"
     print(f"\nrecorder fuzz: {sum(len(p) for _, p in loads.values())} payloads, {sum(expected.values())} dropped; {line}")
 
 
