@@ -58,11 +58,12 @@ class Sizes:
     val_n: tuple[int, int, int] = (150, 200, 100)   # validation frames used: far base, near base, fine-tunes
     calib: tuple[int, int] = (1000, 600)            # calibration fit and held-out frames
     eval: tuple[int, int] = (60, 100)               # test frames per band, pad-free test frames
+    crop: tuple[int, int] = (384, 512)              # the fine-tunes' training crop, far and near, px of the input
 
 
 FULL = Sizes()
 QUICK = Sizes(train=16, val=4, hard=4, pool=8, high=4, weather=4, glare=4, base_epochs=1, tune_epochs=(1, 1, 1, 1, 1),
-              val_n=(2, 2, 2), calib=(8, 4), eval=(1, 2))
+              val_n=(2, 2, 2), calib=(8, 4), eval=(1, 2), crop=(160, 160))
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,7 @@ def _far_weather(g: Graph, z: Sizes) -> None:
     _data(g, "far_weather", "far", z.weather, "--first-scene-seed", 125000, "--weathers", "night,rain")
     _data(g, "far_glare", "far", z.glare, "--first-scene-seed", 127000, "--weathers", "glare")
     _data(g, "far_occluded", "far", z.glare, "--first-scene-seed", 128000, "--occlusion", "0.05,0.4")
-    w = ["--val-n", z.val_n[2], "--lr", 0.001, "--warmup-iters", 50, "--threads", 2, "--crop", 384]
+    w = ["--val-n", z.val_n[2], "--lr", 0.001, "--warmup-iters", 50, "--threads", 2, "--crop", z.crop[0]]
     weather = ["far_weather", "far_weather", "far_glare", "far_occluded"]
     first, second = z.weather_epochs
     _train(g, "far_w2", "far", ["far_train", "far_hard", "far_high", *weather], first, w, "@ckpt/far_final.pt")
@@ -136,7 +137,7 @@ def _near_weather(g: Graph, z: Sizes, mined: list[str]) -> None:
     _data(g, "near_weather", "near", z.weather, "--first-scene-seed", 173000, "--weathers", "night,rain")
     _data(g, "near_glare", "near", z.glare, "--first-scene-seed", 175000, "--weathers", "glare")
     _data(g, "near_occluded", "near", z.glare, "--first-scene-seed", 176000, "--occlusion", "0.05,0.4")
-    w = ["--val-n", z.val_n[2], "--lr", 0.001, "--warmup-iters", 50, "--threads", 2, "--crop", 512]
+    w = ["--val-n", z.val_n[2], "--lr", 0.001, "--warmup-iters", 50, "--threads", 2, "--crop", z.crop[1]]
     weather = ["near_weather", "near_glare", "near_occluded"]
     base = ["near_train", "near_hard"]
     first, second = z.weather_epochs
@@ -172,27 +173,27 @@ def graph(z: Sizes) -> Graph:
     f = ["--val-n", tune_n, "--lr", 0.002, "--warmup-iters", 50, "--threads", 1]
     f2 = ["--val-n", tune_n, "--lr", 0.002, "--warmup-iters", 50, "--threads", 2]
     hn, hn2, hn3, loc, final = z.tune_epochs
-    _train(g, "far_hn", "far", ["far_train", "far_hard"], hn, [*f, "--crop", 384], "@ckpt/far_base.pt")
-    _train(g, "far_hn2", "far", ["far_train", "far_hard", "far_hard_low"], hn2, [*f, "--crop", 384],
+    _train(g, "far_hn", "far", ["far_train", "far_hard"], hn, [*f, "--crop", z.crop[0]], "@ckpt/far_base.pt")
+    _train(g, "far_hn2", "far", ["far_train", "far_hard", "far_hard_low"], hn2, [*f, "--crop", z.crop[0]],
            "@ckpt/far_hn.pt")
     _mine(g, "far_mined", "@ckpt/far_hn2.pt", "far_pool")
     _train(g, "far_hn3", "far", ["far_train", "far_hard", "far_hard_low", "far_mined", "far_mined"], hn3,
-           [*f, "--crop", 384], "@ckpt/far_hn2.pt")
+           [*f, "--crop", z.crop[0]], "@ckpt/far_hn2.pt")
     _train(g, "far_loc", "far", ["far_train", "far_hard", "far_high", "far_high"], loc,
-           ["--val-n", tune_n, "--lr", 0.001, "--warmup-iters", 50, "--threads", 2, "--crop", 384],
+           ["--val-n", tune_n, "--lr", 0.001, "--warmup-iters", 50, "--threads", 2, "--crop", z.crop[0]],
            "@ckpt/far_hn3.pt")
     _mine(g, "far_mined2", "@ckpt/far_loc.pt", "far_pool")
     _train(g, "far_final", "far", ["far_train", "far_hard", "far_hard_low", "far_mined2", "far_mined2", "far_high",
-                                   "far_high2"], final, [*f2, "--crop", 384], "@ckpt/far_loc.pt")
+                                   "far_high2"], final, [*f2, "--crop", z.crop[0]], "@ckpt/far_loc.pt")
     _far_weather(g, z)
-    _train(g, "near_hn", "near", ["near_train", "near_hard"], hn, [*f, "--crop", 512], "@ckpt/near_base.pt")
+    _train(g, "near_hn", "near", ["near_train", "near_hard"], hn, [*f, "--crop", z.crop[1]], "@ckpt/near_base.pt")
     _mine(g, "near_mined", "@ckpt/near_hn.pt", "near_pool")
     _train(g, "near_hn2", "near", ["near_train", "near_hard", "near_mined", "near_mined"], hn2,
-           [*f2, "--crop", 512], "@ckpt/near_hn.pt")
+           [*f2, "--crop", z.crop[1]], "@ckpt/near_hn.pt")
     _mine(g, "near_mined_a", "@ckpt/near_hn2.pt", "near_pool")
     _mine(g, "near_mined_b", "@ckpt/near_hn2.pt", "near_pool2")
     m = ["near_mined_a", "near_mined_b"]
-    _train(g, "near_final", "near", ["near_train", "near_hard", *m, *m], final, [*f2, "--crop", 512],
+    _train(g, "near_final", "near", ["near_train", "near_hard", *m, *m], final, [*f2, "--crop", z.crop[1]],
            "@ckpt/near_hn2.pt")
     _near_weather(g, z, m)
     fit, held = z.calib
