@@ -144,7 +144,8 @@ def test_records_every_message_with_schemas_and_closes_on_sigterm(router, client
     topics = by_topic(out)
     for key, payloads in sent.items():  # raw channels: byte for byte, in order, the stamp as publish time
         raw = topics[key]
-        assert [m.data for _, _, m in raw] == payloads, key
+        same = [m.data for _, _, m in raw] == payloads
+        assert same, f"{key}: recorded {len(raw)} messages, not the {len(payloads)} sent byte for byte"
         assert [m.publish_time for _, _, m in raw] == [type_of(keys, key).decode(p).stamp_ns for p in payloads]
     assert counts[_id(summary, IMAGE)] == N_FRAMES == counts[_id(summary, "/camera/calibration")]
     for e in ("far", "near"):
@@ -187,7 +188,8 @@ def test_kill_9_leaves_every_flushed_chunk_readable(router, client, tmp_path):
             make_reader(f).get_summary().statistics  # noqa: B018
     topics = by_topic(out)
     frames = [m.data for _, _, m in topics[keys.frame]]
-    assert frames == sent[keys.frame], f"recorded frames {seqs_of(frames)} of {seqs_of(sent[keys.frame])}"
+    same = frames == sent[keys.frame]  # not in the assert: pytest would print both lists, megabytes of pixels
+    assert same, f"recorded frames {seqs_of(frames)} of {seqs_of(sent[keys.frame])}"
     assert len(topics[IMAGE]) == N_FRAMES
     assert all(s is not None for rows in topics.values() for s, _, _ in rows)  # each chunk names its schemas
 
@@ -223,7 +225,8 @@ def test_router_restart_the_recorder_reconnects_and_records_what_follows(tmp_pat
             stop_process(proc)
         stop_process(router)
     frames = [m.data for _, _, m in by_topic(out)[keys.frame]]
-    assert frames == before[keys.frame] + after[keys.frame], \
+    same = frames == before[keys.frame] + after[keys.frame]
+    assert same, \
         f"recorded {seqs_of(frames)}; recorder:\n{log.read_text()[-2000:]}"
 
 
@@ -297,7 +300,8 @@ def test_fuzz_on_every_key_is_dropped_and_counted_and_recording_goes_on(router, 
     assert dropped_by_key(line) == {k: n for k, n in expected.items() if n}, line
     assert "overflow=0" in line, line
     frames = [m.data for _, _, m in by_topic(out)[keys.frame]]
-    assert frames[-3:] == sent[keys.frame], \
+    same = frames[-3:] == sent[keys.frame]
+    assert same, \
         f"recorded frames {seqs_of(frames)[-10:]} (the last 10), sent {seqs_of(sent[keys.frame])}"
     print(f"\nrecorder fuzz: {sum(len(p) for _, p in loads.values())} payloads, {sum(expected.values())} dropped; {line}")
 
