@@ -130,7 +130,7 @@ def _far_weather(g: Graph, z: Sizes) -> None:
            w, "@ckpt/far_w2.pt", "@ckpt/far.pt")
 
 
-def _near_weather(g: Graph, z: Sizes, mined: list[str]) -> None:
+def _near_weather(g: Graph, z: Sizes) -> None:
     """The near expert's weather round (docs/results/weather, rounds 2 and 2b; judged in closed loop): one
     weather epoch, both pools mined with it, an epoch with those replayed, both pools mined again, a last epoch
     with the second mining replayed twice (the shipped near.pt)."""
@@ -195,7 +195,7 @@ def graph(z: Sizes) -> Graph:
     m = ["near_mined_a", "near_mined_b"]
     _train(g, "near_final", "near", ["near_train", "near_hard", *m, *m], final, [*f2, "--crop", z.crop[1]],
            "@ckpt/near_hn2.pt")
-    _near_weather(g, z, m)
+    _near_weather(g, z)
     fit, held = z.calib
     g.add("calibrate", "calibrate", ["--weights-dir", "@ckpt", "--backend", "torch", "--write-to", "@weights", "--n-fit", fit,
                                      "--n-held", held, "--out", "@docs/results/calibration"],
