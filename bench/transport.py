@@ -71,7 +71,11 @@ def _subscriber(endpoint: str, variant: str, n: int, ready, out) -> None:
 
 def measure(frames: int, hz: float, link: str, variant: str) -> tuple[list[float], int]:
     """Send -> arrival times, ms, of the frames after the warm-up, and how many never arrived."""
-    tmp = tempfile.mkdtemp(prefix="bench-transport-")
+    with tempfile.TemporaryDirectory(prefix="bench-transport-") as tmp:  # the Unix socket's folder
+        return _measure(frames, hz, link, variant, tmp)
+
+
+def _measure(frames: int, hz: float, link: str, variant: str, tmp: str) -> tuple[list[float], int]:
     endpoint = f"tcp/127.0.0.1:{free_port()}" if link == "tcp" else f"unixsock-stream/{os.path.join(tmp, 'z.sock')}"
     ctx = mp.get_context("spawn")
     ready, stop, sub_ready, out = ctx.Event(), ctx.Event(), ctx.Event(), ctx.Queue()
