@@ -28,6 +28,9 @@ from world.scene import Scene
 SHIFT = 4  # fractional bits of the fixed-point vertices handed to OpenCV
 _ONE = 1 << SHIFT
 _NEAR = 0.02  # near clipping plane, m
+# A polygon whose vertices all lie this far outside the image leaves no pixel (anti-aliased edges
+# reach one pixel beyond a vertex; the other pixel covers rounding), px.
+_OFF_IMAGE_PX = 2.0
 
 
 @dataclass(frozen=True)
@@ -270,7 +273,15 @@ class Renderer:
         idx = idx[vis[idx]]
         if len(idx) == 0:
             return []
-        firsts = np.concatenate([[0], np.flatnonzero(np.diff(self.style_id[idx])) + 1])
+        # Runs are cut in the order above; only then are the polygons that miss the image left out, so
+        # that no two polygons come together in one fill that did not before (one fill call is even-odd:
+        # two overlapping polygons in it leave a hole), and the pixels stay exactly the same.
+        run = np.cumsum(np.concatenate([[0], np.diff(self.style_id[idx]) != 0]))
+        seen = needs_clip[idx] | self._on_image(hi[idx], lo[idx])
+        idx, run = idx[seen], run[seen]
+        if len(idx) == 0:
+            return []
+        firsts = np.concatenate([[0], np.flatnonzero(np.diff(run)) + 1])
         bounds = [*firsts.tolist(), len(idx)]
         clip = needs_clip[idx]
         order, views = idx.tolist(), self._views
@@ -318,6 +329,14 @@ class Renderer:
         # Back-face culling of walls: draw only walls facing the camera.
         facing = np.einsum("ij,ij->i", self.wall_n, cam_pos - self.wall_p) > 0
         return vis & big & (~self.is_wall | facing)
+
+    def _on_image(self, hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
+        """Polygons (wholly in front of the camera) whose vertices' bounding box meets the image.
+        ``hi``/``lo`` as in :meth:`_visible`; a polygon that needs clipping is not judged here."""
+        cam, m = self.cam, _OFF_IMAGE_PX
+        u_hi, u_lo = hi[:, 0] * cam.fx + (cam.cx - 0.5), lo[:, 0] * cam.fx + (cam.cx - 0.5)
+        v_hi, v_lo = hi[:, 1] * cam.fy + (cam.cy - 0.5), lo[:, 1] * cam.fy + (cam.cy - 0.5)
+        return (u_hi >= -m) & (u_lo <= cam.width - 1 + m) & (v_hi >= -m) & (v_lo <= cam.height - 1 + m)
 
     def _clipped_pixels(self, pc: np.ndarray):
         pc = clip_near(pc)

@@ -67,6 +67,27 @@ def test_the_frame_is_the_golden_one(case):
     assert digest(img) == golden[case[0]], f"{case[0]}: the rendered frame changed (new sha256 {digest(img)})"
 
 
+def random_poses(pad, n: int, seed: int) -> np.ndarray:
+    """``n`` poses within 80 m of ``pad``, 0.3-130 m above it, tilted up to 0.7 rad, any heading."""
+    rng = np.random.default_rng(seed)
+    return np.stack([pad.x + rng.uniform(-80, 80, n), pad.y + rng.uniform(-80, 80, n), pad.z + rng.uniform(0.3, 130, n),
+                     rng.uniform(-0.7, 0.7, n), rng.uniform(-0.7, 0.7, n), rng.uniform(-np.pi, np.pi, n)], 1)
+
+
+@pytest.mark.parametrize("seed", [3, 17])
+def test_leaving_out_the_polygons_that_miss_the_image_changes_no_pixel(seed, monkeypatch):
+    """The renderer skips polygons whose vertices all lie outside the image (after it has cut its
+    fill runs); drawing them as well must give the same bytes, from any pose."""
+    r = Renderer(make_scene(seed), CameraModel())
+    poses = random_poses(r.scene.pad, 40, seed)
+    skipped = [r.render(p, WEATHER_PRESETS["dusk"], np.random.default_rng(i)) for i, p in enumerate(poses)]
+    monkeypatch.setattr(Renderer, "_on_image", lambda self, hi, lo: np.ones(len(hi), bool))
+    for i, p in enumerate(poses):
+        drawn = r.render(p, WEATHER_PRESETS["dusk"], np.random.default_rng(i))
+        same = np.array_equal(skipped[i], drawn)
+        assert same, f"pose {np.round(p, 2).tolist()}: {np.count_nonzero(skipped[i] != drawn)} values differ"
+
+
 def test_every_case_has_a_golden_frame():
     assert sorted(json.loads(GOLDEN.read_text())) == sorted(c[0] for c in CASES)
 
