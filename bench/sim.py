@@ -15,7 +15,7 @@ work itself. ``--clock`` picks the one the last line reports:
 
     renderer_fps=<n> sim_rtf=<n>
 
-Targets: renderer >= 200 frames/s, physics >= 100x real time.
+Targets: renderer >= 300 frames/s, physics >= 100x real time.
 
     python -m bench.sim [--frames N] [--repeats R] [--seed S] [--weather W] [--clock wall|cpu]
 """
@@ -44,7 +44,7 @@ from world.scene import make_scene  # noqa: E402
 
 log = logging.getLogger("bench.sim")
 
-TARGET_FPS = 200.0  # renderer frames/s on one core
+TARGET_FPS = 300.0  # renderer frames/s on one core (issue 14)
 TARGET_RTF = 100.0  # physics + autopilot sim seconds per wall second
 TOP_M, BOTTOM_M = 120.0, 1.0  # descent heights above the pad, m
 START_OFFSET_M = 18.0  # horizontal distance from the pad at the top, m

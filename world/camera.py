@@ -96,6 +96,30 @@ LIGHT_RGB = (90, 255, 110)  # TLOF perimeter lights are green (ICAO Annex 14 vol
 LIGHT_RADIUS_M = 0.12  # a light's glowing disc, m
 
 
+def solid(size: tuple[int, int], rgb) -> np.ndarray:
+    """A (H, W, 3) uint8 frame of one colour. Filled row-wise: numpy broadcasts an RGB triple over a
+    whole frame with an inner loop of three (~1.5 ms at 448x448), a whole row at a time in ~20 us."""
+    h, w = size
+    row = np.empty((w, 3), np.uint8)
+    row[:] = rgb
+    img = np.empty((h, w, 3), np.uint8)
+    img.reshape(h, w * 3)[:] = row.reshape(w * 3)
+    return img
+
+
+_GATHER_MAX_VERTICES = 16  # polygons with more vertices (pad rings: few) are bounded one by one
+
+
+def _corner_rows(starts: np.ndarray, counts: np.ndarray) -> list:
+    """Polygons grouped by vertex count: (their indices, [vertex rows of their j-th vertex for each j]);
+    for a count above _GATHER_MAX_VERTICES, (their indices, None)."""
+    out = []
+    for c in np.unique(counts):
+        polys = np.flatnonzero(counts == c)
+        out.append((polys, [starts[polys] + j for j in range(c)] if c <= _GATHER_MAX_VERTICES else None))
+    return out
+
+
 def project(points: np.ndarray, pose, cam: CameraModel) -> np.ndarray:
     """(N,3) world points -> (N,2) pixel coordinates (points must be in front)."""
     pc = world_to_camera(points, pose)
@@ -151,8 +175,9 @@ class Renderer:
         self.flat_idx = np.arange(scene.n_flat)
         self._uv = np.zeros((len(self.verts), 2), np.int32)
         nv = len(self.verts)
-        self._buf = {"d": np.empty((nv, 3)), "pc": np.empty((nv, 3)), "xyz": np.empty((nv, 3)),
-                     "zs": np.empty(nv), "t": np.empty(nv)}
+        self._buf = {"d": np.empty((nv, 3)), "pc": np.empty((nv, 3)), "xyz": np.empty((3, nv)),
+                     "zs": np.empty(nv), "t": np.empty(nv), "hi": np.empty((3, n)), "lo": np.empty((3, n))}
+        self._corners = _corner_rows(self.starts, self.counts)
         self._views = [self._uv[a:a + c] for a, c in zip(self.starts, self.counts)]
         spans = np.asarray(scene.spans, np.int64).reshape(-1, 2)
         self._span_start, self._span_len = spans[:, 0], spans[:, 1] - spans[:, 0]
@@ -165,8 +190,7 @@ class Renderer:
     def render(self, pose, weather: Weather = Weather(), rng: np.random.Generator | None = None) -> np.ndarray:
         """Draw the view from ``pose`` (x, y, z, roll, pitch, yaw) as (H, W, 3) uint8 RGB."""
         cam = self.cam
-        img = np.empty((cam.height, cam.width, 3), np.uint8)
-        img[:] = self.scene.ground_rgb
+        img = solid((cam.height, cam.width), self.scene.ground_rgb)
         pc, hi, lo = self._project(pose)
         needs_clip = lo[:, 2] < _NEAR
         shadow_mask = None
@@ -198,12 +222,15 @@ class Renderer:
         cam, b = self.cam, self._buf
         x, y, z, roll, pitch, yaw = pose
         r_cw = R_CAM_BODY @ rotation_world_body(roll, pitch, yaw).T  # as common.geometry.world_to_camera
-        pc = np.matmul(np.subtract(self.verts, np.array([x, y, z]), out=b["d"]), r_cw.T, out=b["pc"])
+        d = b["d"]
+        for col, v in enumerate((x, y, z)):  # per column: numpy broadcasts (N, 3) - (3,) three at a time
+            np.subtract(self.verts[:, col], v, out=d[:, col])
+        pc = np.matmul(d, r_cw.T, out=b["pc"])
         zs = np.maximum(pc[:, 2], _NEAR, out=b["zs"])
-        xyz = b["xyz"]
-        np.divide(pc[:, 0], zs, out=xyz[:, 0])
-        np.divide(pc[:, 1], zs, out=xyz[:, 1])
-        xyz[:, 2] = pc[:, 2]
+        xyz = b["xyz"]  # (3, N): x/z, y/z, z
+        np.divide(pc[:, 0], zs, out=xyz[0])
+        np.divide(pc[:, 1], zs, out=xyz[1])
+        xyz[2] = pc[:, 2]
         g = 8.0 * max(cam.width, cam.height)  # guard band: fixed point must not overflow
         t = b["t"]
         # OpenCV puts pixel centres on integers; the pinhole model (and the labels) put them at +0.5.
@@ -214,7 +241,23 @@ class Renderer:
             np.clip(t, -g, g, out=t)
             np.multiply(t, _ONE, out=t)
             self._uv[:, col] = t
-        return pc, np.maximum.reduceat(xyz, self.starts), np.minimum.reduceat(xyz, self.starts)
+        hi, lo = b["hi"], b["lo"]
+        # Per polygon, vertex by vertex over all polygons of one size at once: a reduceat over
+        # thousands of four-vertex segments costs a call per segment.
+        for polys, rows in self._corners:
+            if rows is None:
+                for k in polys.tolist():
+                    seg = xyz[:, self.starts[k]:self.starts[k] + self.counts[k]]
+                    hi[:, k], lo[:, k] = seg.max(axis=1), seg.min(axis=1)
+                continue
+            top = np.take(xyz, rows[0], axis=1)
+            bottom = top.copy()
+            for row in rows[1:]:
+                v = np.take(xyz, row, axis=1)
+                np.maximum(top, v, out=top)
+                np.minimum(bottom, v, out=bottom)
+            hi[:, polys], lo[:, polys] = top, bottom
+        return pc, hi.T, lo.T
 
     def _pad_world_ring(self, n: int, scale: float) -> np.ndarray:
         """``n`` points on a circle of ``scale`` x the pad's radius around its centre, on its roof."""
@@ -361,7 +404,7 @@ class Renderer:
             img = cv2.multiply(img, (*scale.tolist(), 0.0))
         if w.haze > 0:
             a = 1.0 - np.exp(-w.haze * max(height_m, 0.0) / 1000.0)
-            img = cv2.addWeighted(img, 1.0 - a, np.full_like(img, w.haze_rgb), a, 0.0)
+            img = cv2.addWeighted(img, 1.0 - a, solid(img.shape[:2], w.haze_rgb), a, 0.0)
         if w.blur_px >= 1.5:
             k = int(round(w.blur_px)) | 1
             kernel = np.zeros((k, k), np.float32)
@@ -369,7 +412,7 @@ class Renderer:
             img = cv2.filter2D(img, -1, kernel)
         if w.contrast != 1.0:
             mean = cv2.mean(img)[:3]
-            img = cv2.addWeighted(img, w.contrast, np.full_like(img, [int(m) for m in mean]), 1.0 - w.contrast, 0.0)
+            img = cv2.addWeighted(img, w.contrast, solid(img.shape[:2], [int(m) for m in mean]), 1.0 - w.contrast, 0.0)
         rng = rng or np.random.default_rng()
         if w.rain > 0:
             img = self._rain(img, w.rain, rng)
