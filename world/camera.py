@@ -241,9 +241,14 @@ class Renderer:
             np.clip(t, -g, g, out=t)
             np.multiply(t, _ONE, out=t)
             self._uv[:, col] = t
-        hi, lo = b["hi"], b["lo"]
-        # Per polygon, vertex by vertex over all polygons of one size at once: a reduceat over
-        # thousands of four-vertex segments costs a call per segment.
+        hi, lo = self._bounds(xyz)
+        return pc, hi.T, lo.T
+
+    def _bounds(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per polygon, the max and min ``(3, P)`` of its vertices' rows of ``xyz`` ``(3, N)``, vertex
+        by vertex over all polygons of one size at once (a reduceat over thousands of four-vertex
+        segments costs a call per segment)."""
+        hi, lo = self._buf["hi"], self._buf["lo"]
         for polys, rows in self._corners:
             if rows is None:
                 for k in polys.tolist():
@@ -257,7 +262,7 @@ class Renderer:
                 np.maximum(top, v, out=top)
                 np.minimum(bottom, v, out=bottom)
             hi[:, polys], lo[:, polys] = top, bottom
-        return pc, hi.T, lo.T
+        return hi, lo
 
     def _pad_world_ring(self, n: int, scale: float) -> np.ndarray:
         """``n`` points on a circle of ``scale`` x the pad's radius around its centre, on its roof."""
