@@ -131,6 +131,27 @@ def target_lines(res: dict, models: list[str]) -> list[str]:
     return lines
 
 
+def fewest_decisive_wins(n: int, alpha: float = ALPHA) -> int | None:
+    """The fewest trials of ``n`` paired ones that a gate must land where the paper's fails (failing none
+    the other way) for an exact two-sided sign test to give p < ``alpha``; None if even ``n`` do not."""
+    for k in range(1, n + 1):
+        if 2.0 * 0.5 ** k < alpha:
+            return k
+    return None
+
+
+def power_line(res: dict) -> str:
+    """How many landings won make a difference significant at the scenarios' size (why 10 trials are few)."""
+    ns = sorted({d["n"] for sc in res["scenarios"].values() for d in sc["models"].values() if d["n"]})
+    if not ns:
+        return ""
+    k = fewest_decisive_wins(ns[-1])
+    need = f"at least {k} of them" if k else "more trials than were flown"
+    return (f"How much a gate can show at this size: with {ns[-1]} paired trials, a gate whose whole advantage "
+            f"is landing trials that the paper's gate fails is significant (exact two-sided sign test, "
+            f"p < {ALPHA}) only if it lands {need} and fails none that the paper's gate lands.")
+
+
 def lines(res: dict, models: list[str]) -> list[str]:
     """The report's section on the gates."""
     gates = _gates(res, models)
@@ -139,4 +160,4 @@ def lines(res: dict, models: list[str]) -> list[str]:
             f"gate), and whether the gate is better or worse at p < {ALPHA}.", "", *_against_paper(res, gates), "",
             "Frame by frame: the share of frames where the gate picked the oracle's expert / its mean regret, px "
             "(the chosen box's centre error minus the oracle box's).", "", *_frame_level(res, gates), "",
-            "### Targets", "", *target_lines(res, models), ""]
+            "### Targets", "", *target_lines(res, models), "", power_line(res), ""]

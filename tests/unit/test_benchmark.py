@@ -160,6 +160,14 @@ def test_the_gates_section_says_who_beats_the_paper_and_checks_the_targets():
     assert ("`dual:prior`, is within 25% of the oracle's mean error in every scenario: "
             "NOT met: twin (0.23 against 0.10 m)") in text
     assert "| twin | 0.90 / 0.1 |" not in text and "0.90 / 0.1" in text  # the prior's agreement / regret column
+    assert "with 8 paired trials" in text and "only if it lands at least 6 of them" in text
+
+
+def test_the_fewest_decisive_wins_are_those_of_an_exact_sign_test():
+    # two-sided: 2 * 0.5**k; 5 wins give 0.0625, 6 give 0.031
+    assert gating_report.fewest_decisive_wins(10) == 6
+    assert gating_report.fewest_decisive_wins(5) is None  # even 5 of 5 give 0.0625
+    assert gating_report.fewest_decisive_wins(10, alpha=0.01) == 8  # 2 / 256 = 0.0078
 
 
 def test_report_only_rebuilds_the_outputs_from_out_without_a_session(tmp_path, monkeypatch):
