@@ -107,16 +107,13 @@ def solid(size: tuple[int, int], rgb) -> np.ndarray:
     return img
 
 
-_GATHER_MAX_VERTICES = 16  # polygons with more vertices (pad rings: few) are bounded one by one
-
-
 def _corner_rows(starts: np.ndarray, counts: np.ndarray) -> list:
-    """Polygons grouped by vertex count: (their indices, [vertex rows of their j-th vertex for each j]);
-    for a count above _GATHER_MAX_VERTICES, (their indices, None)."""
+    """Polygons grouped by vertex count c: (their indices P, the vertex rows of all of them, j-th vertex
+    of every polygon after the (j-1)-th, shape (c * len(P),), c)."""
     out = []
     for c in np.unique(counts):
         polys = np.flatnonzero(counts == c)
-        out.append((polys, [starts[polys] + j for j in range(c)] if c <= _GATHER_MAX_VERTICES else None))
+        out.append((polys, (starts[polys][None, :] + np.arange(c)[:, None]).ravel(), int(c)))
     return out
 
 
@@ -245,23 +242,13 @@ class Renderer:
         return pc, hi.T, lo.T
 
     def _bounds(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per polygon, the max and min ``(3, P)`` of its vertices' rows of ``xyz`` ``(3, N)``, vertex
-        by vertex over all polygons of one size at once (a reduceat over thousands of four-vertex
-        segments costs a call per segment)."""
+        """Per polygon, the max and min ``(3, P)`` of its vertices' rows of ``xyz`` ``(3, N)``: for all
+        polygons of one size at once, one gather and two reductions (a reduceat over thousands of
+        four-vertex segments costs a call per segment)."""
         hi, lo = self._buf["hi"], self._buf["lo"]
-        for polys, rows in self._corners:
-            if rows is None:
-                for k in polys.tolist():
-                    seg = xyz[:, self.starts[k]:self.starts[k] + self.counts[k]]
-                    hi[:, k], lo[:, k] = seg.max(axis=1), seg.min(axis=1)
-                continue
-            top = np.take(xyz, rows[0], axis=1)
-            bottom = top.copy()
-            for row in rows[1:]:
-                v = np.take(xyz, row, axis=1)
-                np.maximum(top, v, out=top)
-                np.minimum(bottom, v, out=bottom)
-            hi[:, polys], lo[:, polys] = top, bottom
+        for polys, rows, c in self._corners:
+            v = np.take(xyz, rows, axis=1).reshape(3, c, len(polys))
+            hi[:, polys], lo[:, polys] = v.max(axis=1), v.min(axis=1)
         return hi, lo
 
     def _pad_world_ring(self, n: int, scale: float) -> np.ndarray:
