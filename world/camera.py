@@ -158,6 +158,8 @@ class Renderer:
             self.is_wall[k] = True
             self.wall_n[k] = nrm
             self.wall_p[k] = polys[k][0][0]
+        self._walls = np.flatnonzero(self.is_wall)  # culling needs the walls alone
+        self._wall_normal, self._wall_point = self.wall_n[self._walls], self.wall_p[self._walls]
         self.fine = self.counts >= 12  # curved pad markings and letters: anti-alias them
         # Plain lists: indexing numpy arrays per polygon costs more than the fill.
         self._layer_list = self.layers.tolist()
@@ -235,7 +237,7 @@ class Renderer:
             np.multiply(pc[:, col], f, out=t)
             np.divide(t, zs, out=t)
             np.add(t, c - 0.5, out=t)
-            np.clip(t, -g, g, out=t)
+            np.minimum(np.maximum(t, -g, out=t), g, out=t)  # np.clip's values, at half its cost
             np.multiply(t, _ONE, out=t)
             self._uv[:, col] = t
         hi, lo = self._bounds(xyz)
@@ -362,8 +364,9 @@ class Renderer:
         # Level of detail: skip polygons smaller than ~0.6 px (road paint from high up).
         big = self.radius * self.cam.fx / np.maximum(hi[:, 2], _NEAR) > 0.3
         # Back-face culling of walls: draw only walls facing the camera.
-        facing = np.einsum("ij,ij->i", self.wall_n, cam_pos - self.wall_p) > 0
-        return vis & big & (~self.is_wall | facing)
+        keep = vis & big
+        keep[self._walls] &= np.einsum("ij,ij->i", self._wall_normal, cam_pos - self._wall_point) > 0
+        return keep
 
     def _on_image(self, hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
         """Polygons (wholly in front of the camera) whose vertices' bounding box meets the image.
@@ -391,9 +394,9 @@ class Renderer:
 
     def _weather(self, img: np.ndarray, w: Weather, height_m: float, rng) -> np.ndarray:
         gain = w.light * w.exposure
-        scale = np.array(w.tint) * gain
-        if not np.allclose(scale, 1.0):
-            img = cv2.multiply(img, (*scale.tolist(), 0.0))
+        scale = [c * gain for c in w.tint]
+        if any(abs(c - 1.0) > 1e-8 + 1e-5 for c in scale):  # np.allclose(scale, 1.0), without its cost
+            img = cv2.multiply(img, (*scale, 0.0))
         if w.haze > 0:
             a = 1.0 - np.exp(-w.haze * max(height_m, 0.0) / 1000.0)
             img = cv2.addWeighted(img, 1.0 - a, solid(img.shape[:2], w.haze_rgb), a, 0.0)
