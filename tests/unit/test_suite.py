@@ -189,7 +189,7 @@ def test_the_pad_prior_is_the_pad_plus_an_error_drawn_per_trial():
     assert pad_prior(parse_args([]), plain[0]) is None
 
 
-@pytest.mark.parametrize("name", ["standard", "quick", "gating"])
+@pytest.mark.parametrize("name", ["standard", "quick", "gating", "schedule"])
 def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(name):
     from pathlib import Path
 
@@ -203,3 +203,10 @@ def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(n
             mine = {k: v for k, v in sc.settings.items() if k != "pad_prior_sigma_m"}
             assert sc.seed == standard.scenarios[sc_name].seed and mine == standard.scenarios[sc_name].settings
         assert "dual:oracle" in suite.models() and "dual:prior" in suite.models()
+    if name == "schedule":  # the gating suite's trials, the paper's dual, only the schedule differs
+        gating = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "gating.yaml")
+        assert suite.scenarios.keys() == gating.scenarios.keys() and suite.models() == ["dual"]
+        for sc_name, sc in suite.scenarios.items():
+            mine = {k: v for k, v in sc.settings.items() if k != "schedule"}
+            assert sc.settings["schedule"] == "gated" and sc.seed == gating.scenarios[sc_name].seed
+            assert mine == gating.scenarios[sc_name].settings and sc.trials == gating.scenarios[sc_name].trials
