@@ -47,3 +47,31 @@ def test_a_copy_with_the_scenarios_at_the_top_reads_as_the_run(tmp_path):
     result = before_after.main(before_after.parse_args(["--before", str(copy), "--after", str(run),
                                                         "--out", str(tmp_path / "o")]))
     assert result["wind4"]["n"] == 1 and result["wind4"]["wilcoxon_p"] == 1.0
+
+
+def test_expert_cpu_seconds_and_the_before_runs_intervals(tmp_path, capsys):
+    before, after = tmp_path / "before", tmp_path / "after"
+
+    def cpu_row(trial, error, far, near, success=True):
+        return {**row(trial, error, success=success), "expert_cpu_s": {"far": far, "near": near}}
+
+    write(before, "nominal", [cpu_row(f"t{i:03d}", 0.05 + 0.01 * i, 30.0, 10.0) for i in range(10)])
+    write(after, "nominal", [cpu_row(f"t{i:03d}", 0.05 + 0.01 * (9 - i), 10.0, 10.0) for i in range(10)])
+    write(before, "night", [cpu_row(f"t{i:03d}", 0.1, 20.0, 20.0) for i in range(10)])
+    write(after, "night", [cpu_row(f"t{i:03d}", 14.0, 20.0, 20.0, success=False) for i in range(10)])
+    result = before_after.main(before_after.parse_args(["--before", str(before), "--after", str(after)]))
+    assert result["nominal"]["before"]["expert_cpu_s"] == 40.0 and result["nominal"]["after"]["expert_cpu_s"] == 20.0
+    assert result["nominal"]["inside_before_ci95"]  # the same errors in another order: inside both intervals
+    assert not result["night"]["inside_before_ci95"]  # 0 of 10 landed where 10 of 10 did
+    # 800 -> 600 CPU seconds over the 20 paired landings
+    assert before_after.cpu_change_pct(result) == pytest.approx(-25.0)
+    out = capsys.readouterr().out
+    assert out.rstrip().splitlines()[-1] == "within_ci=1/2 expert_cpu_change_pct=-25.0"
+    assert "| yes | 40.00 / 20.00 |" in out
+
+
+def test_rows_without_cpu_seconds_give_no_change():
+    rows = [row("t000", 0.1)]
+    side = before_after._side(rows)
+    assert side["expert_cpu_s"] is None
+    assert before_after.cpu_change_pct({"s": {"n": 1, "before": side, "after": side}}) is None
