@@ -108,8 +108,8 @@ def solid(size: tuple[int, int], rgb) -> np.ndarray:
 
 
 def _corner_rows(starts: np.ndarray, counts: np.ndarray) -> list:
-    """Polygons grouped by vertex count c: (their indices P, the vertex rows of all of them, j-th vertex
-    of every polygon after the (j-1)-th, shape (c * len(P),), c)."""
+    """Polygons grouped by vertex count ``c``: (their indices, their vertex rows vertex-major: every
+    polygon's first vertex, then every polygon's second, and so on, ``c``)."""
     out = []
     for c in np.unique(counts):
         polys = np.flatnonzero(counts == c)
