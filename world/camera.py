@@ -151,15 +151,11 @@ class Renderer:
         self.colors = [tuple(int(c) for c in p[1]) for p in polys]
         self.layers = np.array([p[2] for p in polys])
         n = len(polys)
-        self.is_wall = np.zeros(n, bool)
-        self.wall_n = np.zeros((n, 3))
-        self.wall_p = np.zeros((n, 3))
-        for k, nrm in scene.wall_normals.items():
-            self.is_wall[k] = True
-            self.wall_n[k] = nrm
-            self.wall_p[k] = polys[k][0][0]
-        self._walls = np.flatnonzero(self.is_wall)  # culling needs the walls alone
-        self._wall_normal, self._wall_point = self.wall_n[self._walls], self.wall_p[self._walls]
+        # Back-face culling needs the walls alone: their indices, outward normals and a point on each.
+        walls = sorted(scene.wall_normals)
+        self._walls = np.array(walls, np.int64)
+        self._wall_normal = np.array([scene.wall_normals[k] for k in walls], float).reshape(-1, 3)
+        self._wall_point = np.array([polys[k][0][0] for k in walls], float).reshape(-1, 3)
         self.fine = self.counts >= 12  # curved pad markings and letters: anti-alias them
         # Plain lists: indexing numpy arrays per polygon costs more than the fill.
         self._layer_list = self.layers.tolist()
