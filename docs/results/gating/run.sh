@@ -2,6 +2,7 @@
 # The gating run (issue 13) with the experts now in weights/, as one resumable script:
 #   bash docs/results/gating/run.sh          # from the repository root; logs to runs/gating_chain/log.txt
 #   bash docs/results/gating/run.sh gate     # only step 1 (the flights and weights/gate.json)
+#   PARALLEL=3 bash docs/results/gating/run.sh   # three vehicles at once (default 2; lock-step: same rows)
 # 1. the learned gate's flights (dual, the paper's gate, over validation cities: docs/model_card_preamble.md) and
 #    weights/gate.json trained on them, so the learned gate is fitted to the experts it gates;
 # 2. the gating suite (experiments/suites/gating.yaml) into runs/gating, with --resume: a killed run (or a new
@@ -34,4 +35,4 @@ step "train_gate" "$OUT/gate.done" "$PY" -m experiments.train_gate --flights "$F
   "$F/rain_wind" --out weights/gate.json --min-p 0.3
 [ "${1:-}" = gate ] && { echo "$(date -u +%FT%TZ) gate done" | tee -a "$LOG"; exit 0; }
 step "gating suite" "$OUT/suite.done" "$PY" -m experiments.benchmark --suite experiments/suites/gating.yaml \
-  --out runs/gating --parallel 2 --resume
+  --out runs/gating --parallel "${PARALLEL:-2}" --resume
