@@ -1,8 +1,10 @@
 """Chaos: dual landings while a random service is killed at a random moment of each.
 
-    python -m experiments.chaos --trials N --seed S [--out DIR] [--services LIST] [--kill-after-s A,B] [--resume]
+    python -m experiments.chaos --trials N --seed S [--out DIR] [--services LIST] [--kill-after-s A,B] [--z0 LIST]
+                                [--resume]
 
-Each trial draws (from ``--seed``) a start of the paper's protocol, a city
+Each trial draws (from ``--seed``) a start of the paper's protocol (its start
+box, and its altitudes unless ``--z0`` gives others), a city
 from 0..9999, one service of ``--services`` (default every service but the
 sim: far_expert, near_expert, fusion, controller) and a moment ``--kill-after-s``
 seconds (wall) after the trial's reset; at that moment the service is
@@ -29,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from common.argtypes import interval, non_negative_int, positive_int
+from common.argtypes import floats, interval, non_negative_int, positive_int
 from common.messages import ResetRequest
 from experiments.analysis import stats
 from experiments.landing.runner import LandingRunner, ModelConfig, result_dict
@@ -42,9 +44,11 @@ KILL_STREAM = 7  # the random stream (beside --seed) that draws each trial's vic
 WALL_LIMIT_S = 600.0  # a trial without a terminal Event by then is a hang, s
 
 
-def plan(n: int, seed: int, victims: tuple[str, ...], after_s: tuple[float, float]) -> list[dict]:
-    """Each trial's start (the paper's protocol, a city of its own) and its kill: service and moment, s."""
-    starts = draw_starts(n, seed, PAPER["x0"], PAPER["y0"], PAPER["z0"], scene_seeds=[0, 9999])
+def plan(n: int, seed: int, victims: tuple[str, ...], after_s: tuple[float, float],
+         z0s: tuple[float, ...] = PAPER["z0"]) -> list[dict]:
+    """Each trial's start (the paper's protocol at altitudes ``z0s``, m; a city of its own) and its kill: service
+    and moment, s."""
+    starts = draw_starts(n, seed, PAPER["x0"], PAPER["y0"], z0s, scene_seeds=[0, 9999])
     rng = np.random.default_rng([seed, KILL_STREAM])
     for s in starts:
         s["kill"] = {"service": str(victims[int(rng.integers(len(victims)))]),
@@ -96,8 +100,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--kill-after-s", type=interval("--kill-after-s"), default=[2.0, 40.0], metavar="A,B",
                    help="the kill comes A..B s (wall) after each trial's reset")
     p.add_argument("--time-limit-s", type=positive_int("--time-limit-s"), default=150, help="sim time per trial")
+    p.add_argument("--z0", default=",".join(f"{z:g}" for z in PAPER["z0"]), metavar="LIST",
+                   help="start altitudes, comma-separated, m (default the paper's %(default)s; over 27 m clears "
+                        "every roof)")
     p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
     a = p.parse_args(argv)
+    try:
+        a.z0 = tuple(floats(len(a.z0.split(",")), "--z0")(a.z0))
+    except argparse.ArgumentTypeError as e:
+        p.error(str(e))
+    if any(z <= 0 for z in a.z0):
+        p.error(f"--z0: altitudes must be above ground, got {list(a.z0)}")
     a.victims = tuple(s.strip() for s in a.services.split(",") if s.strip())
     bad = [s for s in a.victims if s not in VICTIMS]
     if bad or not a.victims:
@@ -110,7 +123,7 @@ def main(argv=None) -> dict:
     a = parse_args(argv)
     path = a.out / "trials.jsonl"
     done = {r["trial"] for r in stats.rows_to_resume(path, a.resume)}
-    todo = [s for s in plan(a.trials, a.seed, a.victims, tuple(a.kill_after_s)) if s["trial"] not in done]
+    todo = [s for s in plan(a.trials, a.seed, a.victims, tuple(a.kill_after_s), a.z0) if s["trial"] not in done]
     flown = len(done)
     with LandingRunner(ModelConfig("dual"), namespace="chaos", log_path=a.out / "services.log") as runner:
         for s in tqdm(todo, desc="chaos", unit="trial"):

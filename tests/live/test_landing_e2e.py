@@ -12,12 +12,13 @@
   oracle) flown from the same start relative to the pad with the pad at
   (-80, 75) and at (-60, 95) lands next to each pad.
 
-Starts are low (40-42 m, about 23 m above the pad's 16.7 m roof in scene 3)
-to bound the run time, except the near-only 110 m start, whose sim time limit
-bounds it. Scene 3 (a trial seed, never seen in training) because the issue's
-start (-70, 65, 40) must see the pad: in a city whose pad roof is 25-28 m
-high (seeds 0, 7, 11) it is 12-14 m above the roof and 14 m to the side, with
-the pad at or beyond the edge of the 90 deg view.
+Starts are low (40 m through the stack, 23 m above the pad's 16.7 m roof in
+scene 3; 30 m in process, 13 m above it) to bound the run time, except the
+near-only 110 m start, whose sim time limit bounds it. Scene 3 (a trial seed,
+never seen in training) because the issue's start (-70, 65, 40) must see the
+pad: in a city whose pad roof is 25-28 m high (seeds 0, 7, 11) it is 12-14 m
+above the roof and 14 m to the side, with the pad at or beyond the edge of the
+90 deg view.
 """
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ TIME_LIMIT_S = 90.0  # simulated seconds per trial: a 15-85 m descent, or the lo
 TRIAL_WALL_S = 300.0  # wall-clock bound on one lock-step trial on two busy cores
 REPLAY_WALL_S = 240.0  # wall-clock bound on one in-process flight
 MOVED_PAD = (-60.0, 95.0)
-REPLAY_OFFSET = (4.0, -3.0, 36.0)  # start relative to the pad (x, y) and absolute z (19 m over the roof), m
+REPLAY_OFFSET = (4.0, -3.0, 30.0)  # start relative to the pad (x, y) and absolute z (13 m over the roof), m
 
 
 def _request(trial: str, start, pad=PAD) -> ResetRequest:

@@ -34,7 +34,8 @@ def namespaces_work():
 
 
 def test_a_landing_through_the_mesh_is_the_landing_on_one_router(namespaces_work, tmp_path):
-    args = mesh.parse_args(["--pings", "30"])
+    # 13 m above the pad's roof (16.7 m in scene 3) and 3 m aside: a short landing, flown twice (mesh, one router)
+    args = mesh.parse_args(["--pings", "30", "--start", "-78,73,30"])
     report = mesh.run(args, tmp_path)
     base, ours = report["baseline"], report["mesh"]
     summary = {k: (base[k], ours[k]) for k in mesh.COMPARED}

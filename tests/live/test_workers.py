@@ -54,7 +54,10 @@ def _rows(out: Path) -> list[dict]:
 
 
 def test_a_worker_killed_mid_trial_loses_nothing_and_the_rows_are_the_local_ones(tmp_path):
-    common = ["--models", "dual", "--trials", "1", "--seed", "7", "--z0", "35", "--time-limit-s", "90"]
+    # A start within 2 m of the pad and 9 m above its roof (26.4 m in scene 0): a 10-15 s landing, long enough to
+    # be killed in, and each of the test's two flights costs a quarter of one from the paper's start box.
+    common = ["--models", "dual", "--trials", "1", "--seed", "7", "--x0", "-81,-79", "--y0", "74,76", "--z0", "35",
+              "--time-limit-s", "90"]
     remote = tmp_path / "remote"
     with Stack(ROOT / "compose.yaml", port=free_port(), only=[], log_sink=tmp_path / "router.log") as net:
         endpoint = f"tcp/127.0.0.1:{net.port}"

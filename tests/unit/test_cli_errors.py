@@ -31,7 +31,7 @@ MODULES = {
     "camera": "services.camera.__main__", "mavlink_bridge": "services.mavlink_bridge.__main__",
     "render_descent": "experiments.render_descent",
     "recorder": "services.recorder.__main__", "viewer": "services.viewer.__main__",
-    "replay_mcap": "experiments.replay_mcap", "export": "experiments.export",
+    "replay_mcap": "experiments.replay_mcap", "export": "experiments.export", "chaos": "experiments.chaos",
 }
 # Options every case of a command line needs besides the bad one.
 REQUIRED = {
@@ -44,6 +44,7 @@ REQUIRED = {
     "camera": ["--source", "video.mp4"], "mavlink_bridge": ["--mavlink", "udpout:127.0.0.1:14540"],
     "recorder": ["--out", "out.mcap"], "replay_mcap": [str(ROOT / "README.md")],
     "render_descent": ["--out", "descent.avi"], "export": ["--expert", "far"],
+    "chaos": ["--trials", "1", "--seed", "0"],
 }
 
 
@@ -135,6 +136,8 @@ BAD_OPTIONS = [
     case("trials", ["--seed", "-1"]), case("trials", ["--namespace", "/bad"]), case("trials", ["--scene-seed", "20000"]),
     case("trials", ["--helipad", "1,nan"]), case("trials", ["--parallel", "0"]),
     case("main", ["--trials", "abc"]), case("main", ["--wind", "nan"]),
+    case("chaos", ["--z0", "40,x"]), case("chaos", ["--z0", "-5"]), case("chaos", ["--z0", "nan"]),
+    case("chaos", ["--services", "sim"]),
     case("land", ["--start", "1,2"]), case("land", ["--start", "1,2,nan"]), case("land", ["--start", "1,2,-5"]),
     case("land", ["--yaw-deg", "nan"]), case("land", ["--wind", "-1"]), case("land", ["--scene-seed", "-1"]),
     case("land", ["--time-limit-s", "0"]), case("land", ["--model", "x"]), case("land", ["--helipad", "a,b"]),
