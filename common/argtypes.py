@@ -78,6 +78,16 @@ def floats(n: int, name: str):
     return parse
 
 
+def altitudes(name: str):
+    """A parser of one or more comma-separated finite altitudes above the ground, m."""
+    def parse(text: str) -> list[float]:
+        vals = floats(len(text.split(",")), name)(text)
+        if any(z <= 0 for z in vals):
+            raise argparse.ArgumentTypeError(f"{name}: altitudes must be above ground, got {vals}")
+        return vals
+    return parse
+
+
 def interval(name: str):
     """A parser of ``A,B`` with A <= B."""
     pair = floats(2, name)

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from common.argtypes import floats, interval, non_negative_int, positive_int
+from common.argtypes import altitudes, interval, non_negative_int, positive_int
 from common.messages import ResetRequest
 from experiments.analysis import stats
 from experiments.landing.runner import LandingRunner, ModelConfig, result_dict
@@ -100,17 +100,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--kill-after-s", type=interval("--kill-after-s"), default=[2.0, 40.0], metavar="A,B",
                    help="the kill comes A..B s (wall) after each trial's reset")
     p.add_argument("--time-limit-s", type=positive_int("--time-limit-s"), default=150, help="sim time per trial")
-    p.add_argument("--z0", default=",".join(f"{z:g}" for z in PAPER["z0"]), metavar="LIST",
+    p.add_argument("--z0", type=altitudes("--z0"), default=",".join(f"{z:g}" for z in PAPER["z0"]), metavar="LIST",
                    help="start altitudes, comma-separated, m (default the paper's %(default)s; over 27 m clears "
                         "every roof)")
     p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
     a = p.parse_args(argv)
-    try:
-        a.z0 = tuple(floats(len(a.z0.split(",")), "--z0")(a.z0))
-    except argparse.ArgumentTypeError as e:
-        p.error(str(e))
-    if any(z <= 0 for z in a.z0):
-        p.error(f"--z0: altitudes must be above ground, got {list(a.z0)}")
     a.victims = tuple(s.strip() for s in a.services.split(",") if s.strip())
     bad = [s for s in a.victims if s not in VICTIMS]
     if bad or not a.victims:

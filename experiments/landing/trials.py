@@ -48,7 +48,7 @@ from common.launch import Stack, compose_env, free_port, load_compose
 from common.keys import EXPERTS
 from common.messages import MODES as CLOCKS, WEATHERS, PadPrior, ResetRequest
 from experiments.analysis import stats
-from common.argtypes import (floats, int_range, interval, join_negative_values, namespace, non_negative,
+from common.argtypes import (altitudes, floats, int_range, interval, join_negative_values, namespace, non_negative,
                              non_negative_int, number, positive_int, unit_interval)
 from experiments.training.make_dataset import SPLIT_SEEDS, TRIAL_SEEDS_END
 from experiments.landing.runner import MODELS, LandingRunner, ModelConfig, result_dict
@@ -423,7 +423,7 @@ def parse_args(argv=None):
                                        "record flights a learned gate trains on); overrides --scene-seed")
     p.add_argument("--x0", type=interval("--x0"), default=[-95.0, -65.0], help="start x range A,B, m")
     p.add_argument("--y0", type=interval("--y0"), default=[60.0, 90.0], help="start y range A,B, m")
-    p.add_argument("--z0", default="70,80,90,110", help="start altitudes, comma-separated, m")
+    p.add_argument("--z0", type=altitudes("--z0"), default="70,80,90,110", help="start altitudes, comma-separated, m")
     p.add_argument("--wind", type=non_negative("--wind"), default=0.0, help="steady wind, m/s (random direction)")
     p.add_argument("--gust", type=non_negative("--gust"), default=0.0, help="turbulence intensity, m/s")
     p.add_argument("--weather", choices=WEATHERS, default="clear")
@@ -474,12 +474,9 @@ def parse_args(argv=None):
     a.argv = list(raw)  # what a remote worker rebuilds these options from
     try:
         a.models_cfg = parse_models(a.models, a.gate, a.smoothing)
-        a.z0 = floats(len(a.z0.split(",")), "--z0")(a.z0)
         a.occlusion = parse_occlusion(a.occlusion)
     except argparse.ArgumentTypeError as e:
         p.error(str(e))
-    if any(z <= 0 for z in a.z0):
-        p.error(f"--z0: altitudes must be above ground, got {a.z0}")
     if not 0 <= a.scene_seed < TRIAL_SEEDS_END:
         p.error(f"--scene-seed: {a.scene_seed} outside 0..{TRIAL_SEEDS_END - 1} (higher seeds are training scenes)")
     if a.video is not None and not 0 <= a.video < a.trials:
