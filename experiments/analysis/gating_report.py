@@ -112,6 +112,8 @@ def target_lines(res: dict, models: list[str]) -> list[str]:
                  f"({', '.join(fams) or 'none flown'}): {'met' if fams and beaten == fams else 'NOT met'}; wins: "
                  + ("; ".join(f"{f}: {', '.join(w)}" for f, w in sorted(wins.items())) or "none")
                  + f"; significantly worse: {', '.join(worse) or 'nowhere'}.")
+    if ORACLE in models:
+        lines.append(oracle_bound_line(res, fams))
     twin = [sc["models"][PRIOR] for sc in res["scenarios"].values()
             if sc["settings"].get("twin_pad") and PRIOR in sc["models"] and sc["models"][PRIOR]["n"]]
     if twin:
@@ -129,6 +131,26 @@ def target_lines(res: dict, models: list[str]) -> list[str]:
         lines.append(f"- The best deployable gate, `{best}`, is within {ORACLE_MARGIN:.0%} of the oracle's mean error "
                      f"in every scenario: {'met' if not over else 'NOT met: ' + ', '.join(over)}.")
     return lines
+
+
+def oracle_bound_line(res: dict, fams: list[str]) -> str:
+    """What the upper bound itself does against the paper's gate in each target family: a family where even the
+    oracle (the expert whose box is nearest the true pad, every frame) is not significantly better is one that
+    no gate choosing between these experts' boxes can be expected to win: the experts, not the gate, decide it."""
+    cells, won = [], []
+    for f in fams:
+        ps = []
+        for name, sc in res["scenarios"].items():
+            if family(sc["settings"]) == f and ORACLE in sc["models"] and sc["models"][ORACLE]["n"]:
+                v = verdict(sc, ORACLE)
+                ps.append(f"{name} p {_f(sc.get('wilcoxon_vs_dual', {}).get(ORACLE), 3)}"
+                          + ("" if v == "same" else f", {v}"))
+                if v == "better" and f not in won:
+                    won.append(f)
+        if ps:
+            cells.append(f"{f}: {'; '.join(ps)}")
+    return (f"- The bound: `{ORACLE}` beats the paper's gate (p < {ALPHA}) in "
+            f"{', '.join(won) or 'no target family'} ({' | '.join(cells) or 'none flown'}).")
 
 
 def fewest_decisive_wins(n: int, alpha: float = ALPHA) -> int | None:

@@ -156,6 +156,8 @@ def test_the_gates_section_says_who_beats_the_paper_and_checks_the_targets():
     text = "\n".join(gating_report.lines(res, models))
     assert "(night or rain, twin pad): NOT met; wins: twin pad: twin (dual:prior)" in text  # night won nowhere
     assert "significantly worse: twin (dual:uncertainty)" in text
+    assert "- The bound: `dual:oracle` beats the paper's gate (p < 0.05) in twin pad (night or rain: night p 1.000 | " \
+           "twin pad: twin p 0.008, better)." in text  # the night was lost by every gate, the oracle too
     assert "`dual:prior` lands on the right pad in >= 95% of twin-pad trials: 8/8, met." in text
     assert ("`dual:prior`, is within 25% of the oracle's mean error in every scenario: "
             "NOT met: twin (0.23 against 0.10 m)") in text
