@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # Mirror a benchmark run's records into the repository, so that a run flown over several sessions survives the
 # loss of its machine (the run itself, runs/gating, is not committed):
-#   bash docs/results/gating/backup.sh [SRC] [DST]    # defaults: runs/gating docs/results/gating/in_progress
+#   bash docs/results/gating/backup.sh [SRC] [DST]    # defaults: runs/gating docs/results/gating/records
 # Copies the top-level run.json and each scenario's trials.jsonl, run.json and starts.json, and gzips the per-frame
 # diagnosis of every trial that did not land (the report's failure causes come from them). To go on elsewhere:
-#   mkdir -p runs && cp -r docs/results/gating/in_progress runs/gating && gunzip -r runs/gating
+#   mkdir -p runs && cp -r docs/results/gating/records runs/gating && gunzip -r runs/gating
 #   bash docs/results/gating/run.sh    # its flights and gate file must be those of the run (gate.json as committed)
 set -euo pipefail
 src=${1:-runs/gating}
-dst=${2:-docs/results/gating/in_progress}
+dst=${2:-docs/results/gating/records}
 [ -f "$src/run.json" ] || { echo "backup.sh: $src/run.json: no benchmark run there" >&2; exit 2; }
 mkdir -p "$dst/scenarios"
 cp "$src/run.json" "$dst/run.json"
