@@ -9,7 +9,8 @@ valid or not (the lock-step simulator waits for the command of every frame):
 
 1. **pair**: detections are collected per seq until every expected expert
    has answered, or ``deadline_s`` (wall) has passed since the first one
-   arrived; then the seq is decided with what arrived (dual degrades to one
+   that ran the network arrived (a skipped answer does not start the wait:
+   it comes at once; :meth:`_Pending.due_s`); then the seq is decided with what arrived (dual degrades to one
    expert, never stalls). Deciding seq k first decides every older pending
    seq. Detections for a decided seq (stale, or late past the deadline) and
    repeats are ignored and counted.
@@ -84,7 +85,8 @@ class FusionConfig:
     # depend on machine speed); in real time use about one frame period (0.08 s at 10 Hz). A dead expert (no
     # liveliness) is never waited for.
     deadline_s: float = param(1.0, "wall time a frame waits for the slower expert after the first detections of "
-                                   "it (lock-step: patient; real time: about one frame period)", "s", above=0.0)
+                                   "it that ran the network (skips alone: twice this after the first skip; "
+                                   "lock-step: patient; real time: about one frame period)", "s", above=0.0)
     width: int = param(448, "camera frame width; the gate's image centre c_x = width / 2", "px", lo=1,
                        option="--frame-width", env="FUSION_FRAME_WIDTH")
     height: int = param(448, "camera frame height; c_y = height / 2", "px", lo=1, option="--frame-height",
@@ -227,6 +229,15 @@ class _Pending:
     t: float
     first_s: float  # wall time the first detections of this seq arrived, s
     dets: dict[str, Detections] = field(default_factory=dict)
+    computed_s: float | None = None  # wall time the first detections that ran the network arrived, s
+
+    def due_s(self, deadline_s: float) -> float:
+        """When the frame is decided with what has arrived. The wait runs from the first answer that ran the
+        network: a skipped answer (fusion's schedule) comes at once and says nothing of when the expert that
+        runs will answer, so a frame with skips alone waits twice the deadline from the first of them."""
+        if self.computed_s is None:
+            return self.first_s + 2.0 * deadline_s
+        return self.computed_s + deadline_s
 
 
 def _intrinsics(p: _Pending) -> dict[str, float]:
@@ -375,6 +386,8 @@ class Fusion:
         p.dets[det.expert] = det
         if det.skipped:
             self.counts[f"skipped_{det.expert}"] += 1
+        elif p.computed_s is None:
+            p.computed_s = now_s
         if self.expected <= p.dets.keys():
             return self._decide_through(det.seq, now_s)
         return []
@@ -382,7 +395,7 @@ class Fusion:
     def poll(self, now_s: float) -> list["Target"]:
         """Decide the frames that are complete or past their deadline."""
         ready = [s for s, p in self._pending.items()
-                 if self.expected <= p.dets.keys() or now_s - p.first_s >= self.cfg.deadline_s]
+                 if self.expected <= p.dets.keys() or now_s >= p.due_s(self.cfg.deadline_s)]
         return self._decide_through(max(ready), now_s) if ready else []
 
     def _count_once(self, kind: str, msg: str) -> None:
@@ -398,7 +411,7 @@ class Fusion:
             p = self._pending.pop(s)
             missing = self.expected - p.dets.keys()
             if missing:
-                why = "deadline" if s == seq and now_s - p.first_s >= self.cfg.deadline_s else "overtaken"
+                why = "deadline" if s == seq and now_s >= p.due_s(self.cfg.deadline_s) else "overtaken"
                 self.counts[why] += 1
                 self._count_once(f"missing_{why}", f"seq {s} decided without {', '.join(sorted(missing))} ({why})")
             out.append(self._decide(p))

@@ -43,6 +43,23 @@ def test_a_skipped_answer_completes_the_frame_without_a_wait():
     assert core.counts["skipped_far"] == 1 and core.counts["deadline"] == 0
 
 
+def test_a_skipped_answer_does_not_start_the_wait_for_the_expert_that_runs():
+    # Real time, far alone scheduled: the near expert's skip comes at once, the far expert's boxes after its
+    # inference. The wait runs from the first answer that ran the network, so a skip must not cut it short.
+    core = Fusion(FusionConfig(schedule="gated", smoothing="none", deadline_s=0.04))
+    core.set_expected(["far", "near"])
+    core.on_event(Event(kind="reset", trial="t"))
+    assert core.on_detections(Detections(seq=0, trial="t", expert="near", skipped=True), 10.000) == []
+    assert core.poll(10.05) == []  # 50 ms after the skip: past one deadline, the far expert still awaited
+    (t,) = core.on_detections(Detections(seq=0, trial="t", expert="far", boxes=[[230.0, 224.0, 20.0, 20.0, 0.8]]),
+                              10.055)
+    assert t.valid and t.expert == "far" and core.counts["deadline"] == 0
+    assert core.on_detections(Detections(seq=1, trial="t", expert="near", skipped=True), 10.1) == []
+    assert core.poll(10.17) == []
+    (t,) = core.poll(10.181)  # skips alone: decided twice the deadline after the first of them
+    assert not t.valid and t.seq == 1 and core.counts["deadline"] == 1
+
+
 class _Detector:
     input_size = 64
 
