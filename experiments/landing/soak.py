@@ -1,10 +1,13 @@
 """Soak: many landings on one long-lived stack, watching each service's memory and file descriptors.
 
     python -m experiments.soak --trials N --seed S [--out DIR] [--resume] [--warmup N] [--time-limit-s T]
+                               [--z0 LIST]
 
 One stack (compose.yaml's router and services, started once, never
 restarted between trials) flies ``--trials`` dual landings of the paper's
-protocol, each over a city of its own. After every trial each process's
+protocol (its start box, and its altitudes unless ``--z0`` gives others: lower starts fly the same number of
+trials, resets and trial admissions in less time, so that a long soak fits one stack's life), each over a city
+of its own. After every trial each process's
 resident memory (VmRSS of ``/proc/<pid>/status``, MB) and open file
 descriptors (``/proc/<pid>/fd``) are sampled and appended, with the trial's
 row, to ``OUT/soak.jsonl`` (``--resume`` continues it on a new stack: the
@@ -31,7 +34,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from common.argtypes import non_negative_int, positive_int
+from common.argtypes import altitudes, non_negative_int, positive_int
 from common.messages import ResetRequest
 from experiments.analysis import stats
 from experiments.landing.runner import LandingRunner, ModelConfig, result_dict
@@ -124,6 +127,11 @@ def fly(runner: LandingRunner, start: dict, time_limit_s: float) -> dict:
     return row
 
 
+def plan(n: int, seed: int, z0s=PAPER["z0"]) -> list[dict]:
+    """The soak's starts: the paper's start box at altitudes ``z0s`` (m), a city each (drawn as the trials draw)."""
+    return draw_starts(n, seed, PAPER["x0"], PAPER["y0"], tuple(z0s), scene_seeds=[0, 9999])
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m experiments.soak", description=__doc__.splitlines()[0])
     p.add_argument("--trials", type=positive_int("--trials"), required=True, help="landings in all")
@@ -133,6 +141,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--warmup", type=positive_int("--warmup"), default=10,
                    help="trials before the baseline, and the window of each median (default 10)")
     p.add_argument("--time-limit-s", type=positive_int("--time-limit-s"), default=150, help="sim time per trial, s")
+    p.add_argument("--z0", type=altitudes("--z0"), default=",".join(f"{z:g}" for z in PAPER["z0"]), metavar="LIST",
+                   help="start altitudes, comma-separated, m (default the paper's %(default)s)")
     return p.parse_args(argv)
 
 
@@ -141,8 +151,7 @@ def main(argv=None) -> dict:
     a = parse_args(argv)
     path = a.out / "soak.jsonl"
     done = {r["row"]["trial"] for r in stats.rows_to_resume(path, a.resume)}
-    todo = [s for s in draw_starts(a.trials, a.seed, PAPER["x0"], PAPER["y0"], PAPER["z0"], scene_seeds=[0, 9999])
-            if s["trial"] not in done]
+    todo = [s for s in plan(a.trials, a.seed, a.z0) if s["trial"] not in done]
     stack_id = time.strftime("%Y%m%dT%H%M%S")
     with LandingRunner(ModelConfig("dual"), namespace="soak", log_path=a.out / "services.log") as runner:
         for s in tqdm(todo, desc="soak", unit="trial"):

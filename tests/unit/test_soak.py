@@ -54,3 +54,20 @@ def test_a_run_continues_only_with_resume(tmp_path):
     assert rows_to_resume(path, True) == [{"trial": "t0"}]
     with pytest.raises(SystemExit, match="exists; pass --resume"):
         rows_to_resume(path, False)
+
+
+def test_the_starts_are_the_papers_unless_z0_gives_other_altitudes():
+    import pytest
+
+    from experiments.landing.soak import parse_args, plan
+    from experiments.landing.trials import PAPER_PROTOCOL
+
+    paper = plan(8, 3)
+    assert sorted({s["z"] for s in paper}) == sorted(PAPER_PROTOCOL["z0"])
+    low = plan(8, 3, parse_args(["--trials", "8", "--seed", "3", "--z0", "30,34"]).z0)
+    assert {s["z"] for s in low} == {30.0, 34.0}
+    x0, y0 = PAPER_PROTOCOL["x0"], PAPER_PROTOCOL["y0"]
+    assert all(x0[0] <= s["x"] <= x0[1] and y0[0] <= s["y"] <= y0[1] for s in low)  # the paper's start box
+    assert len({s["scene_seed"] for s in low}) > 1  # a city each
+    with pytest.raises(SystemExit):
+        parse_args(["--trials", "8", "--seed", "3", "--z0", "30,nan"])
