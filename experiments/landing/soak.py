@@ -155,7 +155,11 @@ def main(argv=None) -> dict:
     stack_id = time.strftime("%Y%m%dT%H%M%S")
     with LandingRunner(ModelConfig("dual"), namespace="soak", log_path=a.out / "services.log") as runner:
         for s in tqdm(todo, desc="soak", unit="trial"):
-            row = fly(runner, s, a.time_limit_s)
+            try:
+                row = fly(runner, s, a.time_limit_s)
+            except ValueError as e:  # the sim refused the start (a reply's error): nothing to soak on
+                raise SystemExit(f"python -m experiments.soak: trial {s['trial']}: the sim refused its start: {e} "
+                                 "(--z0 must clear every roof: over 27 m)") from None
             procs = {name: sample(pid) for name, pid in runner.stack.pids().items()}
             with open(path, "a") as f:
                 f.write(json.dumps({"stack": stack_id, "row": row, "procs": procs}) + "\n")
