@@ -101,8 +101,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="the kill comes A..B s (wall) after each trial's reset")
     p.add_argument("--time-limit-s", type=positive_int("--time-limit-s"), default=150, help="sim time per trial")
     p.add_argument("--z0", type=altitudes("--z0"), default=",".join(f"{z:g}" for z in PAPER["z0"]), metavar="LIST",
-                   help="start altitudes, comma-separated, m (default the paper's %(default)s; over 27 m clears "
-                        "every roof)")
+                   help="start altitudes, comma-separated, m (default the paper's %(default)s; each city's "
+                        "buildings are 5-38 m tall: stay well over 38 m)")
     p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
     a = p.parse_args(argv)
     a.victims = tuple(s.strip() for s in a.services.split(",") if s.strip())
