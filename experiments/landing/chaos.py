@@ -35,7 +35,7 @@ from common.argtypes import altitudes, interval, non_negative_int, positive_int
 from common.messages import ResetRequest
 from experiments.analysis import stats
 from experiments.landing.runner import LandingRunner, ModelConfig, result_dict
-from experiments.landing.trials import PAPER_PROTOCOL as PAPER, draw_starts
+from experiments.landing.trials import PAPER_PROTOCOL as PAPER, PAPER_Z0, ROOFS_NOTE, draw_starts
 
 log = logging.getLogger("chaos")
 
@@ -100,9 +100,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--kill-after-s", type=interval("--kill-after-s"), default=[2.0, 40.0], metavar="A,B",
                    help="the kill comes A..B s (wall) after each trial's reset")
     p.add_argument("--time-limit-s", type=positive_int("--time-limit-s"), default=150, help="sim time per trial")
-    p.add_argument("--z0", type=altitudes("--z0"), default=",".join(f"{z:g}" for z in PAPER["z0"]), metavar="LIST",
-                   help="start altitudes, comma-separated, m (default the paper's %(default)s; each city's "
-                        "buildings are 5-38 m tall: stay well over 38 m)")
+    p.add_argument("--z0", type=altitudes("--z0"), default=PAPER_Z0, metavar="LIST",
+                   help=f"start altitudes, comma-separated, m (default the paper's %(default)s; {ROOFS_NOTE})")
     p.add_argument("--resume", action="store_true", help="skip trials already in OUT/trials.jsonl")
     a = p.parse_args(argv)
     a.victims = tuple(s.strip() for s in a.services.split(",") if s.strip())

@@ -38,7 +38,7 @@ from common.argtypes import altitudes, non_negative_int, positive_int
 from common.messages import ResetRequest
 from experiments.analysis import stats
 from experiments.landing.runner import LandingRunner, ModelConfig, result_dict
-from experiments.landing.trials import PAPER_PROTOCOL as PAPER, draw_starts
+from experiments.landing.trials import PAPER_PROTOCOL as PAPER, PAPER_Z0, ROOFS_NOTE, draw_starts
 
 log = logging.getLogger("soak")
 
@@ -141,9 +141,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--warmup", type=positive_int("--warmup"), default=10,
                    help="trials before the baseline, and the window of each median (default 10)")
     p.add_argument("--time-limit-s", type=positive_int("--time-limit-s"), default=150, help="sim time per trial, s")
-    p.add_argument("--z0", type=altitudes("--z0"), default=",".join(f"{z:g}" for z in PAPER["z0"]), metavar="LIST",
-                   help="start altitudes, comma-separated, m (default the paper's %(default)s; buildings are "
-                        "5-38 m tall: stay well over 38 m)")
+    p.add_argument("--z0", type=altitudes("--z0"), default=PAPER_Z0, metavar="LIST",
+                   help=f"start altitudes, comma-separated, m (default the paper's %(default)s; {ROOFS_NOTE})")
     return p.parse_args(argv)
 
 
@@ -160,7 +159,7 @@ def main(argv=None) -> dict:
                 row = fly(runner, s, a.time_limit_s)
             except ValueError as e:  # the sim refused the start (a reply's error): nothing to soak on
                 raise SystemExit(f"python -m experiments.soak: trial {s['trial']}: the sim refused its start: {e} "
-                                 "(buildings are 5-38 m tall: --z0 must stay well over 38 m)") from None
+                                 f"(--z0: {ROOFS_NOTE})") from None
             procs = {name: sample(pid) for name, pid in runner.stack.pids().items()}
             with open(path, "a") as f:
                 f.write(json.dumps({"stack": stack_id, "row": row, "procs": procs}) + "\n")

@@ -54,13 +54,15 @@ from experiments.training.make_dataset import SPLIT_SEEDS, TRIAL_SEEDS_END
 from experiments.landing.runner import MODELS, LandingRunner, ModelConfig, result_dict
 from services.fusion.core import SCHEDULES, SMOOTHINGS
 from services.fusion.gates import GATES
-from world.scene import HELD_OUT_STYLES, PAD_STYLES
+from world.scene import HELD_OUT_STYLES, PAD_STYLES, SceneConfig
 
 log = logging.getLogger("trials")
 
 COMPOSE = Path(__file__).resolve().parents[2] / "compose.yaml"
 # The paper's protocol, as these trials draw it by default: pad, start box, start altitudes; m.
 PAPER_PROTOCOL = {"helipad": (-80.0, 75.0), "x0": (-95.0, -65.0), "y0": (60.0, 90.0), "z0": (70.0, 80.0, 90.0, 110.0)}
+PAPER_Z0 = ",".join(f"{z:g}" for z in PAPER_PROTOCOL["z0"])  # the paper's altitudes as a --z0 default
+ROOFS_NOTE = "buildings are {0:g}-{1:g} m tall: stay well over {1:g} m".format(*SceneConfig.height_m)  # --z0 help
 WORKER_SCAN_S = 2.0  # how often the network is searched for new trial workers (--workers auto), s
 CITY_STREAM = 1  # the random stream (beside --seed) that draws each trial's city with --scene-seeds
 OCCLUSION_STREAM = 2  # ... and each trial's covered share of the pad with --occlusion A,B
