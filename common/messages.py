@@ -40,7 +40,7 @@ import numpy as np
 
 from common.keys import EXPERTS
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 SCHEMA_HISTORY = {
     1: "the header and every field not listed under a later version (Detections gained frame_stamp_ns and "
        "received_ns within version 1: optional there)",
@@ -55,6 +55,8 @@ SCHEMA_HISTORY = {
        "expert's fit on validation frames, detector.calibration)",
     6: "Detections: skipped (the expert was not asked to run on the frame: fusion's schedule) and cpu_ms (the "
        "detection's CPU time); the message Schedule (which experts run on the next frame)",
+    7: "Target: unseen (no box chosen because an expert of the mode never looked at the frame: in real time it "
+       "was still busy with an earlier one; no news rather than a miss)",
 }
 MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
 MAX_NAMES = 16  # names in a list of names (a Schedule's experts)
@@ -433,6 +435,9 @@ class Target(Message):
     cx: float = 0.0
     cy: float = 0.0
     sigma_px: float = 0.0  # the chosen box centre's standard deviation from its expert's DFL head (0 = unknown)
+    # No box chosen and an expert of the mode never answered for this frame (real time: busy with an earlier
+    # one): the frame was not looked at, which says nothing of where the pad is (the controller may fly on).
+    unseen: bool = False
     KIND: ClassVar[str] = "Target"
 
     def validate(self, key: str) -> None:
@@ -443,6 +448,8 @@ class Target(Message):
         _box(key, "Target.box", self.box, 4)
         if self.valid and len(self.box) != 4:
             raise MessageError(key, "Target: valid but no smoothed box")
+        if self.valid and self.unseen:
+            raise MessageError(key, "Target: valid and unseen at once")
 
 
 @dataclass
@@ -553,12 +560,12 @@ _OPTIONAL[ResetRequest] = tuple(f.name for f in dataclasses.fields(ResetRequest)
 _INTRINSICS = ("fx", "fy", "cx", "cy")
 # Detections gained frame_stamp_ns and received_ns within schema 1; the others came later.
 _OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS, "sigma_px", "conf_cal", "skipped", "cpu_ms")
-_OPTIONAL[Target] = (*_INTRINSICS, "sigma_px")
+_OPTIONAL[Target] = (*_INTRINSICS, "sigma_px", "unseen")
 # The schema version that introduced each later field (SCHEMA_HISTORY), and each later Event kind.
 _BENCHMARK = ("pad_style", "twin_pad", "occlusion", "frame_drop", "camera_latency_ms")
 _SINCE: dict[type, dict[str, int]] = {Detections: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4, "conf_cal": 5,
                                                    "skipped": 6, "cpu_ms": 6},
-                                      Target: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4},
+                                      Target: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4, "unseen": 7},
                                       ResetRequest: {k: 3 for k in _BENCHMARK}}
 _TYPE_SINCE = {Truth: 3, PadPrior: 3, Schedule: 6}  # message types added after version 1
 _KIND_SINCE = {**{k: 2 for k in ("source_end", "source_lost", "source_back", "link_lost", "link_back")},

@@ -75,6 +75,12 @@ lost episode that times out, goes to abort and emits Event ``abort``.
 **Safety**: descent is capped at ``agl_descent_gain * agl`` (not below
 ``final_descent_mps``) and stopped while the tilt exceeds ``max_tilt_descend_deg``.
 
+**Unseen frames** (real time): a Target marked ``unseen`` (fusion: no box,
+an expert never looked at the frame) says nothing of the pad; up to
+``unseen_hold_frames`` in a row repeat the last command (the safety limits
+applied anew), later ones count as frames without a target. In lock-step
+every expert answers every frame, so none is unseen.
+
 VehicleState is used for those limits and for the pad fix (the vehicle's own
 pose turns trusted boxes into the pad's place on the ground); the pad's true
 position is never read.
@@ -170,6 +176,10 @@ class ControllerConfig:
     acquire_timeout_s: float = param(10.0, "ACQUIRE without any valid target this long -> LOST", "s", above=0.0)
     t_lost_s: float = param(3.0, "no valid target this long -> LOST (typically 0.5..10)", "s", above=0.0,
                             option="--t-lost-s")
+    # In real time an expert slower than the camera leaves frames unanswered; fusion marks such a frame unseen
+    # (no box chosen, an expert never looked): no news of the pad, so fly on as before rather than hold height.
+    unseen_hold_frames: int = param(2, "Targets marked unseen in a row that repeat the last command; later ones, "
+                                       "and every one with 0, count as frames without a target", "frames", lo=0)
     gap_hold_tau_s: float = param(0.5, "during a short gap the last lateral command decays with this time constant",
                                   "s", above=0.0)
     final_hold_tau_s: float = param(1.5, "in FINAL without target or pad fix the last lateral command decays with "
@@ -306,6 +316,8 @@ class Controller:
         self.transitions: list[tuple[float, str, str]] = []  # (t, from, to)
         self._t_prev: float | None = None
         self._events: list[Event] = []
+        self._last_cmd: VelocityCommand | None = None  # repeated for an unseen Target (unseen_hold_frames)
+        self._unseen_run = 0                           # unseen Targets in a row
         self._clear_loop()
 
     def is_ended_trial(self, trial: str) -> bool:
@@ -363,6 +375,8 @@ class Controller:
         if self.state_entry_t is None:
             self.state_entry_t = t
             self._last_valid_t = t
+        if self._flies_on(target):
+            return self._repeat(target, state), []
         dt = 0.0 if self._t_prev is None else clip(t - self._t_prev, 0.0, self.cfg.max_dt_s)
         self._t_prev = t
         self._events = []
@@ -379,7 +393,28 @@ class Controller:
             cmd.seq, cmd.trial, cmd.t = target.seq, target.trial, target.t
         for ev in self._events:
             ev.seq, ev.trial = cmd.seq, cmd.trial
+        self._last_cmd = cmd
         return cmd, self._events
+
+    def _flies_on(self, target: Target | None) -> bool:
+        """An unseen Target within ``unseen_hold_frames`` of the last seen one, with a command to repeat."""
+        if target is None or not target.unseen or self._last_cmd is None:
+            self._unseen_run = 0
+            return False
+        self._unseen_run += 1
+        if self._unseen_run > self.cfg.unseen_hold_frames:
+            return False
+        self.counts["unseen_flown_on"] += 1
+        return True
+
+    def _repeat(self, target: Target, state: VehicleState | None) -> VelocityCommand:
+        """The last command again for an unseen frame, the safety limits applied to the new state. The loop's
+        clocks do not advance: the next seen frame's step spans the gap."""
+        last = self._last_cmd
+        vz = self._limit_descent(last.vz, state)
+        cmd = VelocityCommand(vx=last.vx, vy=last.vy, vz=vz, yaw_rate=last.yaw_rate, phase=last.phase)
+        cmd.seq, cmd.trial, cmd.t = target.seq, target.trial, target.t
+        return cmd
 
     def _note(self, m: Measurement | None) -> None:
         """Bookkeeping common to all states: valid-target runs and the loss clock."""

@@ -13,7 +13,9 @@ valid or not (the lock-step simulator waits for the command of every frame):
    it comes at once; :meth:`_Pending.due_s`); then the seq is decided with what arrived (dual degrades to one
    expert, never stalls). Deciding seq k first decides every older pending
    seq. Detections for a decided seq (stale, or late past the deadline) and
-   repeats are ignored and counted.
+   repeats are ignored and counted. A frame decided without an expert that
+   never answered and with no box chosen is marked ``unseen`` (in real time
+   that expert was busy with an earlier frame): no news, not a miss.
 2. **gate** (:mod:`services.fusion.gates`): the paper's ``argmin_k D_k`` by
    default.
 3. **smooth**: moving average of the last N chosen boxes (paper: N = 5),
@@ -414,7 +416,7 @@ class Fusion:
                 why = "deadline" if s == seq and now_s >= p.due_s(self.cfg.deadline_s) else "overtaken"
                 self.counts[why] += 1
                 self._count_once(f"missing_{why}", f"seq {s} decided without {', '.join(sorted(missing))} ({why})")
-            out.append(self._decide(p))
+            out.append(self._decide(p, bool(missing)))
         return out
 
     def _frame_dt(self, t: float) -> float:
@@ -469,7 +471,9 @@ class Fusion:
         self._prev_pick = pick[1][:4] if pick else None
         return Candidate.from_row(pick[0], pick[1], pick[1][5], pick[1][6]) if pick else None
 
-    def _decide(self, p: _Pending) -> Target:
+    def _decide(self, p: _Pending, unanswered: bool = False) -> Target:
+        """Gate and smooth one frame. ``unanswered``: an expert of the mode never answered for it (real time:
+        still busy with an earlier frame); with no box chosen the Target is marked ``unseen``, not a miss."""
         dt = self._frame_dt(p.t)
         best, every = self._candidates(p)
         chosen = self._gate(best, every, dt, p.t, p.seq, _intrinsics(p))
@@ -479,6 +483,10 @@ class Fusion:
                         distances_px={e: l1_distance(c, self.cx, self.cy) for e, c in best.items()},
                         width=self.cfg.width, height=self.cfg.height, **_intrinsics(p))
         self.counts["frames"] += 1
+        if chosen is None and unanswered:
+            self.counts["unseen"] += 1
+            target.unseen = True
+            return target
         if chosen is None:
             self._miss()
             return target
@@ -529,7 +537,7 @@ class Fusion:
             extra += "".join(f" {k}={c[k]}" for k in ("scheduled_far", "scheduled_near", "scheduled_both",
                                                       "skipped_far", "skipped_near"))
         return (f"frames={c['frames']} valid={c['valid']} far={c['chose_far']} near={c['chose_near']} "
-                f"switches={c['switches']} deadline={c['deadline']} overtaken={c['overtaken']} "
+                f"switches={c['switches']} deadline={c['deadline']} overtaken={c['overtaken']} unseen={c['unseen']} "
                 f"stale={c['stale']} duplicate={c['duplicate']} old_trial={c['old_trial']} "
                 f"unknown_expert={c['unknown_expert']} "
                 f"resets={c['resets']}{extra}")

@@ -16,9 +16,10 @@ from services.controller.core import (ABORT, ACQUIRE, ALIGN, DESCEND, FINAL, LOS
 DT = 0.1  # one camera frame, s
 
 
-def target(u=224.0, v=224.0, w=40.0, h=40.0, seq=0, t=0.0, trial="", valid=True, sigma=0.0) -> Target:
-    if not valid:
-        return Target(seq=seq, t=t, trial=trial)
+def target(u=224.0, v=224.0, w=40.0, h=40.0, seq=0, t=0.0, trial="", valid=True, sigma=0.0,
+           unseen=False) -> Target:
+    if not valid or unseen:
+        return Target(seq=seq, t=t, trial=trial, unseen=unseen)
     return Target(seq=seq, t=t, trial=trial, expert="far", raw_box=[u, v, w, h], box=[u, v, w, h],
                   conf=0.9, valid=True, sigma_px=sigma)
 
@@ -345,6 +346,29 @@ def test_short_gap_in_align_decays_the_lateral_command_without_descent():
     gap = r.steps(5, valid=False)
     assert r.c.state == DESCEND and all(c.vz == 0.0 for c in gap)
     assert abs(gap[-1].vy) < abs(gap[0].vy) < abs(before.vy)
+
+
+def test_unseen_frames_repeat_the_last_command_then_count_as_a_gap():
+    r = Run()
+    r.to_descend(u=230.0)
+    before = r.step(u=230.0)
+    assert before.vz < 0.0
+    held = r.steps(ControllerConfig().unseen_hold_frames, unseen=True)
+    assert all((c.vx, c.vy, c.vz) == (before.vx, before.vy, before.vz) for c in held)
+    assert r.step(unseen=True).vz == 0.0  # one more in a row: a frame without a target
+    assert r.c.counts["unseen_flown_on"] == len(held) and r.c.state == DESCEND
+    assert r.step(u=230.0).vz < 0.0  # a seen frame: descending again, the run of unseen ones over
+    assert r.step(unseen=True).vz < 0.0
+
+
+def test_an_unseen_frame_is_a_gap_with_hold_zero_and_a_repeat_obeys_the_safety_limits():
+    r = Run(ControllerConfig(unseen_hold_frames=0))
+    r.to_descend(u=230.0)
+    assert r.step(u=230.0).vz < 0.0 and r.step(unseen=True).vz == 0.0
+    r = Run()
+    r.to_descend(u=230.0)
+    assert r.step(u=230.0).vz < 0.0
+    assert r.step(unseen=True, state=VehicleState(agl=50.0, roll=math.radians(30))).vz == 0.0  # tilted: no descent
 
 
 # -- safety limits from VehicleState ---------------------------------------------------------

@@ -136,11 +136,35 @@ def test_late_expert_deadline_then_its_detections_are_ignored():
     assert f.poll(11.0) == []
 
 
-def test_deadline_with_no_box_gives_an_invalid_target():
+def test_deadline_with_no_box_gives_an_invalid_target_marked_unseen():
     f = Fusion(FusionConfig(deadline_s=0.25))
     f.on_detections(det("near", 0), 0.0)
     (t,) = f.poll(0.3)
-    assert t.seq == 0 and not t.valid
+    assert t.seq == 0 and not t.valid and t.unseen  # the far expert never looked at the frame
+    assert f.counts["unseen"] == 1 and "unseen=1" in f.summary()
+
+
+def test_a_frame_every_expert_looked_at_without_a_box_is_a_miss_not_unseen():
+    f = Fusion(FusionConfig(deadline_s=0.25))
+    t = frame(f, 0)
+    assert not t.valid and not t.unseen and f.counts["unseen"] == 0
+
+
+def test_a_box_chosen_without_the_slower_expert_is_valid_not_unseen():
+    f = Fusion(FusionConfig(deadline_s=0.25))
+    f.on_detections(det("near", 0, (224, 224, 30, 30)), 0.0)
+    (t,) = f.poll(0.3)
+    assert t.valid and not t.unseen
+
+
+def test_unseen_frames_do_not_count_towards_clearing_the_smoother():
+    f = Fusion(FusionConfig(deadline_s=0.25, reset_after_misses=2))
+    frame(f, 0, far=[(100, 224, 20, 20)])
+    for seq in (1, 2, 3):  # the far expert busy: never answers
+        f.on_detections(det("near", seq), seq * 1.0)
+        f.poll(seq * 1.0 + 0.3)
+    t = frame(f, 4, far=[(200, 224, 20, 20)])
+    assert t.box[0] == 150.0  # the window still holds seq 0's box
 
 
 def test_stale_and_duplicate_detections_are_ignored_and_counted():

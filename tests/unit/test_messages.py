@@ -109,7 +109,7 @@ def test_encode_fills_version_and_wall_clock_stamp():
 
 
 def test_the_version_says_which_optional_fields_a_payload_carries():
-    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 6
+    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 7
     old = _wire(Detections(seq=1, expert="far", frame_stamp_ns=5))
     assert old["v"] == 1 and "fx" not in old and old["frame_stamp_ns"] == 5  # readable by version-1 code
     new = _wire(Detections(seq=1, expert="far", fx=224.0, fy=224.0, cx=224.0, cy=224.0))
@@ -122,6 +122,7 @@ def test_the_version_says_which_optional_fields_a_payload_carries():
     assert sigma["v"] == 4 and sigma["sigma_px"] == [1.5]
     assert "sigma_px" not in _wire(Detections(seq=1, expert="far", boxes=[[1, 2, 3, 4, 0.5]]))
     assert _wire(Target(seq=1, sigma_px=2.0))["v"] == 4
+    assert _wire(Target(seq=1, unseen=True))["v"] == 7 and "unseen" not in _wire(Target(seq=1, sigma_px=2.0))
     cal = _wire(Detections(seq=1, expert="far", boxes=[[1, 2, 3, 4, 0.5]], sigma_px=[1.5], conf_cal=[0.7]))
     assert cal["v"] == 5 and cal["conf_cal"] == [0.7]
     assert Detections.decode(msgpack.packb(cal), "k").conf_cal == [0.7]
@@ -429,6 +430,15 @@ def test_cross_field_checks_name_the_field(cls, field, value, match):
     d = _wire(SAMPLES[cls]) | {field: value}
     with pytest.raises(MessageError, match=rf"^k: .*{match}"):
         cls.decode(_pack(d), "k")
+
+
+def test_a_target_cannot_be_valid_and_unseen():
+    d = _wire(SAMPLES[Target]) | {"unseen": True, "v": 7}
+    with pytest.raises(MessageError, match=r"^k: Target: valid and unseen at once"):
+        Target.decode(_pack(d), "k")
+    old = _wire(Target(seq=1)) | {"unseen": True}  # a version-1 payload cannot carry the version-7 field
+    with pytest.raises(MessageError, match=r"Target\.unseen: a field of schema version 7"):
+        Target.decode(_pack(old), "k")
 
 
 def test_an_empty_jpeg_raises_message_error_from_image():
