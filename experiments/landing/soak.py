@@ -1,7 +1,7 @@
 """Soak: many landings on one long-lived stack, watching each service's memory and file descriptors.
 
     python -m experiments.soak --trials N --seed S [--out DIR] [--resume] [--warmup N] [--time-limit-s T]
-                               [--z0 LIST]
+                               [--z0 LIST] [--report-only]
 
 One stack (compose.yaml's router and services, started once, never
 restarted between trials) flies ``--trials`` dual landings of the paper's
@@ -21,6 +21,10 @@ descriptors. Writes ``OUT/summary.json`` and ``OUT/soak.png`` (RSS and
 descriptors per trial, one line per process) and ends with one line
 
     trials=<n> landed=<n> restarts=<n> worst_rss_growth_pct=<x> worst_fd_growth=<n>
+
+A soak stopped early (Ctrl-C, or the end of a session) still writes them over the trials flown;
+``--report-only`` writes them again from ``OUT/soak.jsonl`` without flying (``planned`` says how many
+``--trials`` asked for).
 """
 from __future__ import annotations
 
@@ -141,15 +145,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--warmup", type=positive_int("--warmup"), default=10,
                    help="trials before the baseline, and the window of each median (default 10)")
     p.add_argument("--time-limit-s", type=positive_int("--time-limit-s"), default=150, help="sim time per trial, s")
+    p.add_argument("--report-only", action="store_true",
+                   help="write summary.json and soak.png from OUT/soak.jsonl without flying")
     p.add_argument("--z0", type=altitudes("--z0"), default=PAPER_Z0, metavar="LIST",
                    help=f"start altitudes, comma-separated, m (default the paper's %(default)s; {ROOFS_NOTE})")
     return p.parse_args(argv)
 
 
-def main(argv=None) -> dict:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    a = parse_args(argv)
-    path = a.out / "soak.jsonl"
+def soak(a: argparse.Namespace, path: Path) -> None:
+    """Fly the trials not yet in ``path`` on one new stack, appending a row and the samples after each."""
     done = {r["row"]["trial"] for r in stats.rows_to_resume(path, a.resume)}
     todo = [s for s in plan(a.trials, a.seed, a.z0) if s["trial"] not in done]
     stack_id = time.strftime("%Y%m%dT%H%M%S")
@@ -165,8 +169,21 @@ def main(argv=None) -> dict:
                 f.write(json.dumps({"stack": stack_id, "row": row, "procs": procs}) + "\n")
             tqdm.write(f"{s['trial']}: {row['outcome']} {row['error_m']:.2f} m; RSS MB "
                        + ", ".join(f"{n} {p['rss_mb']:.0f}" for n, p in procs.items() if p))
+
+
+def main(argv=None) -> dict:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    a = parse_args(argv)
+    path = a.out / "soak.jsonl"
+    if a.report_only and not path.is_file():
+        raise SystemExit(f"python -m experiments.soak: --report-only: {path} not found: no soak in {a.out}")
+    if not a.report_only:
+        try:
+            soak(a, path)
+        except KeyboardInterrupt:  # the rows flown so far are on disk: summarise them
+            log.warning("interrupted: summarising the trials flown so far")
     rows = stats.load_rows(path)
-    result = summarise(rows, a.warmup)
+    result = summarise(rows, a.warmup) | {"planned": a.trials}
     (a.out / "summary.json").write_text(json.dumps(result, indent=1) + "\n")
     figure(rows, a.out / "soak.png")
     keys = ("trials", "landed", "restarts", "worst_rss_growth_pct", "worst_fd_growth")

@@ -71,3 +71,22 @@ def test_the_starts_are_the_papers_unless_z0_gives_other_altitudes():
     assert len({s["scene_seed"] for s in low}) > 1  # a city each
     with pytest.raises(SystemExit):
         parse_args(["--trials", "8", "--seed", "3", "--z0", "30,nan"])
+
+
+def test_report_only_summarises_a_soak_without_flying_and_refuses_a_missing_one(tmp_path, capsys):
+    import json
+
+    import pytest
+
+    from experiments.landing.soak import main
+
+    out = tmp_path / "soak"
+    out.mkdir()
+    rows = _rows([100.0] * 20 + [102.0] * 10, [20] * 30)
+    (out / "soak.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    result = main(["--trials", "300", "--seed", "1", "--out", str(out), "--report-only"])
+    assert result["trials"] == 30 and result["planned"] == 300 and result["worst_rss_growth_pct"] == 2.0
+    assert json.loads((out / "summary.json").read_text())["landed"] == 20 and (out / "soak.png").stat().st_size
+    assert "trials=30 landed=20 restarts=0 worst_rss_growth_pct=2.0 worst_fd_growth=0" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--report-only: .*soak.jsonl not found"):
+        main(["--trials", "3", "--seed", "1", "--out", str(tmp_path / "none"), "--report-only"])
