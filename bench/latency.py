@@ -70,6 +70,7 @@ class Probe:
         self.det_pub = defaultdict(dict)  # expert -> seq -> stamp
         self.infer_ms, self.transport_ms = defaultdict(list), defaultdict(list)  # by expert (or "probe")
         self.target_pub, self.cmd_pub = {}, {}
+        self.unseen = 0  # Targets fusion marked unseen (an expert never answered their frame, no box chosen)
         k, s = runner.keys, runner.session
         self.subs = [s.declare_subscriber(k.state, self._state), s.declare_subscriber(k.target, self._target),
                      s.declare_subscriber(k.cmd, self._cmd)]
@@ -112,6 +113,7 @@ class Probe:
         if t:
             with self.lock:
                 self.target_pub[t.seq] = t.stamp_ns
+                self.unseen += t.unseen
 
     def _cmd(self, sample):
         now = time.time_ns()
@@ -132,7 +134,8 @@ class Probe:
             rows.update({f"{e} inference": self.infer_ms[e] for e in EXPERTS})
             dropped = {e: len(self.frames) - len(self.det_pub[e]) for e in EXPERTS}
             gaps = {e: _max_gap(sorted(self.det_pub[e])) for e in EXPERTS}
-        return {"samples": rows, "frames": len(self.frames), "dropped": dropped, "max_gap": gaps}
+        return {"samples": rows, "frames": len(self.frames), "dropped": dropped, "max_gap": gaps,
+                "unseen": self.unseen}
 
     def close(self) -> None:
         for sub in self.subs:
@@ -167,11 +170,13 @@ def requests(a) -> list[ResetRequest]:
 
 def merge(reports: list[dict]) -> dict:
     """Pool the per-landing samples: percentiles of all hops of all landings."""
-    out = {"rows": defaultdict(list), "frames": 0, "dropped": defaultdict(int), "max_gap": defaultdict(int)}
+    out = {"rows": defaultdict(list), "frames": 0, "dropped": defaultdict(int), "max_gap": defaultdict(int),
+           "unseen": 0}
     for rep in reports:
         for k, v in rep["samples"].items():
             out["rows"][k] += v
         out["frames"] += rep["frames"]
+        out["unseen"] += rep.get("unseen", 0)
         for e in EXPERTS:
             out["dropped"][e] += rep["dropped"][e]
             out["max_gap"][e] = max(out["max_gap"][e], rep["max_gap"][e])
@@ -260,6 +265,8 @@ def print_report(title: str | None, rep: dict) -> None:
     for e in EXPERTS:
         print(f"{e} expert: {rep['dropped'][e]} of {rep['frames']} frames not processed, "
               f"at most {rep['max_gap'][e]} in a row")
+    print(f"fusion: {rep['unseen']} of {rep['frames']} Targets unseen (no box, an expert never answered: the "
+          f"controller flies on)")
 
 
 def parse_args(argv=None):

@@ -1,0 +1,22 @@
+"""bench.latency's pooling and report: what it counts of the landings it flew (the landings themselves are the
+benchmark's, run by hand: README)."""
+from __future__ import annotations
+
+from bench.latency import _max_gap, merge, print_report
+
+
+def _report(frames: int, unseen: int, far_seqs: list[int]) -> dict:
+    return {"samples": {"end to end": [50.0, 70.0], "far inference": [60.0]}, "frames": frames,
+            "dropped": {"far": frames - len(far_seqs), "near": 0}, "max_gap": {"far": _max_gap(far_seqs), "near": 0},
+            "unseen": unseen}
+
+
+def test_merge_pools_the_landings_and_counts_unseen_targets(capsys):
+    rep = merge([_report(10, 2, [0, 1, 3, 4, 6]), _report(6, 1, [0, 2, 3])])
+    assert rep["frames"] == 16 and rep["unseen"] == 3
+    assert rep["dropped"]["far"] == 8 and rep["max_gap"]["far"] == 1
+    assert rep["rows"]["end to end"]["n"] == 4 and rep["rows"]["end to end"]["p50"] == 60.0
+    print_report(None, rep)
+    out = capsys.readouterr().out
+    assert "far expert: 8 of 16 frames not processed, at most 1 in a row" in out
+    assert "fusion: 3 of 16 Targets unseen" in out
