@@ -22,7 +22,7 @@ descriptors per trial, one line per process) and ends with one line
 
     trials=<n> landed=<n> restarts=<n> worst_rss_growth_pct=<x> worst_fd_growth=<n>
 
-A soak stopped early (Ctrl-C, or the end of a session) still writes them over the trials flown;
+A soak stopped early (SIGTERM or Ctrl-C: the landing in flight ends first) still writes them over the trials flown;
 ``--report-only`` writes them again from ``OUT/soak.jsonl`` without flying (``planned`` says how many
 ``--trials`` asked for).
 """
@@ -33,12 +33,14 @@ import json
 import logging
 import os
 import statistics
+import threading
 import time
 from pathlib import Path
 
 from tqdm import tqdm
 
 from common.argtypes import altitudes, non_negative_int, positive_int
+from common.signals import stop_on_signals
 from common.messages import ResetRequest
 from experiments.analysis import stats
 from experiments.landing.runner import LandingRunner, ModelConfig, result_dict
@@ -152,13 +154,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def soak(a: argparse.Namespace, path: Path) -> None:
-    """Fly the trials not yet in ``path`` on one new stack, appending a row and the samples after each."""
+def soak(a: argparse.Namespace, path: Path, stop: threading.Event) -> None:
+    """Fly the trials not yet in ``path`` on one new stack, appending a row and the samples after each, until
+    they are done or ``stop`` is set (checked between landings: none is cut short)."""
     done = {r["row"]["trial"] for r in stats.rows_to_resume(path, a.resume)}
     todo = [s for s in plan(a.trials, a.seed, a.z0) if s["trial"] not in done]
     stack_id = time.strftime("%Y%m%dT%H%M%S")
     with LandingRunner(ModelConfig("dual"), namespace="soak", log_path=a.out / "services.log") as runner:
         for s in tqdm(todo, desc="soak", unit="trial"):
+            if stop.is_set():
+                log.warning("stopped by a signal before %s: summarising the trials flown", s["trial"])
+                return
             try:
                 row = fly(runner, s, a.time_limit_s)
             except ValueError as e:  # the sim refused the start (a reply's error): nothing to soak on
@@ -178,10 +184,8 @@ def main(argv=None) -> dict:
     if a.report_only and not path.is_file():
         raise SystemExit(f"python -m experiments.soak: --report-only: {path} not found: no soak in {a.out}")
     if not a.report_only:
-        try:
-            soak(a, path)
-        except KeyboardInterrupt:  # the rows flown so far are on disk: summarise them
-            log.warning("interrupted: summarising the trials flown so far")
+        # A handler, not KeyboardInterrupt: a run started with & ignores SIGINT, and SIGTERM has none by default.
+        soak(a, path, stop_on_signals())
     rows = stats.load_rows(path)
     result = summarise(rows, a.warmup) | {"planned": a.trials}
     (a.out / "summary.json").write_text(json.dumps(result, indent=1) + "\n")

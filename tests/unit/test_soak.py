@@ -90,3 +90,44 @@ def test_report_only_summarises_a_soak_without_flying_and_refuses_a_missing_one(
     assert "trials=30 landed=20 restarts=0 worst_rss_growth_pct=2.0 worst_fd_growth=0" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--report-only: .*soak.jsonl not found"):
         main(["--trials", "3", "--seed", "1", "--out", str(tmp_path / "none"), "--report-only"])
+
+
+def test_a_stop_between_landings_keeps_the_rows_flown_and_flies_no_more(tmp_path, monkeypatch):
+    """The loop alone (the stack and its landings replaced): a stop set during the second landing ends the
+    soak after it, both rows on disk."""
+    import argparse
+    import threading
+
+    from experiments.landing import soak as soak_mod
+
+    stop, flown = threading.Event(), []
+
+    class Stack:
+        def pids(self):
+            return {"fusion": os.getpid()}
+
+    class Runner:
+        stack = Stack()
+
+        def __init__(self, *a, **kw):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+    def fly(runner, start, time_limit_s):
+        flown.append(start["trial"])
+        if len(flown) == 2:
+            stop.set()
+        return {"trial": start["trial"], "outcome": "touchdown", "success": True, "error_m": 0.1}
+
+    monkeypatch.setattr(soak_mod, "LandingRunner", Runner)
+    monkeypatch.setattr(soak_mod, "fly", fly)
+    out = tmp_path / "s"
+    a = argparse.Namespace(trials=5, seed=1, z0=(45.0,), out=out, resume=False, time_limit_s=150)
+    soak_mod.soak(a, out / "soak.jsonl", stop)
+    assert flown == ["t000", "t001"]
+    assert [r["row"]["trial"] for r in soak_mod.stats.load_rows(out / "soak.jsonl")] == flown
