@@ -265,8 +265,8 @@ def print_report(title: str | None, rep: dict) -> None:
     for e in EXPERTS:
         print(f"{e} expert: {rep['dropped'][e]} of {rep['frames']} frames not processed, "
               f"at most {rep['max_gap'][e]} in a row")
-    print(f"fusion: {rep['unseen']} of {rep['frames']} Targets unseen (no box, an expert never answered: the "
-          f"controller flies on)")
+    print(f"fusion: {rep['unseen']} of {rep['frames']} Targets unseen (no box, and an expert never answered for "
+          f"the frame)")
 
 
 def parse_args(argv=None):

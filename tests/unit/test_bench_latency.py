@@ -19,4 +19,4 @@ def test_merge_pools_the_landings_and_counts_unseen_targets(capsys):
     print_report(None, rep)
     out = capsys.readouterr().out
     assert "far expert: 8 of 16 frames not processed, at most 1 in a row" in out
-    assert "fusion: 3 of 16 Targets unseen" in out
+    assert "fusion: 3 of 16 Targets unseen (no box, and an expert never answered" in out
