@@ -33,9 +33,11 @@ test-fast: $(STAMP)
 	$(BIN)/python -m pytest $(XDIST) tests/unit -m unit
 
 # The experts from nothing (datasets, training, mining, calibration, export, evaluation, model card);
-# steps already up to date are skipped, a killed run continues: python -m experiments.pipeline --help
+# steps already up to date are skipped, a killed run continues: python -m experiments.pipeline --help.
+# WEIGHTS_PARALLEL: cores to fill with independent steps (the far and near chains, the datasets) side by side.
+WEIGHTS_PARALLEL ?= 2
 weights: $(STAMP)
-	$(BIN)/python -m experiments.pipeline
+	$(BIN)/python -m experiments.pipeline --parallel $(WEIGHTS_PARALLEL)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.sim

@@ -1,7 +1,7 @@
 """The experts from nothing: every step from an empty ``data/`` and ``ckpt/`` to ``weights/*.pt``, their exported
 files, calibration, evaluation and the model card, as one resumable pipeline.
 
-    python -m experiments.pipeline [--out DIR] [--quick] [--only STEP[,STEP]] [--list] [--force STEP]
+    python -m experiments.pipeline [--out DIR] [--quick] [--only STEP[,STEP]] [--list] [--force STEP] [--parallel N]
 
 The steps are the chain of commands of docs/model_card_preamble.md (datasets,
 base training, fine-tuning on hard negatives, two rounds of mining, the far
@@ -17,8 +17,9 @@ of the code it runs (the tool's module, ``detector/`` and ``world/``), and its
 outputs exist. Anything else runs it again, after removing what it had
 half written. A kill at any time loses only the step in flight (a training
 step continues from its own ``.ckpt`` file). One progress line per step.
-``--quick`` runs the same graph at tiny sizes (a smoke test, minutes; the
-weights are not meant to work).
+``--parallel N`` runs independent steps side by side on N cores
+(:mod:`experiments.training.pipeline_parallel`). ``--quick`` runs the same
+graph at tiny sizes (a smoke test, minutes; the weights are not meant to work).
 """
 from __future__ import annotations
 
@@ -33,6 +34,9 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from common.argtypes import positive_int
+from experiments.training import pipeline_parallel
 
 log = logging.getLogger("pipeline")
 
@@ -197,17 +201,18 @@ def graph(z: Sizes) -> Graph:
            "@ckpt/near_hn2.pt")
     _near_weather(g, z)
     fit, held = z.calib
-    g.add("calibrate", "calibrate", ["--weights-dir", "@ckpt", "--backend", "torch", "--write-to", "@weights", "--n-fit", fit,
-                                     "--n-held", held, "--out", "@docs/results/calibration"],
+    g.add("calibrate", "calibrate", ["--weights-dir", "@ckpt", "--backend", "torch", "--write-to", "@weights",
+                                     "--n-fit", fit, "--n-held", held, "--out", "@docs/results/calibration"],
           inputs=["@ckpt/far.pt", "@ckpt/near.pt"],
           outputs=["@weights/far.pt", "@weights/near.pt", "@docs/results/calibration"])
     n_band, n_neg = z.eval
     for e in ("far", "near"):
-        g.add(f"export_{e}", "export", ["--expert", e, "--weights", f"@weights/{e}.pt", "--out",
-                                        f"@weights/{e}.onnx"], inputs=[f"@weights/{e}.pt"], outputs=[f"@weights/{e}.onnx"])
+        g.add(f"export_{e}", "export", ["--expert", e, "--weights", f"@weights/{e}.pt", "--out", f"@weights/{e}.onnx"],
+              inputs=[f"@weights/{e}.pt"], outputs=[f"@weights/{e}.onnx"])
         g.add(f"eval_{e}", "eval_detector", ["--expert", e, "--weights", f"@weights/{e}.pt", "--out",
                                              f"@docs/results/detectors/{e}", "--n-per-band", n_band, "--n-negative",
-                                             n_neg], inputs=[f"@weights/{e}.pt"], outputs=[f"@docs/results/detectors/{e}"])
+                                             n_neg], inputs=[f"@weights/{e}.pt"],
+              outputs=[f"@docs/results/detectors/{e}"])
     g.add("model_card", "model_card", ["--weights-dir", "@weights", "--metrics-dir", "@docs/results/detectors",
                                        "--calibration-dir", "@docs/results/calibration"],
           inputs=["@weights/far.pt", "@weights/near.pt", "@weights/far.onnx", "@weights/near.onnx",
@@ -332,6 +337,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--only", default=None, metavar="STEP[,STEP]", help="run only these steps (names: --list)")
     p.add_argument("--force", default="", metavar="STEP[,STEP]", help="run these steps even if up to date")
     p.add_argument("--list", action="store_true", help="print the steps and their commands, run nothing")
+    p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
+                   help="cores to fill with steps side by side (each step in its own process; 1: in order, "
+                        "in this process)")
     a = p.parse_args(argv)
     names = {s.name for s in graph(QUICK).steps}
     for opt in ("only", "force"):
@@ -350,7 +358,18 @@ def main(argv=None) -> dict:
         for i, s in enumerate(g.steps, 1):
             print(f"{i:2d}. {s.name}: python -m experiments.{s.tool} {' '.join(s.argv(a.out))}")
         return {}
-    return run(g, a.out.resolve(), a.only, a.force)
+    out = a.out.resolve()
+    if a.parallel == 1:
+        return run(g, out, a.only, a.force)
+    hasher = Hasher()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / STAMPS).mkdir(exist_ok=True)
+    steps = [s for s in g.steps if a.only is None or s.name in a.only]
+
+    def fresh(step: Step) -> bool:  # asked once the step's inputs are final
+        return up_to_date(step, out, step_key(step, out, hasher))
+
+    return pipeline_parallel.run(steps, out, a.parallel, a.quick, fresh, a.force)
 
 
 if __name__ == "__main__":

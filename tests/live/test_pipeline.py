@@ -1,5 +1,6 @@
 """experiments.pipeline --quick: the whole graph from nothing to both experts' weights, exported files,
-calibration, evaluation and model card, at tiny sizes; then up to date, and resumable after a crash."""
+calibration, evaluation and model card, at tiny sizes, two steps at a time (``--parallel 2``); then up to date in
+order, resumable after a crash, and a failed step in a parallel run named while the rest finish."""
 from __future__ import annotations
 
 import json
@@ -14,7 +15,7 @@ from experiments.training import model_card, pipeline
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline")
-    return out, pipeline.main(["--quick", "--out", str(out)])
+    return out, pipeline.main(["--quick", "--out", str(out), "--parallel", "2"])
 
 
 def test_the_quick_graph_makes_every_file_from_nothing(quick):
@@ -45,6 +46,22 @@ def test_a_second_run_finds_everything_up_to_date_and_a_crash_loses_only_its_ste
     resumed = pipeline.main(["--quick", "--out", str(out)])
     assert [s for s, how in resumed.items() if how == "ran"] == ["model_card"]
     assert (out / "weights" / "MODEL_CARD.md").is_file()
+
+
+def test_a_failed_step_of_a_parallel_run_is_named_and_the_other_branch_finishes(quick):
+    out, _ = quick
+    weights = out / "weights"
+    good = (weights / "near.pt").read_bytes()
+    (weights / "near.pt").write_bytes(b"not a torch file")  # the near steps after calibration fail on it
+    for e in ("far", "near"):
+        (weights / f"{e}.onnx").unlink()
+    with pytest.raises(RuntimeError, match=r"pipeline step (export|eval)_near failed"):
+        pipeline.main(["--quick", "--out", str(out), "--parallel", "2"])
+    assert (weights / "far.onnx").is_file() and not (weights / "near.onnx").exists()
+    (weights / "near.pt").write_bytes(good)
+    done = pipeline.main(["--quick", "--out", str(out)])
+    ran = {s for s, how in done.items() if how == "ran"}  # eval_near ran only if it started before the failure
+    assert "export_near" in ran and ran <= {"export_near", "eval_near", "model_card"}
 
 
 def test_a_changed_input_runs_what_depends_on_it(quick):

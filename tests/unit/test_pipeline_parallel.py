@@ -1,0 +1,73 @@
+"""The pipeline's parallel scheduler (experiments.training.pipeline_parallel): which steps wait on which, which
+go first, and how many run at once on the cores given. The real run of it is tests/live/test_pipeline.py."""
+from __future__ import annotations
+
+from experiments.training import pipeline, pipeline_parallel as pp
+
+STEPS = pipeline.graph(pipeline.FULL).steps
+DEPS = pp.dependencies(STEPS)
+BY_NAME = {s.name: s for s in STEPS}
+
+
+def test_a_step_waits_on_the_steps_that_write_what_it_reads():
+    assert DEPS["far_base"] == {"far_train", "far_val"}
+    assert DEPS["far_mined"] == {"far_hn2", "far_pool"}
+    assert {"eval_far", "eval_near", "export_far", "export_near"} <= DEPS["model_card"]  # a folder of their outputs
+    assert DEPS["calibrate"] == {"far_w3", "near_w3"}
+    assert all(not d for n, d in DEPS.items() if BY_NAME[n].tool == "make_dataset")
+
+
+def test_the_two_experts_chains_are_independent_until_calibration():
+    for name, deps in DEPS.items():
+        if name.startswith("near_"):
+            assert not any(d.startswith("far_") for d in deps), name
+        if name.startswith("far_"):
+            assert not any(d.startswith("near_") for d in deps), name
+
+
+def test_every_dependency_comes_earlier_so_the_sequential_order_is_valid():
+    seen = set()
+    for step in STEPS:
+        assert DEPS[step.name] <= seen, step.name
+        seen.add(step.name)
+
+
+def test_the_cost_is_the_steps_torch_threads_at_most_the_cores():
+    assert pp.cost(BY_NAME["far_base"], 2) == 1 and pp.cost(BY_NAME["far_final"], 2) == 2
+    assert pp.cost(BY_NAME["far_final"], 1) == 1 and pp.cost(BY_NAME["far_train"], 4) == 1
+
+
+def test_the_longest_chain_of_work_goes_first():
+    rank = pp.priorities(STEPS, DEPS)
+    done = {n for n, d in DEPS.items() if not d and n.endswith(("_train", "_val"))}
+    assert pp.ready(STEPS, DEPS, done, {}, 2, rank)[0].name == "far_base"  # far has one training step more
+    late = ("far_pool", "near_pool2", "far_high2", "far_weather", "far_glare", "near_weather", "near_occluded")
+    assert min(rank["far_base"], rank["near_base"]) > max(rank[n] for n in late)
+    assert pp.ready(STEPS, DEPS, set(), {}, 2)[0].name == "far_train"  # without ranks: the graph's order
+
+
+def _ancestors(*names) -> set[str]:
+    todo, seen = list(names), set()
+    while todo:
+        for d in DEPS[todo.pop()] - seen:
+            seen.add(d)
+            todo.append(d)
+    return seen
+
+
+def test_steps_start_only_while_their_costs_fit_the_cores():
+    rank = pp.priorities(STEPS, DEPS)
+    datasets = {n for n, s in BY_NAME.items() if s.tool == "make_dataset"}
+    finished = _ancestors("far_final", "near_hn") | datasets  # far_final (2 threads) and near_hn (1) may start
+    assert {s.name for s in pp.ready(STEPS, DEPS, finished, {}, 3, rank)} == {"far_final", "near_hn"}
+    # near_hn heads the longer chain; far_final's 2 threads do not fit beside it on 2 cores, nor on 1
+    assert [s.name for s in pp.ready(STEPS, DEPS, finished, {}, 2, rank)] == ["near_hn"]
+    assert [s.name for s in pp.ready(STEPS, DEPS, finished, {}, 1, rank)] == ["near_hn"]
+    finished.add("near_hn")
+    assert [s.name for s in pp.ready(STEPS, DEPS, finished, {"near_mined": 1}, 2, rank)] == []  # one core busy
+
+
+def test_a_step_whose_cost_exceeds_the_cores_still_runs_when_nothing_else_does():
+    big = STEPS[0].__class__("big", "train_expert", ("--threads", "8"))
+    assert [s.name for s in pp.ready([big], {"big": set()}, set(), {}, 2)] == ["big"]
+    assert pp.ready([big], {"big": set()}, set(), {"other": 1}, 2) == []
