@@ -25,8 +25,9 @@ run: $(STAMP)
 # wait on lock-step stacks much of the time, so two files share the two cores well. XDIST= runs serially.
 XDIST ?= -n 2 --dist loadfile
 
+# --durations: the slowest tests in the log, to keep the suite inside its budget (about 20 min on two cores).
 test: $(STAMP)
-	$(BIN)/python -m pytest $(XDIST) tests
+	$(BIN)/python -m pytest $(XDIST) --durations=15 tests
 
 # The unit lane only (pure cores, in-process shells; no router, no processes).
 test-fast: $(STAMP)
