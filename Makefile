@@ -22,8 +22,10 @@ run: $(STAMP)
 	$(BIN)/python -m experiments.main
 
 # Two workers, one test file each at a time (a file's module fixtures stay in one worker): the live tests
-# wait on lock-step stacks much of the time, so two files share the two cores well. XDIST= runs serially.
-XDIST ?= -n 2 --dist loadfile
+# wait on lock-step stacks much of the time, so two files share the two cores well. Files are handed out in
+# collection order, which tests/conftest.py makes the slowest lane first (xdist's own reorder, files with the
+# most tests first, left the long live files for the end). XDIST= runs serially.
+XDIST ?= -n 2 --dist loadfile --no-loadscope-reorder
 
 # --durations: the slowest tests in the log, to keep the suite inside its budget (about 20 min on two cores).
 test: $(STAMP)

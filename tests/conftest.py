@@ -37,6 +37,7 @@ from common.session import make_config, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
 LANES = ("unit", "training", "live")
+SLOWEST_FIRST = ("live", "training", "unit")  # lanes by the time per file (make test's order)
 ROUTER_READY_S = 20.0  # start-up of a router on two busy cores, with margin
 GRACE_S = 5.0  # SIGTERM -> SIGKILL at teardown
 
@@ -128,11 +129,17 @@ class Lines:
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """Mark every test with its lane, from the directory it lives in."""
+    """Mark every test with its lane, from the directory it lives in; order the lanes slowest first.
+
+    With ``make test``'s two workers (``--dist loadfile --no-loadscope-reorder``) files go to whichever worker is
+    free in this order: the live lane's few long files first, the unit lane's many short ones last, so neither
+    worker waits alone at the end on a long file (longest first, the classic list-scheduling rule)."""
     for item in items:
         lane = Path(item.fspath).resolve().parent.name
         if lane in LANES:
             item.add_marker(getattr(pytest.mark, lane))
+    rank = {lane: i for i, lane in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(Path(item.fspath).resolve().parent.name, len(rank)))  # stable
 
 
 @pytest.fixture(autouse=True)

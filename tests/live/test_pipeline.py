@@ -1,6 +1,7 @@
 """experiments.pipeline --quick: the whole graph from nothing to both experts' weights, exported files,
-calibration, evaluation and model card, at tiny sizes, two steps at a time (``--parallel 2``); then up to date in
-order, resumable after a crash, and a failed step in a parallel run named while the rest finish."""
+calibration, evaluation and model card, at tiny sizes; then up to date, resumable after a crash; its last steps
+again two at a time (``--parallel 2``, each in its own process: why this file is in the live lane), stamped as
+in order, and a failed step of a parallel run named while the other branch finishes."""
 from __future__ import annotations
 
 import json
@@ -15,7 +16,7 @@ from experiments.training import model_card, pipeline
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline")
-    return out, pipeline.main(["--quick", "--out", str(out), "--parallel", "2"])
+    return out, pipeline.main(["--quick", "--out", str(out)])
 
 
 def test_the_quick_graph_makes_every_file_from_nothing(quick):
@@ -48,6 +49,18 @@ def test_a_second_run_finds_everything_up_to_date_and_a_crash_loses_only_its_ste
     assert (out / "weights" / "MODEL_CARD.md").is_file()
 
 
+LAST = "export_far,export_near,eval_far,eval_near,model_card"  # two branches, then the step that reads both
+
+
+def test_a_parallel_run_keeps_the_order_that_matters_and_stamps_as_a_sequential_one(quick):
+    out, _ = quick
+    done = pipeline.main(["--quick", "--out", str(out), "--parallel", "2", "--only", LAST, "--force", LAST])
+    assert set(done.values()) == {"ran"} and set(done) == set(LAST.split(","))
+    card = (out / "weights" / "MODEL_CARD.md").stat().st_mtime
+    assert all(card >= (out / "weights" / f"{e}.onnx").stat().st_mtime for e in ("far", "near"))
+    assert set(pipeline.main(["--quick", "--out", str(out)]).values()) == {"up to date"}
+
+
 def test_a_failed_step_of_a_parallel_run_is_named_and_the_other_branch_finishes(quick):
     out, _ = quick
     weights = out / "weights"
@@ -56,7 +69,7 @@ def test_a_failed_step_of_a_parallel_run_is_named_and_the_other_branch_finishes(
     for e in ("far", "near"):
         (weights / f"{e}.onnx").unlink()
     with pytest.raises(RuntimeError, match=r"pipeline step (export|eval)_near failed"):
-        pipeline.main(["--quick", "--out", str(out), "--parallel", "2"])
+        pipeline.main(["--quick", "--out", str(out), "--parallel", "2", "--only", LAST])
     assert (weights / "far.onnx").is_file() and not (weights / "near.onnx").exists()
     (weights / "near.pt").write_bytes(good)
     done = pipeline.main(["--quick", "--out", str(out)])
