@@ -37,12 +37,12 @@ from pathlib import Path
 
 from common.argtypes import positive_int
 from experiments.training import pipeline_parallel
+from experiments.training.pipeline_parallel import STAMPS
 
 log = logging.getLogger("pipeline")
 
 ROOT = Path(__file__).resolve().parents[2]
 CODE_DIRS = ("detector", "world")  # code every step depends on, beside its own tool's module
-STAMPS = ".pipeline"
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,11 @@ resumed and hashed exactly as in a sequential run; the parent only decides what
 may start. A step's cost is the torch threads it asks for (``--threads``, one
 otherwise): steps start while the running costs fit in ``--parallel`` cores, so a
 2-thread fine-tune runs alone on a 2-core machine and two 1-thread steps share it.
-A failed step stops new starts; the steps in flight finish, and the run fails
-naming it. A killed parent terminates its children (each resumes on the next run).
+Each child's output goes to ``OUT/.pipeline/<step>.log`` (their progress bars
+would interleave), the parent's to its own log: one line as a step starts and
+one as it ends. A failed step stops new starts; the steps in flight finish, and
+the run fails naming it and the error it logged. A killed parent terminates
+its children (each resumes on the next run).
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ from pathlib import Path, PurePosixPath
 
 log = logging.getLogger("pipeline")
 
+STAMPS = ".pipeline"  # under the output folder: each step's stamp, its start marker and (run here) its output
 ROOT = Path(__file__).resolve().parents[2]  # the children run from the repository (``python -m experiments...``)
 
 
@@ -77,9 +81,27 @@ def ready(steps, deps, finished: set[str], running: dict[str, int], cores: int, 
     return started
 
 
+def child_log(out: Path, name: str) -> Path:
+    """Where a step run by a parallel pipeline writes its output (its progress bars would interleave otherwise)."""
+    return out / STAMPS / f"{name}.log"
+
+
 def _child(step, out: Path, quick: bool, force: bool) -> subprocess.Popen:
     argv = [sys.executable, "-m", "experiments.pipeline", "--out", str(out), "--only", step.name]
-    return subprocess.Popen(argv + (["--quick"] if quick else []) + (["--force", step.name] if force else []), cwd=ROOT)
+    argv += (["--quick"] if quick else []) + (["--force", step.name] if force else [])
+    with child_log(out, step.name).open("ab") as sink:  # appended: a resumed step keeps its first try's lines
+        return subprocess.Popen(argv, cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT)
+
+
+def cause(path: Path) -> str:
+    """Why a step failed, from its output: the last line it logged at ERROR, else its last line (a traceback's)."""
+    try:
+        text = path.read_bytes()[-50000:].decode(errors="replace")
+    except OSError:
+        return "(no output)"
+    lines = [ln.strip() for ln in text.replace("\r", "\n").splitlines() if ln.strip()]
+    errors = [ln for ln in lines if " ERROR " in ln]
+    return (errors or lines or ["(no output)"])[-1]
 
 
 def run(steps, out: Path, cores: int, quick: bool, is_up_to_date, force: set[str] = frozenset()) -> dict:
@@ -101,21 +123,22 @@ def run(steps, out: Path, cores: int, quick: bool, is_up_to_date, force: set[str
                     break  # its dependants may be ready now: look again
                 proc = _child(step, out, quick, step.name in force)
                 running[step.name] = (proc, time.monotonic(), cost(step, cores))
-                log.info("started %s (pid %d); running: %s", step.name, proc.pid, ", ".join(running))
+                log.info("started %s (pid %d, output in %s); running: %s", step.name, proc.pid,
+                         child_log(out, step.name), ", ".join(running))
             else:
-                _reap(running, done, failed, len(steps))
+                _reap(running, done, failed, len(steps), out)
     finally:
         signal.signal(signal.SIGTERM, previous)
         for proc, _, _ in running.values():
             proc.terminate()
             proc.wait()
     if failed:
-        raise RuntimeError(f"pipeline step {failed[0]} failed (exit {failed[1]}); its stamp is not written, "
-                           "run the same command again to go on")
+        raise RuntimeError(f"pipeline step {failed[0]} failed (exit {failed[1]}: {cause(child_log(out, failed[0]))}"
+                           f"); its stamp is not written, run the same command again to go on")
     return done
 
 
-def _reap(running, done, failed, total) -> None:
+def _reap(running, done, failed, total, out: Path) -> None:
     """Wait for one running step to end; record it as ran or failed."""
     if not running:
         return
@@ -128,7 +151,7 @@ def _reap(running, done, failed, total) -> None:
                     log.info("[%d/%d] %s: done in %.1f min", len(done), total, name, (time.monotonic() - t0) / 60)
                 elif not failed:
                     failed.extend([name, proc.returncode])
-                    log.error("%s failed (exit %d); waiting for the steps in flight: %s", name, proc.returncode,
-                              ", ".join(running) or "none")
+                    log.error("%s failed (exit %d, see %s); waiting for the steps in flight: %s", name,
+                              proc.returncode, child_log(out, name), ", ".join(running) or "none")
                 return
         time.sleep(0.5)

@@ -68,8 +68,8 @@ def test_a_failed_step_of_a_parallel_run_is_named_and_the_other_branch_finishes(
     (weights / "near.pt").write_bytes(b"not a torch file")  # the near steps after calibration fail on it
     for e in ("far", "near"):
         (weights / f"{e}.onnx").unlink()
-    with pytest.raises(RuntimeError, match=r"pipeline step (export|eval)_near failed"):
-        pipeline.main(["--quick", "--out", str(out), "--parallel", "2", "--only", LAST])
+    with pytest.raises(RuntimeError, match=r"pipeline step (export|eval)_near failed .*not a readable torch weights"):
+        pipeline.main(["--quick", "--out", str(out), "--parallel", "2", "--only", LAST])  # its cause, from its log
     assert (weights / "far.onnx").is_file() and not (weights / "near.onnx").exists()
     (weights / "near.pt").write_bytes(good)
     done = pipeline.main(["--quick", "--out", str(out)])

@@ -71,3 +71,14 @@ def test_a_step_whose_cost_exceeds_the_cores_still_runs_when_nothing_else_does()
     big = STEPS[0].__class__("big", "train_expert", ("--threads", "8"))
     assert [s.name for s in pp.ready([big], {"big": set()}, set(), {}, 2)] == ["big"]
     assert pp.ready([big], {"big": set()}, set(), {"other": 1}, 2) == []
+
+
+def test_a_failed_steps_cause_is_its_last_error_line_else_its_last_line(tmp_path):
+    out = tmp_path / "far_hn.log"
+    out.write_bytes(b"epoch 1:  10%|#  | 1/10\repoch 1:  20%|## | 2/10\n"
+                    b"2026-12-18 10:00:00,000 ERROR export: w.pt: not a readable torch weights file\n"
+                    b"Traceback (most recent call last):\nRuntimeError: step far_hn: export exited 1\n")
+    assert pp.cause(out).endswith("ERROR export: w.pt: not a readable torch weights file")
+    out.write_bytes(b"epoch 1:  10%|#  | 1/10\repoch 1:  20%|## | 2/10\r")
+    assert pp.cause(out) == "epoch 1:  20%|## | 2/10"
+    assert pp.cause(tmp_path / "none.log") == "(no output)"
