@@ -1,7 +1,8 @@
 """The experts from nothing: every step from an empty ``data/`` and ``ckpt/`` to ``weights/*.pt``, their exported
 files, calibration, evaluation and the model card, as one resumable pipeline.
 
-    python -m experiments.pipeline [--out DIR] [--quick] [--only STEP[,STEP]] [--list] [--force STEP] [--parallel N]
+    python -m experiments.pipeline [--out DIR] [--quick] [--only STEP[,STEP]] [--list] [--status] [--force STEP]
+                                   [--parallel N]
 
 The steps are the chain of commands of docs/model_card_preamble.md (datasets,
 base training, fine-tuning on hard negatives, two rounds of mining, the far
@@ -281,6 +282,20 @@ def up_to_date(step: Step, out: Path, key: str) -> bool:
 # -- running ---------------------------------------------------------------------------------------
 
 
+def state(step: Step, out: Path) -> str:
+    """A step's state from its files alone (whether its inputs changed since is --list's and a run's business)."""
+    started, stamp = out / STAMPS / f"{step.name}.started", _stamp(out, step)
+    if started.is_file():
+        output = pipeline_parallel.child_log(out, step.name)  # a parallel run's; a run in order writes none
+        where = f"; last output: {pipeline_parallel.last_line(output)[:100]}" if output.is_file() else ""
+        return f"started, not finished (a run goes on from here){where}"
+    try:
+        done = json.loads(stamp.read_text())
+        return f"finished {done['finished']} in {done['seconds'] / 60:.1f} min"
+    except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        return "not run"
+
+
 def run_step(step: Step, out: Path, key: str) -> None:
     """Run one step in this process (its tool's ``main(argv)``), after clearing what it had half written. A
     training step killed under the same key continues from its checkpoint; under another key it starts over."""
@@ -337,6 +352,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--only", default=None, metavar="STEP[,STEP]", help="run only these steps (names: --list)")
     p.add_argument("--force", default="", metavar="STEP[,STEP]", help="run these steps even if up to date")
     p.add_argument("--list", action="store_true", help="print the steps and their commands, run nothing")
+    p.add_argument("--status", action="store_true",
+                   help="print each step's state under --out from its stamp (finished when, in how many minutes; "
+                        "started; not run), run nothing and hash nothing")
     p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
                    help="cores to fill with steps side by side (each step in its own process; 1: in order, "
                         "in this process)")
@@ -359,6 +377,10 @@ def main(argv=None) -> dict:
             print(f"{i:2d}. {s.name}: python -m experiments.{s.tool} {' '.join(s.argv(a.out))}")
         return {}
     out = a.out.resolve()
+    if a.status:
+        for i, s in enumerate(g.steps, 1):
+            print(f"{i:2d}. {s.name}: {state(s, out)}")
+        return {}
     if a.parallel == 1:
         return run(g, out, a.only, a.force)
     hasher = Hasher()

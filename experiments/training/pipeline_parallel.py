@@ -93,15 +93,24 @@ def _child(step, out: Path, quick: bool, force: bool) -> subprocess.Popen:
         return subprocess.Popen(argv, cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT)
 
 
-def cause(path: Path) -> str:
-    """Why a step failed, from its output: the last line it logged at ERROR, else its last line (a traceback's)."""
+def _lines(path: Path) -> list[str]:
+    """A step's output lines, the end of it (a progress bar's states, after carriage returns, count as lines)."""
     try:
         text = path.read_bytes()[-50000:].decode(errors="replace")
     except OSError:
-        return "(no output)"
-    lines = [ln.strip() for ln in text.replace("\r", "\n").splitlines() if ln.strip()]
-    errors = [ln for ln in lines if " ERROR " in ln]
-    return (errors or lines or ["(no output)"])[-1]
+        return []
+    return [ln.strip() for ln in text.replace("\r", "\n").splitlines() if ln.strip()]
+
+
+def last_line(path: Path) -> str:
+    """The last line a step wrote (where a running one is)."""
+    return (_lines(path) or ["(no output)"])[-1]
+
+
+def cause(path: Path) -> str:
+    """Why a step failed, from its output: the last line it logged at ERROR, else its last line (a traceback's)."""
+    lines = _lines(path)
+    return ([ln for ln in lines if " ERROR " in ln] or lines or ["(no output)"])[-1]
 
 
 def run(steps, out: Path, cores: int, quick: bool, is_up_to_date, force: set[str] = frozenset()) -> dict:

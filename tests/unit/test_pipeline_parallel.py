@@ -82,3 +82,23 @@ def test_a_failed_steps_cause_is_its_last_error_line_else_its_last_line(tmp_path
     out.write_bytes(b"epoch 1:  10%|#  | 1/10\repoch 1:  20%|## | 2/10\r")
     assert pp.cause(out) == "epoch 1:  20%|## | 2/10"
     assert pp.cause(tmp_path / "none.log") == "(no output)"
+
+
+def test_status_reads_each_steps_state_from_its_files(tmp_path):
+    (tmp_path / pp.STAMPS).mkdir()
+    far, near, calib = BY_NAME["far_base"], BY_NAME["near_base"], BY_NAME["calibrate"]
+    (tmp_path / pp.STAMPS / "far_base.json").write_text('{"key": "k", "seconds": 3900.0, "finished": "T1"}')
+    (tmp_path / pp.STAMPS / "near_base.started").write_text("k")
+    pp.child_log(tmp_path, "near_base").write_bytes(b"near epoch 3/20:  39%|###\rnear epoch 3/20:  40%|####\r")
+    assert pipeline.state(far, tmp_path) == "finished T1 in 65.0 min"
+    assert pipeline.state(near, tmp_path).endswith("last output: near epoch 3/20:  40%|####")
+    assert pipeline.state(calib, tmp_path) == "not run"
+    (tmp_path / pp.STAMPS / "calibrate.json").write_text("{half written")
+    assert pipeline.state(calib, tmp_path) == "not run"
+
+
+def test_status_prints_every_step_and_runs_nothing(tmp_path, capsys):
+    assert pipeline.main(["--status", "--out", str(tmp_path)]) == {}
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == len(STEPS) and all(ln.endswith(": not run") for ln in lines)
+    assert not (tmp_path / pp.STAMPS).exists()  # nothing written
