@@ -25,6 +25,8 @@ graph at tiny sizes (a smoke test, minutes; the weights are not meant to work).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import hashlib
 import importlib
 import importlib.util
@@ -296,9 +298,28 @@ def state(step: Step, out: Path) -> str:
         return "not run"
 
 
+@contextlib.contextmanager
+def step_lock(out: Path, step: Step):
+    """Held while a step runs: a second pipeline on the same folder (or a step left running by a killed parallel
+    run) would otherwise write the same files and checkpoint at once."""
+    path = out / STAMPS / f"{step.name}.lock"
+    with path.open("a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(f"step {step.name} is running in another process (it holds {path}): wait for it or "
+                               "stop it, then run again") from None
+        yield  # the lock goes with the file's closing, also when the process dies
+
+
 def run_step(step: Step, out: Path, key: str) -> None:
     """Run one step in this process (its tool's ``main(argv)``), after clearing what it had half written. A
     training step killed under the same key continues from its checkpoint; under another key it starts over."""
+    with step_lock(out, step):
+        _run_step(step, out, key)
+
+
+def _run_step(step: Step, out: Path, key: str) -> None:
     started = out / STAMPS / f"{step.name}.started"
     ckpt = _resolve(step.resume_from, out) if step.resume_from else None
     resume = ckpt is not None and ckpt.is_file() and started.is_file() and started.read_text() == key

@@ -2,6 +2,10 @@
 go first, and how many run at once on the cores given. The real run of it is tests/live/test_pipeline.py."""
 from __future__ import annotations
 
+import fcntl
+
+import pytest
+
 from experiments.training import pipeline, pipeline_parallel as pp
 
 STEPS = pipeline.graph(pipeline.FULL).steps
@@ -102,3 +106,15 @@ def test_status_prints_every_step_and_runs_nothing(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == len(STEPS) and all(ln.endswith(": not run") for ln in lines)
     assert not (tmp_path / pp.STAMPS).exists()  # nothing written
+
+
+def test_a_step_running_elsewhere_is_refused_and_nothing_is_touched(tmp_path):
+    (tmp_path / pp.STAMPS).mkdir()
+    card = tmp_path / "weights" / "MODEL_CARD.md"  # model_card's output: a run would remove it first
+    card.parent.mkdir()
+    card.write_text("kept")
+    with (tmp_path / pp.STAMPS / "model_card.lock").open("a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another pipeline running the step
+        with pytest.raises(RuntimeError, match="step model_card is running in another process"):
+            pipeline.run_step(BY_NAME["model_card"], tmp_path, "key")
+    assert card.read_text() == "kept" and not (tmp_path / pp.STAMPS / "model_card.started").exists()
