@@ -134,12 +134,12 @@ def pytest_collection_modifyitems(config, items) -> None:
     With ``make test``'s two workers (``--dist loadfile --no-loadscope-reorder``) files go to whichever worker is
     free in this order: the live lane's few long files first, the unit lane's many short ones last, so neither
     worker waits alone at the end on a long file (longest first, the classic list-scheduling rule)."""
-    for item in items:
-        lane = Path(item.fspath).resolve().parent.name
+    lanes = {item: Path(item.fspath).resolve().parent.name for item in items}
+    for item, lane in lanes.items():
         if lane in LANES:
             item.add_marker(getattr(pytest.mark, lane))
     rank = {lane: i for i, lane in enumerate(SLOWEST_FIRST)}
-    items.sort(key=lambda item: rank.get(Path(item.fspath).resolve().parent.name, len(rank)))  # stable
+    items.sort(key=lambda item: rank.get(lanes[item], len(rank)))  # stable: a file's tests keep their order
 
 
 @pytest.fixture(autouse=True)

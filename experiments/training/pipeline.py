@@ -271,6 +271,11 @@ def _stamp(out: Path, step: Step) -> Path:
     return out / STAMPS / f"{step.name}.json"
 
 
+def _started(out: Path, step: Step) -> Path:
+    """Written as a step starts (its key), removed as it ends: a run that finds it resumes the step."""
+    return out / STAMPS / f"{step.name}.started"
+
+
 def up_to_date(step: Step, out: Path, key: str) -> bool:
     stamp = _stamp(out, step)
     if not stamp.is_file() or not all(_resolve(o, out).exists() for o in step.outputs):
@@ -286,13 +291,12 @@ def up_to_date(step: Step, out: Path, key: str) -> bool:
 
 def state(step: Step, out: Path) -> str:
     """A step's state from its files alone (whether its inputs changed since is --list's and a run's business)."""
-    started, stamp = out / STAMPS / f"{step.name}.started", _stamp(out, step)
-    if started.is_file():
+    if _started(out, step).is_file():
         output = pipeline_parallel.child_log(out, step.name)  # a parallel run's; a run in order writes none
         where = f"; last output: {pipeline_parallel.last_line(output)[:100]}" if output.is_file() else ""
         return f"started, not finished (a run goes on from here){where}"
     try:
-        done = json.loads(stamp.read_text())
+        done = json.loads(_stamp(out, step).read_text())
         return f"finished {done['finished']} in {done['seconds'] / 60:.1f} min"
     except (OSError, json.JSONDecodeError, KeyError, TypeError):
         return "not run"
@@ -320,7 +324,7 @@ def run_step(step: Step, out: Path, key: str) -> None:
 
 
 def _run_step(step: Step, out: Path, key: str) -> None:
-    started = out / STAMPS / f"{step.name}.started"
+    started = _started(out, step)
     ckpt = _resolve(step.resume_from, out) if step.resume_from else None
     resume = ckpt is not None and ckpt.is_file() and started.is_file() and started.read_text() == key
     if not resume:
@@ -341,12 +345,18 @@ def _run_step(step: Step, out: Path, key: str) -> None:
     started.unlink()
 
 
-def run(graph_: Graph, out: Path, only: set[str] | None = None, force: set[str] = frozenset()) -> dict:
-    """Run every step not up to date, in order; returns {step: "ran" | "up to date"}."""
+def run(graph_: Graph, out: Path, only: set[str] | None = None, force: set[str] = frozenset(), parallel: int = 1,
+        quick: bool = False) -> dict:
+    """Run every step not up to date, in order in this process (``parallel`` 1) or side by side in child
+    processes on ``parallel`` cores (``quick``: the children's graph sizes); returns {step: "ran" | "up to date"}."""
     out.mkdir(parents=True, exist_ok=True)
     (out / STAMPS).mkdir(exist_ok=True)
     hasher, done = Hasher(), {}
     steps = [s for s in graph_.steps if only is None or s.name in only]
+    if parallel > 1:
+        def fresh(step: Step) -> bool:  # asked once the step's inputs are final
+            return up_to_date(step, out, step_key(step, out, hasher))
+        return pipeline_parallel.run(steps, out, parallel, quick, fresh, force)
     for i, step in enumerate(steps, 1):
         key = step_key(step, out, hasher)
         if step.name not in force and up_to_date(step, out, key):
@@ -402,17 +412,7 @@ def main(argv=None) -> dict:
         for i, s in enumerate(g.steps, 1):
             print(f"{i:2d}. {s.name}: {state(s, out)}")
         return {}
-    if a.parallel == 1:
-        return run(g, out, a.only, a.force)
-    hasher = Hasher()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / STAMPS).mkdir(exist_ok=True)
-    steps = [s for s in g.steps if a.only is None or s.name in a.only]
-
-    def fresh(step: Step) -> bool:  # asked once the step's inputs are final
-        return up_to_date(step, out, step_key(step, out, hasher))
-
-    return pipeline_parallel.run(steps, out, a.parallel, a.quick, fresh, a.force)
+    return run(g, out, a.only, a.force, a.parallel, a.quick)
 
 
 if __name__ == "__main__":

@@ -60,7 +60,7 @@ def priorities(steps, deps) -> dict[str, int]:
 
 def cost(step, cores: int) -> int:
     """Cores a step keeps busy: its ``--threads`` (1 when it names none), at most ``cores``."""
-    args = list(step.args)
+    args = step.args
     threads = int(args[args.index("--threads") + 1]) if "--threads" in args else 1
     return max(1, min(threads, cores))
 
@@ -120,7 +120,7 @@ def run(steps, out: Path, cores: int, quick: bool, is_up_to_date, force: set[str
     rank = priorities(steps, deps)
     done: dict[str, str] = {}
     running: dict[str, tuple[subprocess.Popen, float, int]] = {}
-    failed: list = []  # [step, exit status] of the first step that failed
+    failed: dict[str, int] = {}  # the first step that failed: its exit status
     previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a kill reaches the finally below
     try:
         while len(done) < len(steps) and not (failed and not running):
@@ -142,8 +142,9 @@ def run(steps, out: Path, cores: int, quick: bool, is_up_to_date, force: set[str
             proc.terminate()
             proc.wait()
     if failed:
-        raise RuntimeError(f"pipeline step {failed[0]} failed (exit {failed[1]}: {cause(child_log(out, failed[0]))}"
-                           f"); its stamp is not written, run the same command again to go on")
+        (name, status), = failed.items()
+        raise RuntimeError(f"pipeline step {name} failed (exit {status}: {cause(child_log(out, name))}); its stamp "
+                           "is not written, run the same command again to go on")
     return done
 
 
@@ -159,7 +160,7 @@ def _reap(running, done, failed, total, out: Path) -> None:
                     done[name] = "ran"
                     log.info("[%d/%d] %s: done in %.1f min", len(done), total, name, (time.monotonic() - t0) / 60)
                 elif not failed:
-                    failed.extend([name, proc.returncode])
+                    failed[name] = proc.returncode
                     log.error("%s failed (exit %d, see %s); waiting for the steps in flight: %s", name,
                               proc.returncode, child_log(out, name), ", ".join(running) or "none")
                 return
