@@ -1,6 +1,6 @@
 """The closed loop in one process: every service's pure core, no Zenoh.
 
-    python -m experiments.replay --model dual --start X,Y,Z [--scene-seed S] [--out run.json]
+    python -m experiments.replay --model dual --start X,Y,Z [--scene-seed S] [--backend B] [--out run.json]
 
 Runs exactly what the distributed stack runs in lock-step (sim core ->
 expert cores -> fusion core -> controller core -> sim core), frame by frame,
@@ -17,11 +17,13 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 from common.messages import ResetRequest
 from common.argtypes import check_start, floats, join_negative_values, non_negative
+from detector.backends import BACKENDS
 from services.controller.core import Controller, ControllerConfig
-from services.expert.node import ExpertCore
+from services.expert.node import ExpertConfig, ExpertCore, load_detector
 from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
 from services.sim.core import SimConfig, SimCore
 from services.fusion.gates import GATES
@@ -71,12 +73,25 @@ class OracleDetector:
         return np.array([[*(np.array(box) + self.rng.normal(0, self.noise, 4)), 0.9]])
 
 
-def load_experts(mode: str, weights: dict[str, str] | None = None) -> dict[str, ExpertCore]:
-    from detector.expert import Expert
+def compose_backend() -> str:
+    """The experts' backend as compose.yaml runs them (the far expert's; both are the same)."""
+    from common.launch import compose_env, load_compose
 
+    services = load_compose(Path(__file__).resolve().parents[2] / "compose.yaml")["services"]
+    return compose_env(services["far_expert"]).get("EXPERT_BACKEND", "torch")
+
+
+def load_experts(mode: str, weights: dict[str, str] | None = None, backend: str | None = None,
+                 conf: float | None = None, nms_iou: float | None = None, device: str = "cpu") -> dict[str, ExpertCore]:
+    """Each expert's core of ``mode``, loaded as its service loads it (:func:`services.expert.node.load_detector`,
+    one thread): ``weights`` (default weights/<far|near>.pt) on ``backend`` (default compose.yaml's), the
+    services' default thresholds unless given."""
+    cfg = ExpertConfig()
     weights = weights or {"far": "weights/far.pt", "near": "weights/near.pt"}
+    args = {"backend": backend or compose_backend(), "conf": cfg.conf if conf is None else conf,
+            "nms_iou": cfg.nms_iou if nms_iou is None else nms_iou, "threads": 1, "device": device}
     names = ("far", "near") if mode == "dual" else (mode,)
-    return {n: ExpertCore(n, Expert(weights[n], input_size=None, threads=1)) for n in names}
+    return {n: ExpertCore(n, load_detector(n, SimpleNamespace(weights=weights[n], **args))) for n in names}
 
 
 def fly(req: ResetRequest, experts: dict[str, ExpertCore], fusion_cfg: FusionConfig,
@@ -124,6 +139,8 @@ def parse_args(argv=None):
     p.add_argument("--gate", default="paper", choices=GATES)
     p.add_argument("--smoothing", default="ma5", choices=SMOOTHINGS)
     p.add_argument("--out", type=Path, default=None, help="write every step as JSON here")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
+                   help="what runs the experts' networks (default: compose.yaml's EXPERT_BACKEND)")
     p.add_argument("--oracle", action="store_true", help="true pad boxes instead of the detectors (loop testing only)")
     a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     check_start(p, a)
@@ -134,7 +151,7 @@ def main(a) -> int:
     req = ResetRequest(trial="replay", x=a.start[0], y=a.start[1], z=a.start[2], scene_seed=a.scene_seed,
                        helipad_x=a.helipad[0], helipad_y=a.helipad[1], wind_mps=a.wind)
     experts = ({n: ExpertCore(n, OracleDetector(None, seed=i)) for i, n in enumerate(("far", "near"))}
-               if a.oracle else load_experts(a.model))
+               if a.oracle else load_experts(a.model, backend=a.backend))
     if a.oracle and a.model != "dual":
         experts = {a.model: experts[a.model]}
     end, steps = fly(req, experts, FusionConfig(mode=a.model, gate=a.gate, smoothing=a.smoothing))

@@ -25,7 +25,6 @@ import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Iterator
 
 from tqdm import tqdm
@@ -34,6 +33,7 @@ from common.argtypes import number
 from common.keys import Keys
 from common.messages import Frame, Message, MessageError, Target
 from detector.backends import BACKENDS, DEVICES
+from experiments.landing import replay
 from services.fusion.core import MODES, SMOOTHINGS, Fusion, FusionConfig
 from services.fusion.gates import GATES
 from recording.channels import message_types
@@ -146,7 +146,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--conf", type=number("--conf", float, 0.0, 1.0), default=0.5,
                    help="experts' confidence threshold 0..1 (default %(default)s, the services')")
     p.add_argument("--nms-iou", type=number("--nms-iou", float, 0.0, 1.0), default=0.5, help="NMS IoU 0..1")
-    p.add_argument("--backend", choices=BACKENDS, default=compose_backend(),
+    p.add_argument("--backend", choices=BACKENDS, default=replay.compose_backend(),
                    help="the experts' inference backend (default %(default)s: compose.yaml's, which flew the "
                         "recordings; another backend's boxes differ by up to 1e-4 px)")
     p.add_argument("--device", choices=DEVICES, default="cpu",
@@ -157,23 +157,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def compose_backend() -> str:
-    """The experts' backend as compose.yaml runs them (the far expert's; both are the same)."""
-    from common.launch import compose_env, load_compose
-
-    services = load_compose(Path(__file__).resolve().parents[2] / "compose.yaml")["services"]
-    return compose_env(services["far_expert"]).get("EXPERT_BACKEND", "torch")
-
-
 def load_experts(mode: str, a: argparse.Namespace) -> dict:
-    """Each expert's core, loaded as its service loads it (services.expert.node.load_detector)."""
-    from services.expert.node import ExpertCore, load_detector
-
+    """Each expert's core, loaded as its service loads it, with this replay's options."""
     weights = {"far": a.weights_far, "near": a.weights_near}
-    names = ("far", "near") if mode == "dual" else (mode,)
-    return {n: ExpertCore(n, load_detector(n, SimpleNamespace(weights=weights[n], conf=a.conf, nms_iou=a.nms_iou,
-                                                              backend=a.backend, threads=1, device=a.device)))
-            for n in names}
+    return replay.load_experts(mode, weights, a.backend, a.conf, a.nms_iou, a.device)
 
 
 def main(a: argparse.Namespace) -> int:
