@@ -23,7 +23,7 @@ import sys
 COMMANDS = {
     **{name: f"experiments.training.{name}" for name in
        ("make_dataset", "mine_negatives", "train_expert", "eval_detector", "coco", "live_iou", "model_card",
-        "export", "calibrate", "train_gate", "pipeline")},
+        "export", "calibrate", "train_gate", "pipeline", "compare_detectors")},
     **{name: f"experiments.landing.{name}" for name in
        ("runner", "trials", "land", "replay", "main", "replay_mcap", "render_descent", "benchmark", "chaos",
         "worker", "soak", "control")},
