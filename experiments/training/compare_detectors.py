@@ -2,6 +2,7 @@
 
     python -m experiments.compare_detectors --ours runs/repro/docs/results/detectors
         [--shipped docs/results/detectors] [--tolerance 0.01] [--out compare.md]
+    python -m experiments.compare_detectors --curves A.pt B.pt.ckpt
 
 Each folder holds ``far/metrics.json`` and ``near/metrics.json`` as
 :mod:`experiments.training.eval_detector` writes them (the same test frames:
@@ -11,6 +12,9 @@ run must meet the shipped experts' numbers within 0.01 mAP50 per band, or
 the difference be explained). The bands with the pad-free frames added, the
 overall mAP50 and the decoy false positives are shown beside, not judged.
 Ends with ``within=<n>/<m> max_abs_diff=<x>``; exits 1 when a band is outside.
+
+``--curves`` prints instead two trainings' validation mAP50 epoch by epoch,
+from weights files or training checkpoints (``OUT.ckpt``, a run still going).
 """
 from __future__ import annotations
 
@@ -85,18 +89,53 @@ def summary(rows: list[dict]) -> str:
     return f"within={within}/{len(rows)} max_abs_diff={max(abs(r['diff']) for r in rows):.4f}"
 
 
+def history(path: Path) -> dict[int, float]:
+    """Validation mAP50 by epoch of a weights file (its meta) or a training checkpoint (its top level)."""
+    import torch
+
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=False)
+        entries = saved["history"] if "history" in saved else saved["meta"]["history"]
+        return {h["epoch"]: h["val"]["map50"] for h in entries if "val" in h}
+    except FileNotFoundError:
+        raise SystemExit(f"compare_detectors: {path}: no such file") from None
+    except Exception as e:  # noqa: BLE001 - whatever torch or the layout raise, it is one line naming the file
+        raise SystemExit(f"compare_detectors: {path}: no training history in it ({type(e).__name__}: {e})") from None
+
+
+def curves(a: Path, b: Path) -> str:
+    ha, hb = history(a), history(b)
+    lines = [f"| epoch | {a} | {b} | diff |", "|---|---|---|---|"]
+    for ep in sorted(set(ha) | set(hb)):
+        va, vb = ha.get(ep), hb.get(ep)
+        diff = f"{vb - va:+.3f}" if va is not None and vb is not None else "-"
+        lines.append(f"| {ep} | {'-' if va is None else f'{va:.3f}'} | {'-' if vb is None else f'{vb:.3f}'} | {diff} |")
+    return "\n".join(lines) + "\n"
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m experiments.compare_detectors", description=__doc__.splitlines()[0])
-    p.add_argument("--ours", type=Path, required=True, help="folder with far/ and near/metrics.json to judge")
+    p.add_argument("--ours", type=Path, help="folder with far/ and near/metrics.json to judge")
+    p.add_argument("--curves", type=Path, nargs=2, metavar=("A", "B"),
+                   help="instead: two weights files or training checkpoints, validation mAP50 per epoch")
     p.add_argument("--shipped", type=Path, default=Path("docs/results/detectors"),
                    help="the reference folder (default %(default)s: the shipped experts' evaluation)")
     p.add_argument("--tolerance", type=number("--tolerance", float, 0.0, 1.0), default=0.01,
                    help="largest |difference| of a band's mAP50 counted as the same, 0..1 (default %(default)s)")
     p.add_argument("--out", type=Path, default=None, help="also write the table (markdown) here")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if (a.ours is None) == (a.curves is None):
+        p.error("give --ours DIR (test-set bands against --shipped) or --curves A B (validation per epoch)")
+    return a
 
 
 def main(a: argparse.Namespace) -> int:
+    if a.curves:
+        text = curves(*a.curves)
+        if a.out:
+            a.out.write_text(text)
+        print(text, end="")
+        return 0
     ours = {e: load(a.ours, e) for e in EXPERTS}
     shipped = {e: load(a.shipped, e) for e in EXPERTS}
     rows = compare(ours, shipped, a.tolerance)

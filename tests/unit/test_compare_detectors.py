@@ -70,3 +70,28 @@ def test_a_bad_tolerance_is_refused(capsys):
     with pytest.raises(SystemExit):
         parse_args(["--ours", "x", "--tolerance", "nan"])
     assert "--tolerance" in capsys.readouterr().err
+
+
+def test_curves_put_two_trainings_side_by_side(tmp_path, capsys):
+    import torch
+
+    hist = [{"epoch": 1, "loss": {}}, {"epoch": 2, "loss": {}, "val": {"map50": 0.5}},
+            {"epoch": 4, "loss": {}, "val": {"map50": 0.75}}]
+    torch.save({"meta": {"history": hist}}, tmp_path / "a.pt")  # a weights file keeps it in its meta
+    torch.save({"history": hist[:2] + [{"epoch": 3, "val": {"map50": 0.6}}]}, tmp_path / "b.pt.ckpt")  # a checkpoint
+    assert main(parse_args(["--curves", str(tmp_path / "a.pt"), str(tmp_path / "b.pt.ckpt")])) == 0
+    rows = capsys.readouterr().out.strip().splitlines()[2:]
+    assert rows == ["| 2 | 0.500 | 0.500 | +0.000 |", "| 3 | - | 0.600 | - |", "| 4 | 0.750 | - | - |"]
+
+
+def test_curves_name_a_file_without_a_history(tmp_path):
+    (tmp_path / "x.pt").write_text("not torch")
+    with pytest.raises(SystemExit, match="x.pt: no training history in it"):
+        main(parse_args(["--curves", str(tmp_path / "x.pt"), str(tmp_path / "x.pt")]))
+
+
+def test_one_of_ours_or_curves_is_needed(capsys):
+    for argv in ([], ["--ours", "d", "--curves", "a", "b"]):
+        with pytest.raises(SystemExit):
+            parse_args(argv)
+        assert "--ours DIR" in capsys.readouterr().err
