@@ -27,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -40,6 +41,7 @@ LANES = ("unit", "training", "live")
 SLOWEST_FIRST = ("live", "training", "unit")  # lanes by the time per file (make test's order)
 ROUTER_READY_S = 20.0  # start-up of a router on two busy cores, with margin
 GRACE_S = 5.0  # SIGTERM -> SIGKILL at teardown
+SLOWEST_FILES = 12  # the run's summary names the files that took longest: where a shorter suite would start
 
 
 def spawn(argv: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
@@ -140,6 +142,25 @@ def pytest_collection_modifyitems(config, items) -> None:
             item.add_marker(getattr(pytest.mark, lane))
     rank = {lane: i for i, lane in enumerate(SLOWEST_FIRST)}
     items.sort(key=lambda item: rank.get(lanes[item], len(rank)))  # stable: a file's tests keep their order
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """The files that took longest (seconds of their tests' set-up, call and teardown) and, with xdist, each
+    worker's total: a file runs whole on one worker, so these say how well the two were kept busy."""
+    files, workers = Counter(), Counter()
+    for reports in terminalreporter.stats.values():
+        for r in reports:
+            if not hasattr(r, "duration") or not hasattr(r, "when"):
+                continue  # warnings and collection reports
+            files[r.nodeid.split("::")[0]] += r.duration
+            workers[getattr(getattr(getattr(r, "node", None), "gateway", None), "id", "main")] += r.duration
+    if len(files) < 2:
+        return
+    terminalreporter.write_sep("=", f"slowest {min(SLOWEST_FILES, len(files))} files")
+    for name, seconds in files.most_common(SLOWEST_FILES):
+        terminalreporter.write_line(f"{seconds:8.1f}s {name}")
+    if len(workers) > 1:
+        terminalreporter.write_line("per worker: " + ", ".join(f"{w} {s:.0f}s" for w, s in sorted(workers.items())))
 
 
 @pytest.fixture(autouse=True)
