@@ -130,20 +130,18 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(a: argparse.Namespace) -> int:
+    """Print the comparison (and write it to ``--out``); 1 when a band is outside the tolerance."""
     if a.curves:
-        text = curves(*a.curves)
-        if a.out:
-            a.out.write_text(text)
-        print(text, end="")
-        return 0
-    ours = {e: load(a.ours, e) for e in EXPERTS}
-    shipped = {e: load(a.shipped, e) for e in EXPERTS}
-    rows = compare(ours, shipped, a.tolerance)
-    text = table(ours, shipped, rows, a.tolerance)
+        text, ok = curves(*a.curves), True
+    else:
+        ours = {e: load(a.ours, e) for e in EXPERTS}
+        shipped = {e: load(a.shipped, e) for e in EXPERTS}
+        rows = compare(ours, shipped, a.tolerance)
+        text, ok = table(ours, shipped, rows, a.tolerance) + summary(rows) + "\n", all(r["within"] for r in rows)
     if a.out:
-        a.out.write_text(text + "\n" + summary(rows) + "\n")
-    print(text + summary(rows))
-    return 0 if all(r["within"] for r in rows) else 1
+        a.out.write_text(text)
+    print(text, end="")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
