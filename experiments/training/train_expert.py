@@ -249,10 +249,11 @@ def train(args) -> dict:
         opt.load_state_dict(ck["opt"])
         start_epoch, history, t_spent = ck["epoch"], ck["history"], ck.get("time_s", 0.0)
         within = ck.get("within")  # saved inside an epoch: its order, position and random state
-        if within is not None:
-            rng.bit_generator.state = within["rng"]
-            torch.set_rng_state(within["torch_rng"])
-        else:
+        random_state = within if within is not None else ck.get("random")  # "random": saved at an epoch's end
+        if random_state is not None:  # the draws go on as the uninterrupted run's would
+            rng.bit_generator.state = random_state["rng"]
+            torch.set_rng_state(random_state["torch_rng"])
+        else:  # a checkpoint from before the random state was kept: re-seeded, a valid but different run
             rng = np.random.default_rng([args.seed, start_epoch])
             torch.manual_seed(args.seed + start_epoch)
         log.info("resumed from %s at epoch %d%s", ckpt_path, start_epoch + (within is not None),
@@ -281,8 +282,7 @@ def train(args) -> dict:
             if 0 < args.checkpoint_every_s <= time.monotonic() - saved and k + 1 < per_epoch:
                 t_spent, t0, saved = t_spent + time.time() - t0, time.time(), time.monotonic()
                 _checkpoint(ckpt_path, model, ema, opt, epoch, history, t_spent,
-                            within={"iter": k + 1, "order": order, "rng": rng.bit_generator.state,
-                                    "torch_rng": torch.get_rng_state()})
+                            within={"iter": k + 1, "order": order, **_random_state(rng)})
         # parts is the epoch's last step: a mid-epoch checkpoint is only taken before that step, so it always runs
         entry = {"epoch": epoch + 1, "loss": {k: float(v) for k, v in parts.items()}}
         if val and ((epoch + 1) % args.val_every == 0 or epoch + 1 == args.epochs):
@@ -291,18 +291,27 @@ def train(args) -> dict:
                      entry["val"]["map50_95"])
         t_spent += time.time() - t0
         history.append(entry)
-        _checkpoint(ckpt_path, model, ema, opt, epoch + 1, history, t_spent)
+        _checkpoint(ckpt_path, model, ema, opt, epoch + 1, history, t_spent, random=_random_state(rng))
         _save(args, ema.ema, cfg, size, crop, history, t_spent, len(images))
     return {"history": history, "time_s": t_spent}
 
 
-def _checkpoint(path: Path, model, ema, opt, epoch: int, history: list, t_spent: float, within=None) -> None:
+def _random_state(rng: np.random.Generator) -> dict:
+    """Both random streams a training draws from (augmentation and sample order; torch's)."""
+    return {"rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
+
+
+def _checkpoint(path: Path, model, ema, opt, epoch: int, history: list, t_spent: float, within=None,
+                random=None) -> None:
     """Everything ``--resume`` needs, written whole or not at all (a kill mid-write keeps the last one).
-    ``within``: saved inside epoch ``epoch + 1`` (its next step, sample order and random state)."""
+    ``within``: saved inside epoch ``epoch + 1`` (its next step, sample order and random state); ``random``:
+    saved at the end of epoch ``epoch`` (the random state the next epoch starts from)."""
     state = {"model": model.state_dict(), "ema": ema.ema.state_dict(), "ema_updates": ema.updates,
              "opt": opt.state_dict(), "epoch": epoch, "history": history, "time_s": t_spent}
     if within is not None:
         state["within"] = within
+    if random is not None:
+        state["random"] = random
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)

@@ -83,3 +83,31 @@ def test_a_run_killed_inside_an_epoch_resumes_to_the_uninterrupted_weights(data,
     want, got = load_weights(root / "whole.pt")[0].state_dict(), load_weights(root / "killed.pt")[0].state_dict()
     assert want.keys() == got.keys()
     assert all(torch.equal(want[k], got[k]) for k in want), "the resumed run trained otherwise"
+
+
+def test_a_run_killed_at_an_epoch_end_resumes_to_the_uninterrupted_weights(data, monkeypatch):
+    """The kill falls in epoch 2's first step, before any in-epoch checkpoint: the run resumes from epoch 1's
+    end-of-epoch checkpoint, whose random state makes epoch 2 draw what the uninterrupted run drew."""
+    from experiments.training import train_expert as te
+
+    root, pads, hard = data
+    if not (root / "whole.pt").exists():
+        train(_args(root, pads, hard, "whole.pt", "--epochs", "2"))
+    real, calls = te.make_batch, []
+
+    def dies_on_the_fourth_step(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(te, "make_batch", dies_on_the_fourth_step)
+    with pytest.raises(KeyboardInterrupt):
+        train(_args(root, pads, hard, "killed_at_end.pt", "--epochs", "2"))
+    ck = torch.load(root / "killed_at_end.pt.ckpt", weights_only=False)
+    assert ck["epoch"] == 1 and "within" not in ck and set(ck["random"]) == {"rng", "torch_rng"}
+    monkeypatch.setattr(te, "make_batch", real)
+    train(_args(root, pads, hard, "killed_at_end.pt", "--epochs", "2", "--resume"))
+    want = load_weights(root / "whole.pt")[0].state_dict()
+    got = load_weights(root / "killed_at_end.pt")[0].state_dict()
+    assert all(torch.equal(want[k], got[k]) for k in want), "the resumed run trained otherwise"
