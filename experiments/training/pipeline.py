@@ -2,7 +2,7 @@
 files, calibration, evaluation and the model card, as one resumable pipeline.
 
     python -m experiments.pipeline [--out DIR] [--quick] [--only STEP[,STEP]] [--list] [--status] [--force STEP]
-                                   [--parallel N]
+                                   [--parallel N] [--pack FILE | --unpack FILE]
 
 The steps are the chain of commands of docs/model_card_preamble.md (datasets,
 base training, fine-tuning on hard negatives, two rounds of mining, the far
@@ -18,6 +18,11 @@ of the code it runs (the tool's module, ``detector/`` and ``world/``), and its
 outputs exist. Anything else runs it again, after removing what it had
 half written. A kill at any time loses only the step in flight (a training
 step continues from its own ``.ckpt`` file). One progress line per step.
+A stamp records its outputs' hashes: a dataset or a training's weights may be
+absent (a run moved by ``--pack`` / ``--unpack``,
+:mod:`experiments.training.pipeline_state`) and its step stays up to date; a
+run re-makes it when a step that will run reads it, and fails if it comes out
+otherwise than recorded.
 ``--parallel N`` runs independent steps side by side on N cores
 (:mod:`experiments.training.pipeline_parallel`). ``--quick`` runs the same
 graph at tiny sizes (a smoke test, minutes; the weights are not meant to work).
@@ -228,15 +233,21 @@ def graph(z: Sizes) -> Graph:
 
 
 class Hasher:
-    """Content hashes of files and folders, each computed once per run (a dataset is read by many steps)."""
+    """Content hashes of files and folders, each computed once per run (a dataset is read by many steps). A path
+    that is absent has the hash its producer's stamp recorded (``recorded``), if any: the outputs of a run moved
+    to another machine without its datasets (:mod:`experiments.training.pipeline_state`)."""
 
-    def __init__(self):
+    def __init__(self, recorded: dict[Path, str] | None = None):
         self.cache: dict[Path, str] = {}
+        self.recorded = {p.resolve(): h for p, h in (recorded or {}).items()}
 
     def of(self, path: Path) -> str:
         path = path.resolve()
         if path not in self.cache:
-            self.cache[path] = self._compute(path)
+            found = self._compute(path)
+            if found == "missing" and path in self.recorded:
+                return self.recorded[path]  # not cached: the path may be re-made in this run
+            self.cache[path] = found
         return self.cache[path]
 
     def _compute(self, path: Path) -> str:
@@ -276,14 +287,51 @@ def _started(out: Path, step: Step) -> Path:
     return out / STAMPS / f"{step.name}.started"
 
 
-def up_to_date(step: Step, out: Path, key: str) -> bool:
-    stamp = _stamp(out, step)
-    if not stamp.is_file() or not all(_resolve(o, out).exists() for o in step.outputs):
-        return False
+def read_stamp(out: Path, step: Step) -> dict | None:
+    """A finished step's stamp: its key, when and how long, and (since stamps record them) its outputs' hashes."""
     try:
-        return json.loads(stamp.read_text()).get("key") == key
+        stamp = json.loads(_stamp(out, step).read_text())
     except (OSError, json.JSONDecodeError):
+        return None
+    return stamp if isinstance(stamp, dict) else None
+
+
+INTERMEDIATE = ("@data/", "@ckpt/")  # outputs a run may lack while nothing to run reads them (re-made when one does)
+
+
+def absent(step: Step, out: Path) -> list[str]:
+    """The outputs of a step that are not here."""
+    return [o for o in step.outputs if not _resolve(o, out).exists()]
+
+
+def up_to_date(step: Step, out: Path, key: str) -> bool:
+    """Its stamp has this key and each output is here, or is an intermediate one (a dataset, a training's
+    weights) absent with its hash recorded in the stamp."""
+    stamp = read_stamp(out, step)
+    if stamp is None or stamp.get("key") != key:
         return False
+    return all(o.startswith(INTERMEDIATE) and o in (stamp.get("outputs") or {}) for o in absent(step, out))
+
+
+def recorded_outputs(out: Path, steps) -> dict[Path, str]:
+    """{output path: the hash its step's stamp recorded} for every stamped step."""
+    found = {}
+    for step in steps:
+        for o, h in ((read_stamp(out, step) or {}).get("outputs") or {}).items():
+            found[_resolve(o, out)] = h
+    return found
+
+
+def write_stamp(out: Path, step: Step, key: str, seconds: float, hasher: Hasher) -> dict:
+    """Stamp a finished step, with its outputs' hashes (what its consumers' keys read, also once they are gone)."""
+    outputs = {}
+    for o in step.outputs:
+        hasher.forget(_resolve(o, out))
+        outputs[o] = hasher.of(_resolve(o, out))
+    stamp = {"key": key, "seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+             "outputs": outputs}
+    _stamp(out, step).write_text(json.dumps(stamp) + "\n")
+    return stamp
 
 
 # -- running ---------------------------------------------------------------------------------------
@@ -295,10 +343,13 @@ def state(step: Step, out: Path) -> str:
         output = pipeline_parallel.child_log(out, step.name)  # a parallel run's; a run in order writes none
         where = f"; last output: {pipeline_parallel.last_line(output)[:100]}" if output.is_file() else ""
         return f"started, not finished (a run goes on from here){where}"
+    done, gone = read_stamp(out, step), absent(step, out)
     try:
-        done = json.loads(_stamp(out, step).read_text())
-        return f"finished {done['finished']} in {done['seconds'] / 60:.1f} min"
-    except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        kept = {o for o in done.get("outputs") or {} if o.startswith(INTERMEDIATE)}
+        where = ("; outputs not here (re-made when a step that reads them runs)" if gone and set(gone) <= kept else
+                 "; outputs gone (it runs again)" if gone else "")
+        return f"finished {done['finished']} in {done['seconds'] / 60:.1f} min{where}"
+    except (AttributeError, KeyError, TypeError):  # no stamp, or not one
         return "not run"
 
 
@@ -345,35 +396,72 @@ def _run_step(step: Step, out: Path, key: str) -> None:
     started.unlink()
 
 
+def plan_remakes(steps, out: Path, hasher: Hasher, only: set[str] | None, force: set[str]) -> set[str]:
+    """The finished steps whose outputs are absent (recorded only) and read by a step that will run: they run
+    again to re-make them. A step will run if it is not up to date, forced, or after a step that will run."""
+    deps = pipeline_parallel.dependencies(steps)
+    stale: set[str] = set()
+    for step in steps:
+        if step.name in force or deps[step.name] & stale or not up_to_date(step, out, step_key(step, out, hasher)):
+            stale.add(step.name)
+    remake: set[str] = set()
+    for step in reversed(steps):  # a consumer before its producers: a re-made step's own absent inputs too
+        if step.name in remake or (step.name in stale and (only is None or step.name in only)):
+            remake |= {d for d in deps[step.name] if d not in stale and absent(by_name(steps, d), out)}
+    return remake
+
+
+def by_name(steps, name: str) -> Step:
+    return next(s for s in steps if s.name == name)
+
+
 def run(graph_: Graph, out: Path, only: set[str] | None = None, force: set[str] = frozenset(), parallel: int = 1,
-        quick: bool = False) -> dict:
+        quick: bool = False, remake: set[str] | None = None) -> dict:
     """Run every step not up to date, in order in this process (``parallel`` 1) or side by side in child
-    processes on ``parallel`` cores (``quick``: the children's graph sizes); returns {step: "ran" | "up to date"}."""
+    processes on ``parallel`` cores (``quick``: the children's graph sizes); returns {step: "ran" | "up to date"}.
+    ``remake``: the finished steps to run again for their absent outputs (``None``: planned here,
+    :func:`plan_remakes`); their new outputs must hash as their stamps recorded."""
     out.mkdir(parents=True, exist_ok=True)
     (out / STAMPS).mkdir(exist_ok=True)
-    hasher, done = Hasher(), {}
-    steps = [s for s in graph_.steps if only is None or s.name in only]
+    hasher, done = Hasher(recorded_outputs(out, graph_.steps)), {}
+    if remake is None:
+        remake = plan_remakes(graph_.steps, out, Hasher(hasher.recorded), only, force) if hasher.recorded else set()
+        if remake:
+            log.info("re-making the absent outputs of %d finished steps that steps to run read: %s", len(remake),
+                     ", ".join(s.name for s in graph_.steps if s.name in remake))
+    steps = [s for s in graph_.steps if only is None or s.name in only or s.name in remake]
     if parallel > 1:
         def fresh(step: Step) -> bool:  # asked once the step's inputs are final
-            return up_to_date(step, out, step_key(step, out, hasher))
-        return pipeline_parallel.run(steps, out, parallel, quick, fresh, force)
+            return step.name not in remake and up_to_date(step, out, step_key(step, out, hasher))
+        return pipeline_parallel.run(steps, out, parallel, quick, fresh, force, remake)
     for i, step in enumerate(steps, 1):
         key = step_key(step, out, hasher)
-        if step.name not in force and up_to_date(step, out, key):
+        if step.name not in force | remake and up_to_date(step, out, key):
             log.info("[%d/%d] %s: up to date", i, len(steps), step.name)
             done[step.name] = "up to date"
             continue
         log.info("[%d/%d] %s: python -m experiments.%s %s", i, len(steps), step.name, step.tool,
                  " ".join(step.argv(out)))
-        t0 = time.monotonic()
+        was, t0 = read_stamp(out, step), time.monotonic()
         run_step(step, out, key)
-        for o in step.outputs:
-            hasher.forget(_resolve(o, out))
-        _stamp(out, step).write_text(json.dumps({"key": key, "seconds": round(time.monotonic() - t0, 1),
-                                                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}) + "\n")
+        stamp = write_stamp(out, step, key, time.monotonic() - t0, hasher)
+        if step.name in remake:
+            _check_remade(step, was, stamp)
         log.info("[%d/%d] %s: done in %.1f min", i, len(steps), step.name, (time.monotonic() - t0) / 60)
         done[step.name] = "ran"
     return done
+
+
+def _check_remade(step: Step, was: dict | None, now: dict) -> None:
+    """A re-made step must make what it made before (same code, same inputs): else the steps after it that were
+    up to date are not, and the state's absent files cannot be trusted. Its new stamp is written: a run again
+    plans with the new outputs."""
+    before = (was or {}).get("outputs") or {}
+    differ = [o for o, h in now["outputs"].items() if o in before and before[o] != h]
+    if differ:
+        raise RuntimeError(f"step {step.name} re-made {', '.join(differ)} with other content than its stamp "
+                           "recorded (another machine renders otherwise, or the state came from another folder): "
+                           "run again, and the steps that read it run again too")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -381,7 +469,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=ROOT, help="folder that receives data/, ckpt/, weights/, docs/results/")
     p.add_argument("--quick", action="store_true", help="the same graph at tiny sizes (a smoke test)")
     p.add_argument("--only", default=None, metavar="STEP[,STEP]", help="run only these steps (names: --list)")
-    p.add_argument("--force", default="", metavar="STEP[,STEP]", help="run these steps even if up to date")
+    p.add_argument("--force", default=None, metavar="STEP[,STEP]", help="run these steps even if up to date")
     p.add_argument("--list", action="store_true", help="print the steps and their commands, run nothing")
     p.add_argument("--status", action="store_true",
                    help="print each step's state under --out from its stamp (finished when, in how many minutes; "
@@ -389,13 +477,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--parallel", type=positive_int("--parallel"), default=1, metavar="N",
                    help="cores to fill with steps side by side (each step in its own process; 1: in order, "
                         "in this process)")
+    p.add_argument("--remake", default=None, metavar="STEP[,STEP]",
+                   help="run these finished steps again to re-make their absent outputs, checked against their "
+                        "stamps, and plan nothing else (how a parallel run starts its children; '' re-makes none). "
+                        "Left out, the run plans it: the absent outputs a step to run reads are re-made")
+    p.add_argument("--pack", type=Path, default=None, metavar="FILE",
+                   help="write the run under --out into FILE (a tar: stamps, checkpoints, weights and results, no "
+                        "datasets) to go on with elsewhere, run nothing (the pipeline must be stopped)")
+    p.add_argument("--unpack", type=Path, default=None, metavar="FILE",
+                   help="put a --pack FILE's run back under --out (the folder it was packed from, holding no run), "
+                        "run nothing; then the same command as before goes on, re-making the datasets it needs")
     a = p.parse_args(argv)
     names = {s.name for s in graph(QUICK).steps}
-    for opt in ("only", "force"):
-        wanted = {n.strip() for n in (getattr(a, opt) or "").split(",") if n.strip()}
+    for opt in ("only", "force", "remake"):
+        if getattr(a, opt) is None:
+            continue
+        wanted = {n.strip() for n in getattr(a, opt).split(",") if n.strip()}
         if wanted - names:
             p.error(f"--{opt}: unknown steps {sorted(wanted - names)} (see --list)")
-        setattr(a, opt, wanted or (None if opt == "only" else set()))
+        setattr(a, opt, wanted if wanted or opt == "remake" else None)
+    a.force = a.force or set()
+    if a.pack and a.unpack:
+        p.error("--pack and --unpack: one at a time")
     return a
 
 
@@ -412,7 +515,11 @@ def main(argv=None) -> dict:
         for i, s in enumerate(g.steps, 1):
             print(f"{i:2d}. {s.name}: {state(s, out)}")
         return {}
-    return run(g, out, a.only, a.force, a.parallel, a.quick)
+    if a.pack or a.unpack:
+        from experiments.training import pipeline_state
+
+        return pipeline_state.pack(g, out, a.pack) if a.pack else pipeline_state.unpack(a.unpack, out)
+    return run(g, out, a.only, a.force, a.parallel, a.quick, a.remake)
 
 
 if __name__ == "__main__":

@@ -86,8 +86,10 @@ def child_log(out: Path, name: str) -> Path:
     return out / STAMPS / f"{name}.log"
 
 
-def _child(step, out: Path, quick: bool, force: bool) -> subprocess.Popen:
-    argv = [sys.executable, "-m", "experiments.pipeline", "--out", str(out), "--only", step.name]
+def _child(step, out: Path, quick: bool, force: bool, remake: bool) -> subprocess.Popen:
+    """A step's own process; the parent has planned what is re-made (``--remake``: this step, or none)."""
+    argv = [sys.executable, "-m", "experiments.pipeline", "--out", str(out), "--only", step.name,
+            "--remake", step.name if remake else ""]
     argv += (["--quick"] if quick else []) + (["--force", step.name] if force else [])
     with child_log(out, step.name).open("ab") as sink:  # appended: a resumed step keeps its first try's lines
         return subprocess.Popen(argv, cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT)
@@ -113,9 +115,11 @@ def cause(path: Path) -> str:
     return ([ln for ln in lines if " ERROR " in ln] or lines or ["(no output)"])[-1]
 
 
-def run(steps, out: Path, cores: int, quick: bool, is_up_to_date, force: set[str] = frozenset()) -> dict:
+def run(steps, out: Path, cores: int, quick: bool, is_up_to_date, force: set[str] = frozenset(),
+        remake: set[str] = frozenset()) -> dict:
     """Run ``steps`` (not up to date) up to ``cores`` cores at a time; returns {step: "ran" | "up to date"}.
-    ``is_up_to_date(step)`` is asked once a step's dependencies have finished (its inputs are final then)."""
+    ``is_up_to_date(step)`` is asked once a step's dependencies have finished (its inputs are final then);
+    ``remake``: finished steps run again to re-make their absent outputs."""
     deps = dependencies(steps)
     rank = priorities(steps, deps)
     done: dict[str, str] = {}
@@ -130,7 +134,7 @@ def run(steps, out: Path, cores: int, quick: bool, is_up_to_date, force: set[str
                     log.info("[%d/%d] %s: up to date", len(done) + 1, len(steps), step.name)
                     done[step.name] = "up to date"
                     break  # its dependants may be ready now: look again
-                proc = _child(step, out, quick, step.name in force)
+                proc = _child(step, out, quick, step.name in force, step.name in remake)
                 running[step.name] = (proc, time.monotonic(), cost(step, cores))
                 log.info("started %s (pid %d, output in %s); running: %s", step.name, proc.pid,
                          child_log(out, step.name), ", ".join(running))

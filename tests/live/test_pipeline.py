@@ -1,15 +1,18 @@
 """experiments.pipeline --quick: the whole graph from nothing to both experts' weights, exported files,
 calibration, evaluation and model card, at tiny sizes; then up to date, resumable after a crash; its last steps
 again two at a time (``--parallel 2``, each in its own process: why this file is in the live lane), stamped as
-in order, and a failed step of a parallel run named while the other branch finishes."""
+in order, a failed step of a parallel run named while the other branch finishes, and a run packed, its folder
+lost and the run gone on from the pack (re-making the datasets it reads)."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
+import torch
 
 from detector.backends import load_expert
-from detector.expert import Expert
+from detector.expert import Expert, load_weights
 from experiments.training import model_card, pipeline
 
 
@@ -75,6 +78,33 @@ def test_a_failed_step_of_a_parallel_run_is_named_and_the_other_branch_finishes(
     done = pipeline.main(["--quick", "--out", str(out)])
     ran = {s for s, how in done.items() if how == "ran"}  # eval_near ran only if it started before the failure
     assert "export_near" in ran and ran <= {"export_near", "eval_near", "model_card"}
+
+
+NEAR_W3_READS = {"near_train", "near_val", "near_hard", "near_weather", "near_glare", "near_occluded",
+                 "near_w1_mined_a", "near_w1_mined_b", "near_w2_mined_a", "near_w2_mined_b"}
+
+
+def test_a_packed_run_goes_on_after_its_folder_is_lost_re_making_only_what_it_reads(quick, tmp_path):
+    """near_w3 (the near chain's last training) not run yet: the run packed, its folder lost, unpacked, and the
+    run goes on: the datasets near_w3 reads (and the pools its mined sets came from) are re-made as they were
+    (else the re-made step fails), near_w3 trains to the weights it trained to before, nothing else runs."""
+    out, _ = quick
+    shutil.copytree(out, tmp_path / "kept")
+    try:
+        want = load_weights(out / "ckpt" / "near.pt")[0].state_dict()
+        (out / ".pipeline" / "near_w3.json").unlink()
+        pipeline.main(["--quick", "--out", str(out), "--pack", str(tmp_path / "state.tar")])
+        shutil.rmtree(out)
+        pipeline.main(["--quick", "--out", str(out), "--unpack", str(tmp_path / "state.tar")])
+        assert not (out / "data").exists() and (out / "ckpt" / "near_w2.pt").is_file()
+        done = pipeline.main(["--quick", "--out", str(out), "--only", "near_w3", "--parallel", "2"])
+        assert set(done) == NEAR_W3_READS | {"near_pool", "near_pool2", "near_w3"}
+        assert set(done.values()) == {"ran"}
+        got = load_weights(out / "ckpt" / "near.pt")[0].state_dict()
+        assert all(torch.equal(want[k], got[k]) for k in want), "trained otherwise on the re-made datasets"
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.copytree(tmp_path / "kept", out)
 
 
 def test_a_changed_input_runs_what_depends_on_it(quick):

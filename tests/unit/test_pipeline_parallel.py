@@ -92,11 +92,15 @@ def test_status_reads_each_steps_state_from_its_files(tmp_path):
     (tmp_path / pp.STAMPS).mkdir()
     far, near, calib = BY_NAME["far_base"], BY_NAME["near_base"], BY_NAME["calibrate"]
     (tmp_path / pp.STAMPS / "far_base.json").write_text('{"key": "k", "seconds": 3900.0, "finished": "T1"}')
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "far_base.pt").write_text("its output")
     (tmp_path / pp.STAMPS / "near_base.started").write_text("k")
     pp.child_log(tmp_path, "near_base").write_bytes(b"near epoch 3/20:  39%|###\rnear epoch 3/20:  40%|####\r")
     assert pipeline.state(far, tmp_path) == "finished T1 in 65.0 min"
     assert pipeline.state(near, tmp_path).endswith("last output: near epoch 3/20:  40%|####")
     assert pipeline.state(calib, tmp_path) == "not run"
+    (tmp_path / "ckpt" / "far_base.pt").unlink()  # gone, and its stamp (an older pipeline's) recorded no hash
+    assert pipeline.state(far, tmp_path) == "finished T1 in 65.0 min; outputs gone (it runs again)"
     (tmp_path / pp.STAMPS / "calibrate.json").write_text("{half written")
     assert pipeline.state(calib, tmp_path) == "not run"
 
