@@ -195,36 +195,44 @@ def load_detector(expert: str, args):
 POLICIES = {"other": os.SCHED_OTHER, "batch": os.SCHED_BATCH, "idle": os.SCHED_IDLE}
 
 
-def claim_cpu(nice: int, cpus: set[int] | None, policy: str = "other") -> None:
-    """Lower this process's priority (``policy``, ``nice``) and keep it on ``cpus``.
+def claim_cpu(cpus: set[int] | None, policy: str = "other") -> None:
+    """Set this process's scheduling ``policy`` and keep it on ``cpus``.
 
-    Called before torch and Zenoh start their threads, which inherit all three.
-    A lowered expert still gets every idle cycle, but the light services it
-    shares cores with (router, sim, fusion, controller) should preempt it at
-    once, so a frame's hops do not queue behind a convolution. A nice value
-    only weights the fair share; ``idle`` (SCHED_IDLE) makes every normal task
-    that wakes preempt the expert (the scheduler's rule for that class).
+    Called before torch and Zenoh start their threads, which inherit both.
+    ``idle`` (SCHED_IDLE) makes every normal task that wakes preempt the expert
+    (the scheduler's rule for that class); its nice value is
+    :func:`lower_inference_thread`'s.
     """
     if policy != "other":
         os.sched_setscheduler(0, POLICIES[policy], os.sched_param(0))
-    if nice:
-        os.nice(nice)
     if cpus:
         os.sched_setaffinity(0, cpus)
+
+
+def lower_inference_thread(nice: int) -> None:
+    """Add ``nice`` to the calling thread's niceness alone (Linux's is per thread): the thread that runs the
+    network, with its one intra-op thread. Called once Zenoh's threads run, which keep the process's: a frame
+    for this expert is taken off the link at once, not behind its own convolution on a shared core (the
+    loop's transport tail at 20 Hz). The light services (router, sim, fusion, controller) preempt the
+    convolution as before; it still gets every idle cycle."""
+    if nice:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
 
 
 def main(expert: str, args: argparse.Namespace) -> None:
     keys = zs.keys_from_args(args)
     conf = zs.config_from_args(args)  # a bad login/TLS combination exits here, before torch loads
-    claim_cpu(args.nice, cpu_set(args.cpus), args.policy)
+    claim_cpu(cpu_set(args.cpus), args.policy)
     detector = load_detector(expert, args)
     warm_up(detector)
     stop = stop_on_signals()
     with zs.open_session(conf, stop) as session:
         node = ExpertNode(session, keys, ExpertCore(expert, detector), args.frame_source)
-        log.info("%s expert ready on %s (frames %s, input %d, conf %.2f, %d threads, policy %s, nice %d, cpus %s, "
-                 "weights %s, backend %s, confidence %s)", expert, keys.ns, node.frame_key, detector.input_size,
-                 args.conf, args.threads, args.policy, os.nice(0),
+        lower_inference_thread(args.nice)  # Zenoh's threads are up and keep the process's niceness
+        log.info("%s expert ready on %s (frames %s, input %d, conf %.2f, %d threads, policy %s, inference nice %d, "
+                 "cpus %s, weights %s, backend %s, confidence %s)", expert, keys.ns, node.frame_key,
+                 detector.input_size, args.conf, args.threads, args.policy, os.nice(0),
                  ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights, detector.backend,
                  "calibrated" if node.core.calibration else "uncalibrated (no fit in the weights file)")
         node.run(stop)
@@ -283,7 +291,9 @@ class ExpertConfig:
     nms_iou: float = param(0.5, "NMS IoU threshold", lo=0.0, hi=1.0)
     threads: int = param(1, "intra-op threads of torch or the backend's runtime (two experts share two cores)",
                          "threads", lo=1, hi=64)
-    nice: int = param(10, "niceness added at start: the experts yield the CPU to the light services", lo=0, hi=19)
+    nice: int = param(10, "niceness added to the inference thread (Zenoh's threads keep the process's): the "
+                          "network yields the CPU to the light services and to this expert's own frame "
+                          "intake", lo=0, hi=19)
     policy: str = param("other", "Linux scheduling policy: other, batch or idle (SCHED_IDLE: any light service "
                                  "that wakes preempts the expert)", choices=tuple(POLICIES))
     frame_source: str = param("sim", "whose frames to read: sim ({ns}/sim/frame) or camera ({ns}/camera/frame, "

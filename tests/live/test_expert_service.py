@@ -215,15 +215,15 @@ def test_missing_weights_exit_with_one_line_naming_the_option(router):
 
 
 @pytest.mark.parametrize("policy,want", [("idle", "SCHED_IDLE"), ("batch", "SCHED_BATCH"), ("other", "SCHED_OTHER")])
-def test_claim_cpu_sets_the_scheduling_policy_nice_and_cpus(policy, want):
-    """In a child process (the policy cannot be undone without privilege): policy, nice and affinity all take."""
+def test_claim_cpu_sets_the_scheduling_policy_and_cpus(policy, want):
+    """In a child process (the policy cannot be undone without privilege): policy and affinity both take."""
     code = ("import os; from services.expert.node import claim_cpu; cpu = min(os.sched_getaffinity(0)); "
-            f"claim_cpu(3, {{cpu}}, {policy!r}); "
-            "print(os.sched_getscheduler(0), os.nice(0), sorted(os.sched_getaffinity(0)) == [cpu])")
+            f"claim_cpu({{cpu}}, {policy!r}); "
+            "print(os.sched_getscheduler(0), sorted(os.sched_getaffinity(0)) == [cpu])")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    sched, nice, pinned = out.stdout.split()
-    assert int(sched) == getattr(os, want) and int(nice) >= 3 and pinned == "True", out.stdout
+    sched, pinned = out.stdout.split()
+    assert int(sched) == getattr(os, want) and pinned == "True", out.stdout
 
 
 @pytest.mark.parametrize("pin", ["split", "shared", None])

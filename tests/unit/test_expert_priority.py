@@ -1,0 +1,51 @@
+"""The expert lowers the priority of its inference thread alone (services.expert.node.lower_inference_thread):
+Zenoh's threads, which take its frames off the link, keep the process's niceness (issue 14 §3's transport tail)."""
+from __future__ import annotations
+
+import os
+import threading
+
+from services.expert.node import lower_inference_thread
+
+
+def _niceness() -> int:
+    return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+
+def test_only_the_calling_thread_is_lowered_and_a_thread_it_did_not_start_keeps_its_niceness():
+    before, seen, intake_up, lowered = _niceness(), {}, threading.Event(), threading.Event()
+
+    def intake():  # started before the lowering, as Zenoh's threads are
+        intake_up.set()
+        lowered.wait(10)
+        seen["intake"] = _niceness()
+
+    def inference():
+        intake_up.wait(10)
+        lower_inference_thread(3)
+        seen["inference"] = _niceness()
+        lowered.set()
+
+    threads = [threading.Thread(target=intake), threading.Thread(target=inference)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert seen == {"inference": min(19, before + 3), "intake": before}
+    assert _niceness() == before  # this (the main) thread, and so the process's own number, untouched
+
+
+def test_nice_zero_changes_nothing_and_the_ceiling_is_19():
+    seen = {}
+
+    def run():
+        base = _niceness()
+        lower_inference_thread(0)
+        seen["zero"] = _niceness() - base
+        lower_inference_thread(40)
+        seen["ceiling"] = _niceness()
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join(10)
+    assert seen == {"zero": 0, "ceiling": 19}
