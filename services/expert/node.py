@@ -195,42 +195,37 @@ def load_detector(expert: str, args):
 POLICIES = {"other": os.SCHED_OTHER, "batch": os.SCHED_BATCH, "idle": os.SCHED_IDLE}
 
 
-def claim_cpu(cpus: set[int] | None, policy: str = "other") -> None:
-    """Set this process's scheduling ``policy`` and keep it on ``cpus``.
-
-    Called before torch and Zenoh start their threads, which inherit both.
-    ``idle`` (SCHED_IDLE) makes every normal task that wakes preempt the expert
-    (the scheduler's rule for that class); its nice value is
-    :func:`lower_inference_thread`'s.
-    """
-    if policy != "other":
-        os.sched_setscheduler(0, POLICIES[policy], os.sched_param(0))
+def claim_cpu(cpus: set[int] | None) -> None:
+    """Keep this process on ``cpus`` (before torch and Zenoh start their threads, which inherit it)."""
     if cpus:
         os.sched_setaffinity(0, cpus)
 
 
-def lower_inference_thread(nice: int) -> None:
-    """Add ``nice`` to the calling thread's niceness alone (Linux's is per thread): the thread that runs the
-    network, with its one intra-op thread. Called once Zenoh's threads run, which keep the process's: a frame
-    for this expert is taken off the link at once, not behind its own convolution on a shared core (the
-    loop's transport tail at 20 Hz). The light services (router, sim, fusion, controller) preempt the
-    convolution as before; it still gets every idle cycle."""
+def lower_inference_thread(nice: int, policy: str = "other") -> None:
+    """Lower the calling thread alone, the one that runs the network with its one intra-op thread: scheduling
+    ``policy``, then ``nice`` added (Linux keeps both per thread). Called once Zenoh's threads run, which keep
+    the process's: a frame for this expert is taken off the link at once, not behind its own convolution on a
+    shared core (the loop's transport tail at 20 Hz). The light services (router, sim, fusion, controller)
+    preempt the convolution; ``idle`` (SCHED_IDLE) makes every normal thread that wakes preempt it (the
+    scheduler's rule for that class); it still gets every idle cycle."""
+    tid = threading.get_native_id()
+    if policy != "other":
+        os.sched_setscheduler(tid, POLICIES[policy], os.sched_param(0))
     if nice:
-        tid = threading.get_native_id()
         os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
 
 
 def main(expert: str, args: argparse.Namespace) -> None:
     keys = zs.keys_from_args(args)
     conf = zs.config_from_args(args)  # a bad login/TLS combination exits here, before torch loads
-    claim_cpu(cpu_set(args.cpus), args.policy)
+    claim_cpu(cpu_set(args.cpus))
     detector = load_detector(expert, args)
     warm_up(detector)
     stop = stop_on_signals()
     with zs.open_session(conf, stop) as session:
         node = ExpertNode(session, keys, ExpertCore(expert, detector), args.frame_source)
-        lower_inference_thread(args.nice)  # Zenoh's threads are up and keep the process's niceness
-        log.info("%s expert ready on %s (frames %s, input %d, conf %.2f, %d threads, policy %s, inference nice %d, "
+        lower_inference_thread(args.nice, args.policy)  # Zenoh's threads are up and keep the process's
+        log.info("%s expert ready on %s (frames %s, input %d, conf %.2f, %d threads, inference policy %s nice %d, "
                  "cpus %s, weights %s, backend %s, confidence %s)", expert, keys.ns, node.frame_key,
                  detector.input_size, args.conf, args.threads, args.policy, os.nice(0),
                  ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights, detector.backend,
@@ -294,8 +289,9 @@ class ExpertConfig:
     nice: int = param(10, "niceness added to the inference thread (Zenoh's threads keep the process's): the "
                           "network yields the CPU to the light services and to this expert's own frame "
                           "intake", lo=0, hi=19)
-    policy: str = param("other", "Linux scheduling policy: other, batch or idle (SCHED_IDLE: any light service "
-                                 "that wakes preempts the expert)", choices=tuple(POLICIES))
+    policy: str = param("other", "Linux scheduling policy of the inference thread: other, batch or idle "
+                                 "(SCHED_IDLE: any light service that wakes preempts the network)",
+                        choices=tuple(POLICIES))
     frame_source: str = param("sim", "whose frames to read: sim ({ns}/sim/frame) or camera ({ns}/camera/frame, "
                                      "services.camera)", choices=FRAME_SOURCES)
     cpus: str = param("", "CPU numbers to run on, comma-separated, e.g. 1 (empty: any)", validate=_cpu_problem,

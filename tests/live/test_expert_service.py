@@ -214,16 +214,12 @@ def test_missing_weights_exit_with_one_line_naming_the_option(router):
     assert time.monotonic() - t0 < 120
 
 
-@pytest.mark.parametrize("policy,want", [("idle", "SCHED_IDLE"), ("batch", "SCHED_BATCH"), ("other", "SCHED_OTHER")])
-def test_claim_cpu_sets_the_scheduling_policy_and_cpus(policy, want):
-    """In a child process (the policy cannot be undone without privilege): policy and affinity both take."""
+def test_claim_cpu_keeps_the_process_on_its_cpus():
+    """In a child process (the affinity is the whole process's, inherited by its threads)."""
     code = ("import os; from services.expert.node import claim_cpu; cpu = min(os.sched_getaffinity(0)); "
-            f"claim_cpu({{cpu}}, {policy!r}); "
-            "print(os.sched_getscheduler(0), sorted(os.sched_getaffinity(0)) == [cpu])")
+            "claim_cpu({cpu}); print(sorted(os.sched_getaffinity(0)) == [cpu])")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    sched, pinned = out.stdout.split()
-    assert int(sched) == getattr(os, want) and pinned == "True", out.stdout
+    assert out.returncode == 0 and out.stdout.strip() == "True", out.stdout + out.stderr
 
 
 @pytest.mark.parametrize("pin", ["split", "shared", None])

@@ -1,9 +1,12 @@
 """The expert lowers the priority of its inference thread alone (services.expert.node.lower_inference_thread):
-Zenoh's threads, which take its frames off the link, keep the process's niceness (issue 14 §3's transport tail)."""
+its scheduling policy and niceness; Zenoh's threads, which take its frames off the link, keep the process's
+(issue 14 §3's transport tail). Each test lowers a thread of its own, which takes its priority with it."""
 from __future__ import annotations
 
 import os
 import threading
+
+import pytest
 
 from services.expert.node import lower_inference_thread
 
@@ -49,3 +52,18 @@ def test_nice_zero_changes_nothing_and_the_ceiling_is_19():
     t.start()
     t.join(10)
     assert seen == {"zero": 0, "ceiling": 19}
+
+
+@pytest.mark.parametrize("policy,want", [("idle", "SCHED_IDLE"), ("batch", "SCHED_BATCH"), ("other", "SCHED_OTHER")])
+def test_the_policy_is_the_inference_threads_alone(policy, want):
+    seen = {}
+
+    def inference():
+        lower_inference_thread(0, policy)
+        seen["inference"] = os.sched_getscheduler(threading.get_native_id())
+
+    t = threading.Thread(target=inference)
+    t.start()
+    t.join(10)
+    assert seen["inference"] == getattr(os, want)
+    assert os.sched_getscheduler(threading.get_native_id()) == os.SCHED_OTHER
