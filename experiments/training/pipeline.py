@@ -404,15 +404,11 @@ def plan_remakes(steps, out: Path, hasher: Hasher, only: set[str] | None, force:
     for step in steps:
         if step.name in force or deps[step.name] & stale or not up_to_date(step, out, step_key(step, out, hasher)):
             stale.add(step.name)
-    remake: set[str] = set()
+    named, remake = {s.name: s for s in steps}, set()
     for step in reversed(steps):  # a consumer before its producers: a re-made step's own absent inputs too
         if step.name in remake or (step.name in stale and (only is None or step.name in only)):
-            remake |= {d for d in deps[step.name] if d not in stale and absent(by_name(steps, d), out)}
+            remake |= {d for d in deps[step.name] if d not in stale and absent(named[d], out)}
     return remake
-
-
-def by_name(steps, name: str) -> Step:
-    return next(s for s in steps if s.name == name)
 
 
 def run(graph_: Graph, out: Path, only: set[str] | None = None, force: set[str] = frozenset(), parallel: int = 1,
