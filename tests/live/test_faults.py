@@ -172,22 +172,25 @@ def test_far_expert_killed_low_near_expert_lands_and_far_rejoins(lockstep):
     assert rejoin_s < REJOIN_S, f"the restarted far expert answered {rejoin_s:.2f} s after its token"
 
 
-def test_far_expert_killed_high_vehicle_holds_then_reacquires(lockstep):
+def test_far_expert_killed_high_vehicle_holds_then_reacquires(realtime):
     """From the paper's 110 m start (out of the near expert's reach) the far
     expert dies at t = 1 s for 4 s of wall time plus its start-up: the vehicle
-    must hold, then go on down once the far expert is back. Without the far
-    expert, lock-step flies faster than real time (up to ~2x), so the outage
-    may cost ~30 s of flight; the trial is cut at 60 s of flight."""
+    must hold, then go on down once the far expert is back. Flown in real
+    time, so that the outage lasts as long in flight as on the wall clock: in
+    lock-step, without the far expert, the sim flies as fast as the near
+    expert answers (8x real time on a fast host), and the controller's 20 s
+    of LOST ran out before the far expert's restart had (a host-dependent
+    test). The trial is cut at 30 s of flight: enough to see it descend again."""
     def fault(watch):
         while (st := watch.latest()) is None or st.t < 1.0:
             time.sleep(0.02)
-        kill_and_wait_back(lockstep, "far_expert", 120.0, hold_s=4.0)
+        kill_and_wait_back(realtime, "far_expert", 120.0, hold_s=4.0)
         with watch.lock:
             t_back = watch.states[-1][1].t
         return st, t_back
 
-    req = request("fault-far-high", 84.0, time_limit_s=60.0)
-    r, (killed, t_back), watch = fly_with(lockstep, req, fault)
+    req = request("fault-far-high", 84.0, time_limit_s=30.0, mode="realtime")
+    r, (killed, t_back), watch = fly_with(realtime, req, fault)
     outage = [s for _, s in watch.states if killed.t <= s.t <= t_back]
     after = [s for _, s in watch.states if s.t > t_back]
     drop = killed.z - min(s.z for s in outage)
