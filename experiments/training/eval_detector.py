@@ -1,6 +1,7 @@
 """COCO evaluation of one expert on a held-out test set, by altitude band.
 
     python -m experiments.eval_detector --expert far|near --weights PATH --out DIR [--test-seed S] [--n-per-band N]
+        [--exported FILE]
 
 The test set is rendered on the spot from scene seeds no training or
 validation split uses (``--test-seed``, default the test split's first
@@ -14,6 +15,12 @@ Writes ``DIR/metrics.json`` (overall and per-band COCO mAP50 / mAP50-95 by
 pycocotools, each band on its own frames (``bands``) and also with the
 pad-free frames added (``bands_with_negatives``); precision and recall at the operating threshold; decoy false
 positives per 100 pad-free frames; inference ms) and ``DIR/pr_curve.png``.
+
+``--exported FILE`` scores an exported file of the weights (``weights/far.onnx``, or the int8
+``weights/far.int8.onnx`` of ``python -m experiments.export --int8``) on ONNX Runtime instead of the
+weights on torch: the same frames, so two runs' ``metrics.json`` compare band by band (issue 14's int8
+bound: no band's mAP50 lower by more than 0.01, no more decoy false positives). A file that is refused
+(made from other weights, unreadable) ends the run with its one-line reason: never a fallback to torch.
 """
 from __future__ import annotations
 
@@ -27,6 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from common.argtypes import non_negative_int, positive_int
+from detector.errors import ExportedFileError, WeightsError
 from experiments.training.coco import coco_map, iou
 from experiments.training.make_dataset import (DEFAULT_WEATHERS, MAX_OCCLUSION, SPLIT_SEEDS, WEATHER_KINDS,
                                                SampleSource, occlusion_range, weather_kinds)
@@ -94,10 +102,10 @@ def band_maps(items, dets, extra: list[int]) -> dict:
     return out
 
 
-def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float) -> tuple[dict, dict]:
-    from detector.expert import Expert
-
-    ex = Expert(weights, input_size=None, conf_threshold=0.001, threads=1)
+def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float,
+             exported: Path | None = None, ex=None) -> tuple[dict, dict]:
+    """Metrics and the overall PR curve of ``ex`` (default: :func:`_detector` of ``weights`` / ``exported``)."""
+    ex = ex or _detector(weights, exported)
     t0 = time.perf_counter()
     dets = [ex.detect(it["image"]) for it in tqdm(items, desc=f"{expert_name} on test", unit="img")]
     ms = (time.perf_counter() - t0) * 1000 / max(len(items), 1)
@@ -106,11 +114,23 @@ def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float) -> 
     curve = overall.pop("precision_curve", None)
     prec, rec, fp100 = precision_recall(items, dets, thr)
     metrics = {"expert": expert_name, "weights": str(weights), "input_size": ex.input_size, "threshold": thr,
+               **({"exported": str(exported), "quantization": ex.info.quantization} if exported else {}),
                "overall": {"map50": overall["map50"], "map50_95": overall["map50_95"]},
                "bands": band_maps(items, dets, []), "bands_with_negatives": band_maps(items, dets, neg),
                "precision": prec, "recall": rec, "decoy_fp_per_100": fp100, "n_images": len(items),
                "n_negative": len(neg), "ms_per_frame_1_thread": round(ms, 1)}
     return metrics, curve
+
+
+def _detector(weights: Path, exported: Path | None):
+    """The weights on torch, or ``exported`` on ONNX Runtime; every box kept (conf >= 0.001) for the curves."""
+    if exported is None:
+        from detector.expert import Expert
+
+        return Expert(weights, input_size=None, conf_threshold=0.001, threads=1)
+    from detector.backends import ExportedExpert
+
+    return ExportedExpert(exported, weights, conf_threshold=0.001, threads=1)
 
 
 def plot_pr(curve: dict, metrics: dict, path: Path) -> None:
@@ -142,6 +162,8 @@ def parse_args(argv=None):
                    help=f"conditions of the test frames, of {', '.join(WEATHER_KINDS)} (default: the training mix)")
     p.add_argument("--occlusion", type=occlusion_range("--occlusion"), default=None, metavar="LO,HI",
                    help=f"share of each test city's pad covered, 0..{MAX_OCCLUSION} (default: none)")
+    p.add_argument("--exported", type=Path, default=None, metavar="FILE",
+                   help="score this exported file of --weights on ONNX Runtime (float or int8) instead of torch")
     a = p.parse_args(argv)
     try:
         a.weathers = weather_kinds(a.weathers)
@@ -149,6 +171,8 @@ def parse_args(argv=None):
         p.error(f"--weathers: {e}")
     if not a.weights.is_file():
         p.error(f"--weights: {a.weights} not found")
+    if a.exported is not None and not a.exported.is_file():
+        p.error(f"--exported: {a.exported} not found (write it with python -m experiments.export)")
     if not 0 < a.conf < 1:
         p.error(f"--conf: {a.conf} outside (0, 1)")
     return a
@@ -156,8 +180,12 @@ def parse_args(argv=None):
 
 def main(a=None) -> dict:
     a = a if isinstance(a, argparse.Namespace) else parse_args(a)
+    try:
+        detector = _detector(a.weights, a.exported)  # a refused file stops here, before the frames are rendered
+    except (ExportedFileError, WeightsError) as e:
+        raise SystemExit(f"eval_detector: {e}") from None
     items = render_test_set(a.test_seed, a.n_per_band, a.n_negative, a.weathers, a.occlusion)
-    metrics, curve = evaluate(a.expert, a.weights, items, a.conf)
+    metrics, curve = evaluate(a.expert, a.weights, items, a.conf, a.exported, detector)
     metrics["test_seed"] = a.test_seed
     if a.weathers != DEFAULT_WEATHERS:
         metrics["weathers"] = list(a.weathers)

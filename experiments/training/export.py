@@ -43,7 +43,8 @@ def export(expert: str, weights, out, int8: bool = False,
     """Write the exported file of ``weights`` to ``out``; returns (out, max |ORT - torch| of the head outputs).
 
     ``int8``: the network statically quantised (:func:`quantize_int8`); its difference from torch is that of
-    int8 arithmetic, so it is reported, not bounded (the test set decides: tests/training/test_int8.py).
+    int8 arithmetic, so it is reported, not bounded (the test set decides: ``python -m experiments.eval_detector
+    --exported``, weights/MODEL_CARD.md).
     Raises WeightsError (one line) for a missing or bad weights file, or one of the other expert's size.
     """
     model, x, info = _fused_model(expert, weights)

@@ -71,3 +71,25 @@ def test_the_shipped_exported_file_is_what_export_writes(tmp_path, expert):
     for name, w in want.items():
         assert got[name].dtype == w.dtype and got[name].shape == w.shape, f"{stale} ({name})"
         assert np.abs(got[name] - w).max(initial=0) <= 1e-6 * np.abs(w).max(initial=1), f"{stale} ({name})"
+
+
+def test_eval_detector_scores_the_exported_file_as_the_weights(tmp_path):
+    """`eval_detector --exported` (how an int8 file is held to its bound) scores the float file as torch
+    scores the weights: the same test frames, the same bands and decoy count."""
+    from experiments.training import eval_detector
+
+    argv = ["--expert", "near", "--weights", str(ROOT / "weights/near.pt"), "--n-per-band", "3", "--n-negative", "4"]
+    torch_m = eval_detector.main([*argv, "--out", str(tmp_path / "torch")])
+    ort_m = eval_detector.main([*argv, "--out", str(tmp_path / "ort"), "--exported", str(ROOT / "weights/near.onnx")])
+    assert ort_m["exported"].endswith("near.onnx") and ort_m["quantization"] == "none"
+    for band, m in torch_m["bands"].items():
+        assert ort_m["bands"][band]["map50"] == pytest.approx(m["map50"], abs=1e-6), band
+    assert (ort_m["decoy_fp_per_100"], ort_m["recall"]) == (torch_m["decoy_fp_per_100"], torch_m["recall"])
+
+
+def test_eval_detector_refuses_another_experts_exported_file(tmp_path):
+    from experiments.training import eval_detector
+
+    with pytest.raises(SystemExit, match="near.onnx"):
+        eval_detector.main(["--expert", "far", "--weights", str(ROOT / "weights/far.pt"), "--out", str(tmp_path),
+                            "--exported", str(ROOT / "weights/near.onnx")])

@@ -159,6 +159,7 @@ BAD_OPTIONS = [
     case("eval_detector", ["--n-per-band", "0"]), case("eval_detector", ["--expert", "x"]),
     case("eval_detector", ["--weights", "/nonexistent.pt"]), case("eval_detector", ["--test-seed", "-1"]),
     case("eval_detector", ["--occlusion", "0.1,0.9"]), case("make_dataset", ["--occlusion", "0.3"]),
+    case("eval_detector", ["--exported", "/nonexistent.onnx"]),
     case("live_iou", ["--heights", "80,x"]), case("live_iou", ["--heights", "-5"]),
     case("live_iou", ["--cities", "0"]), case("live_iou", ["--first-seed", "300000"]),
     case("live_iou", ["--weights", "/nonexistent.pt"]), case("live_iou", ["--offset-m", "nan"]),
