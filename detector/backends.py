@@ -15,7 +15,11 @@ Runtime; each is imported when an expert of its backend is built.
 OpenVINO 2026.5 was tried on the same file and left out: on this CPU it was
 slower than ONNX Runtime for both experts (near 51.4 / far 138.9 ms against
 47.9 / 131.0, torch 60.9 / 151.8, one bench.detector run) and held more
-memory (160 / 190 MB against 115 / 153).
+memory (160 / 190 MB against 115 / 153). On a later host (AMD Zen 5, AVX-512
+with VNNI and BF16; session 26) its float network was again slower (11.3 /
+31.1 ms against ONNX Runtime's 7.6 / 22.0, the network alone); only int8 made
+it faster (5.5 / 16.5 ms), and int8 breaks the far expert's accuracy bound
+(weights/MODEL_CARD.md, "Exported files").
 """
 from __future__ import annotations
 
