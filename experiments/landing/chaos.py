@@ -38,7 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from common.argtypes import altitudes, interval, non_negative_int, positive_int
-from common.messages import ResetRequest, VehicleState
+from common.messages import MessageError, ResetRequest, VehicleState
 from experiments.analysis import stats
 from experiments.landing.runner import LandingRunner, ModelConfig, result_dict
 from experiments.landing.trials import PAPER_PROTOCOL as PAPER, PAPER_Z0, ROOFS_NOTE, draw_starts
@@ -100,7 +100,11 @@ class SimClock:
         self.sub = runner.session.declare_subscriber(runner.keys.state, self._on_state)
 
     def _on_state(self, sample) -> None:
-        st = VehicleState.decode(sample.payload.to_bytes())
+        try:
+            st = VehicleState.decode(sample.payload.to_bytes(), str(sample.key_expr))
+        except MessageError as e:  # not the sim's: it cannot move the clock
+            log.warning("chaos: dropped a bad state: %s", e)
+            return
         if st.trial == self.trial:  # the previous trial's last states say nothing of this one's clock
             with self.cond:
                 self.t = st.t
