@@ -7,8 +7,8 @@ policy (``unless-stopped``) then brings it back, after ``hold_s`` where a
 test wants a longer outage. The faults:
 
 - the far expert, low (the near expert carries the landing) and high, above
-  the near expert's range (the vehicle holds and reacquires once the far
-  expert is back); the near expert, low (the far expert carries on where
+  the near expert's range (in real time: the vehicle holds and reacquires
+  once the far expert is back); the near expert, low (the far expert carries on where
   it sees the pad, else the vehicle holds until the near expert is back);
 - the controller and then fusion in lock-step (the sim reports
   ``cmd_timeout`` Events, hovers, and the landing resumes);
