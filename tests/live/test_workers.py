@@ -13,7 +13,12 @@ import threading
 import time
 from pathlib import Path
 
+import zenoh
+
+from common.keys import Keys
 from common.launch import Stack, free_port
+from common.messages import VehicleState
+from common.session import harness_login, make_config
 from experiments.landing import trials
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -30,6 +35,22 @@ def _wait_for(path: Path, text: str, timeout_s: float = 300.0) -> None:
     while text not in (path.read_text() if path.exists() else ""):
         assert time.monotonic() < deadline, f"{path}: no {text!r} within {timeout_s} s"
         time.sleep(0.2)
+
+
+def _wait_flight_s(endpoint: str, ns: str, t_s: float, timeout_s: float = 300.0) -> None:
+    """Until the sim of namespace ``ns`` has flown ``t_s`` s of a trial (its VehicleState's clock)."""
+    reached = threading.Event()
+
+    def on_state(sample) -> None:
+        if VehicleState.decode(sample.payload.to_bytes()).t >= t_s:
+            reached.set()
+
+    session = zenoh.open(make_config("client", [endpoint], **harness_login()))
+    try:
+        session.declare_subscriber(Keys(ns).state, on_state)
+        assert reached.wait(timeout_s), f"{ns}: no state at {t_s} s of flight within {timeout_s} s"
+    finally:
+        session.close()
 
 
 def _alive(pid: int) -> bool:
@@ -68,7 +89,10 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_the_rows_are_the_local_ones
 
             def kill_a_mid_trial_then_start_b() -> None:
                 _wait_for(logs["wk/a"], "flying trial")
-                time.sleep(3.0)  # its stack is up and the landing under way
+                # 3 s into the landing: a moment of the flight, not of the wall clock (lock-step flies this one in
+                # a few seconds on a fast host), read from the sim of the worker's own stack, on its own router
+                router = re.search(r"started router .*--listen (tcp/\S+)", logs["wk/a"].read_text()).group(1)
+                _wait_flight_s(router, "worker/dual", 3.0)
                 os.killpg(procs["wk/a"].pid, signal.SIGKILL)
                 procs["wk/b"] = _worker("wk/b", endpoint, logs["wk/b"])  # joins the run: the trial is its
 
