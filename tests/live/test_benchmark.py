@@ -113,7 +113,7 @@ def test_resume_after_kill_gives_the_uninterrupted_numbers(whole, tmp_path, tag)
             assert proc.poll() is None, f"benchmark exited {proc.returncode} before flying:\n{_tail(log)}"
             assert time.monotonic() < deadline, f"the twin scenario did not start:\n{_tail(log)}"
             time.sleep(0.2)
-        time.sleep(3.0)  # the trial in flight
+        time.sleep(1.0)  # the trial in flight (lock-step flies it in a few seconds on a fast host: no longer)
         assert not lines(out / "scenarios" / "twin" / "trials.jsonl"), "the trial finished before the kill"
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
