@@ -102,10 +102,9 @@ def band_maps(items, dets, extra: list[int]) -> dict:
     return out
 
 
-def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float,
-             exported: Path | None = None, ex=None) -> tuple[dict, dict]:
-    """Metrics and the overall PR curve of ``ex`` (default: :func:`_detector` of ``weights`` / ``exported``)."""
-    ex = ex or _detector(weights, exported)
+def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float, ex=None) -> tuple[dict, dict]:
+    """Metrics and the overall PR curve of the detector ``ex`` (default: ``weights`` on torch, :func:`_detector`)."""
+    ex = ex or _detector(weights, None)
     t0 = time.perf_counter()
     dets = [ex.detect(it["image"]) for it in tqdm(items, desc=f"{expert_name} on test", unit="img")]
     ms = (time.perf_counter() - t0) * 1000 / max(len(items), 1)
@@ -114,7 +113,7 @@ def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float,
     curve = overall.pop("precision_curve", None)
     prec, rec, fp100 = precision_recall(items, dets, thr)
     metrics = {"expert": expert_name, "weights": str(weights), "input_size": ex.input_size, "threshold": thr,
-               **({"exported": str(exported), "quantization": ex.info.quantization} if exported else {}),
+               **({"exported": ex.path, "quantization": ex.info.quantization} if ex.backend != "torch" else {}),
                "overall": {"map50": overall["map50"], "map50_95": overall["map50_95"]},
                "bands": band_maps(items, dets, []), "bands_with_negatives": band_maps(items, dets, neg),
                "precision": prec, "recall": rec, "decoy_fp_per_100": fp100, "n_images": len(items),
@@ -185,7 +184,7 @@ def main(a=None) -> dict:
     except (ExportedFileError, WeightsError) as e:
         raise SystemExit(f"eval_detector: {e}") from None
     items = render_test_set(a.test_seed, a.n_per_band, a.n_negative, a.weathers, a.occlusion)
-    metrics, curve = evaluate(a.expert, a.weights, items, a.conf, a.exported, detector)
+    metrics, curve = evaluate(a.expert, a.weights, items, a.conf, detector)
     metrics["test_seed"] = a.test_seed
     if a.weathers != DEFAULT_WEATHERS:
         metrics["weathers"] = list(a.weathers)
