@@ -2,9 +2,11 @@
 
 Times ``detect`` on 448x448 synthetic camera frames (resize to the network
 input, forward pass, decoding and NMS) with one thread (torch: one intra-op
-thread; ONNX Runtime: intra- and inter-op 1), for every backend of
-detector.backends whose runtime is installed and whose exported file is
-there (``--int8``: also the int8 file, timed only). The backends take
+thread; ONNX Runtime: intra- and inter-op 1; OpenVINO: one thread, one
+stream), for every backend of detector.backends whose runtime is installed
+and whose exported file is there, and OpenVINO again at bf16
+(``openvino-bf16``; ``--int8``: also the int8 file on ONNX Runtime, timed
+only). The backends take
 turns, a few frames each, so that a busy host slows them alike; each median is over
 ``--frames`` frames after a warm-up. Then, per backend and expert, a fresh
 process (multiprocessing, spawn) imports only that backend, loads the expert,
@@ -12,12 +14,16 @@ runs a few frames and reads its VmRSS from /proc/self/status. Ends with
 
     near_ms=<best> far_ms=<best> backend=<name> torch_near_ms=<n> torch_far_ms=<n>
 
-where the best backend is the one with the lowest near + far median.
-Budget (one thread): near <= 30 ms, far <= 80 ms; issue 14's targets: the
+where the best backend is the one with the lowest near + far median among
+those held to the accuracy bound (:data:`WITHIN_BOUND`: torch's boxes within
+1e-3 px, or OpenVINO's bf16, within issue 14's test-set bound; int8 is not),
+named by its runtime (``backend=openvino`` for openvino-bf16: the line before it
+says the precision). Budget (one thread): near <= 30 ms, far <= 80 ms; issue 14's targets: the
 best backend >= 1.8x faster than torch for both experts, an expert process
 <= 200 MB RSS.
 
-    python -m bench.detector [--weights-dir weights] [--frames N] [--backends torch,onnxruntime] [--int8]
+    python -m bench.detector [--weights-dir weights] [--frames N] [--backends torch,onnxruntime,openvino,openvino-bf16]
+                             [--int8]
                              [--device cpu|cuda]
 """
 from __future__ import annotations
@@ -47,7 +53,14 @@ RSS_FRAMES = 3  # detects the RSS child runs before reading its memory
 BUDGET_MS = {"near": 30.0, "far": 80.0}
 TARGET_SPEEDUP, TARGET_RSS_MB = 1.8, 200.0
 INT8 = "onnxruntime-int8"  # --int8: weights/<expert>.int8.onnx (experiments.export --int8) on ONNX Runtime
-RUNTIME_MODULE = {"torch": "torch", "onnxruntime": "onnxruntime", INT8: "onnxruntime"}
+BF16 = "openvino-bf16"  # the exported file in OpenVINO at bf16 (EXPERT_BACKEND=openvino EXPERT_PRECISION=bf16)
+VARIANTS = (*BACKENDS, BF16)  # what --backends may name
+# What may be the summary's best: torch's boxes within 1e-3 px (tests/training/test_backend_parity.py), or bf16,
+# whose test-set mAP50 per band and decoy false positives meet issue 14's bound (the same test; the model card's
+# "Exported files"). int8 does not (the far expert's decoy false positives rise).
+WITHIN_BOUND = (*BACKENDS, BF16)
+RUNTIME_MODULE = {"torch": "torch", "onnxruntime": "onnxruntime", "openvino": "openvino", BF16: "openvino",
+                  INT8: "onnxruntime"}
 
 
 def synthetic_frames(n: int, size: int = FRAME_SIZE, seed: int = 0) -> list[np.ndarray]:
@@ -91,7 +104,14 @@ def make_expert(name: str, backend: str, weights_dir: str, device: str = "cpu"):
         return Expert(input_size=EXPERTS[name], cfg=default_config(name), threads=1, device=device)
     from detector.backends import ExportedExpert
 
-    return ExportedExpert(_exported(path, backend), path, threads=1, device=device)
+    runtime, precision = runtime_of(backend)
+    return ExportedExpert(_exported(path, backend), path, threads=1, device=device, backend=runtime,
+                          precision=precision)
+
+
+def runtime_of(variant: str) -> tuple[str, str]:
+    """``openvino-bf16`` -> (``openvino``, ``bf16``); the int8 file runs on ONNX Runtime; others at f32."""
+    return {BF16: ("openvino", "bf16"), INT8: ("onnxruntime", "f32")}.get(variant, (variant, "f32"))
 
 
 def _exported(weights: str, backend: str) -> str:
@@ -147,17 +167,17 @@ def measure_rss(backend: str, name: str, weights_dir: str, device: str = "cpu") 
 
 
 def best_backend(ms: dict[str, dict[str, float]]) -> str:
-    """The backend with the lowest near + far median, among those that give torch's boxes (int8 does not)."""
-    return min((b for b in ms if b != INT8), key=lambda b: ms[b]["near"] + ms[b]["far"])
+    """The variant with the lowest near + far median, among those within the accuracy bound (int8 is not)."""
+    return min((b for b in ms if b in WITHIN_BOUND), key=lambda b: ms[b]["near"] + ms[b]["far"])
 
 
 def summary_line(ms: dict[str, dict[str, float]]) -> str:
     best = best_backend(ms)
-    return (f"near_ms={ms[best]['near']:.1f} far_ms={ms[best]['far']:.1f} backend={best} "
+    return (f"near_ms={ms[best]['near']:.1f} far_ms={ms[best]['far']:.1f} backend={runtime_of(best)[0]} "
             f"torch_near_ms={ms['torch']['near']:.1f} torch_far_ms={ms['torch']['far']:.1f}")
 
 
-def main(weights_dir: str = "weights", frames: int = 50, backends: tuple[str, ...] = BACKENDS,
+def main(weights_dir: str = "weights", frames: int = 50, backends: tuple[str, ...] = VARIANTS,
          int8: bool = False, device: str = "cpu") -> dict:
     """Time and weigh every available backend; returns ``{backend: {expert: median ms}}`` and prints the table."""
     backends = (*backends, INT8) if int8 else backends
@@ -174,6 +194,8 @@ def main(weights_dir: str = "weights", frames: int = 50, backends: tuple[str, ..
             ms[b][name] = v
     rss = {(b, n): measure_rss(b, n, weights_dir, device) for b in run for n in EXPERTS}
     _print_table(ms, rss)
+    best = best_backend(ms)
+    print(f"best: {best} ({runtime_of(best)[0]} at {runtime_of(best)[1]})")
     print(summary_line(ms))
     return ms
 
@@ -198,10 +220,10 @@ def _print_table(ms, rss) -> None:
 def backend_list(text: str) -> tuple[str, ...]:
     """``torch,onnxruntime`` -> a tuple of known backends (argparse type)."""
     names = tuple(b.strip() for b in text.split(",") if b.strip())
-    bad = [b for b in names if b not in BACKENDS]
+    bad = [b for b in names if b not in VARIANTS]
     if bad or not names:
         raise argparse.ArgumentTypeError(f"--backends: {text!r}: expected a comma-separated list of "
-                                         f"{', '.join(BACKENDS)}")
+                                         f"{', '.join(VARIANTS)}")
     return names
 
 
@@ -211,8 +233,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="folder holding near.pt, far.pt and their .onnx (default: weights)")
     p.add_argument("--frames", type=positive_int("--frames"), default=50,
                    help="timed frames per expert and backend (default: 50)")
-    p.add_argument("--backends", type=backend_list, default=BACKENDS,
-                   help=f"comma-separated, torch among them (default: {','.join(BACKENDS)})")
+    p.add_argument("--backends", type=backend_list, default=VARIANTS,
+                   help=f"comma-separated, torch among them (default: {','.join(VARIANTS)}; {BF16}: openvino at "
+                        "bf16, f32 on a CPU without bf16)")
     p.add_argument("--int8", action="store_true",
                    help="also time weights/<expert>.int8.onnx on ONNX Runtime (python -m experiments.export --int8); "
                         "never the summary's best: its boxes are not torch's")

@@ -1,7 +1,8 @@
 """The experts' inference backends: torch (the weights file), or the exported ONNX file beside it run by
-ONNX Runtime, without torch.
+ONNX Runtime or OpenVINO, without torch.
 
     load_expert("weights/far.pt", "onnxruntime", conf_threshold=0.5, nms_iou=0.5, threads=1)
+    load_expert("weights/far.pt", "openvino", precision="bf16")
 
 An exported expert takes the frame checks, resize, numpy decoding and NMS of
 :mod:`detector.inference`, and its network from ``weights/<far|near>.onnx``,
@@ -9,20 +10,27 @@ which must say it was exported from the very weights file given (its sha256,
 :mod:`detector.exported`). A file that is missing, unreadable, of another
 format or made from other weights is refused in one log line naming it and
 why, and the expert then runs the weights file with torch (said in that line:
-never a silent fallback). Importing this module loads neither torch nor ONNX
-Runtime; each is imported when an expert of its backend is built.
+never a silent fallback). Importing this module loads neither torch nor a
+runtime; each is imported when an expert of its backend is built.
 
-OpenVINO 2026.5 was tried on the same file and left out: on this CPU it was
-slower than ONNX Runtime for both experts (near 51.4 / far 138.9 ms against
-47.9 / 131.0, torch 60.9 / 151.8, one bench.detector run) and held more
-memory (160 / 190 MB against 115 / 153). On a later host (AMD Zen 5, AVX-512
-with VNNI and BF16; session 26) its float network was again slower (11.3 /
-31.1 ms against ONNX Runtime's 7.6 / 22.0, the network alone); only int8 made
-it faster (5.5 / 16.5 ms), and int8 breaks the far expert's accuracy bound
-(weights/MODEL_CARD.md, "Exported files").
+Precision (``precision``, EXPERT_PRECISION): ``f32`` everywhere gives torch's
+boxes within 1e-3 px (tests/training/test_backend_parity.py). ``bf16`` is
+OpenVINO's alone: its CPU plugin runs the convolutions in bfloat16 on a CPU
+with AVX512_BF16 or AMX (f32 accumulation), about 1.5x faster than f32 on
+the AMD Zen 5 host of session 27; its boxes are not torch's, so it is held to
+issue 14's reduced-precision bound on the test set instead (weights/MODEL_CARD.md,
+"Exported files"). On a CPU without bf16 OpenVINO runs f32, and the expert
+says so at WARNING.
+
+OpenVINO's f32 was measured slower than ONNX Runtime's on both hosts
+(sessions 25-26: near 51.4 / far 138.9 ms a frame against 47.9 / 131.0 on
+the first; the network alone 11.3 / 31.1 ms against 7.6 / 22.0 on Zen 5);
+static int8 (experiments.export --int8) breaks the far expert's accuracy bound
+on either runtime.
 """
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 
@@ -34,7 +42,9 @@ from detector.inference import decode, preprocess_nchw, scale_boxes, validate_fr
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("torch", "onnxruntime")
+BACKENDS = ("torch", "onnxruntime", "openvino")
+EXPORTED_BACKENDS = ("onnxruntime", "openvino")  # run the exported file, without torch
+PRECISIONS = ("f32", "bf16")  # the network's arithmetic; bf16: openvino only
 DEVICES = ("cpu", "cuda")  # where the network runs (detector.expert.check_device)
 
 
@@ -63,6 +73,58 @@ class OnnxRuntimeNet:
         return self.session.run(self.output_names, {INPUT_NAME: x})
 
 
+class OpenVinoNet:
+    """The exported network compiled by OpenVINO's CPU plugin: ``net(x)`` -> the head levels, numpy float32.
+
+    ``precision``: ``f32``, or ``bf16`` where the CPU has it (else f32, :attr:`precision` says which ran).
+    The inference runs on the calling thread's request (one stream, ``threads`` threads, no pinning: the
+    experts share the cores with the light services, and EXPERT_CPUS is the process's own affinity)."""
+
+    def __init__(self, path, threads: int = 1, device: str = "cpu", precision: str = "f32"):
+        import openvino as ov
+
+        if device != "cpu":
+            raise NoDeviceError(f"openvino {ov.__version__} runs on the CPU here (its GPU plugin is Intel's, not CUDA)")
+        core = ov.Core()
+        try:
+            model = core.read_model(str(path))
+            self.compiled = core.compile_model(model, "CPU", {
+                "INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+                "INFERENCE_PRECISION_HINT": precision, "ENABLE_CPU_PINNING": False})
+        except Exception as exc:  # noqa: BLE001 - OpenVINO raises RuntimeError subclasses of its own for bad bytes
+            raise ExportedFileError(f"{path}: not a readable ONNX file ({one_line(exc)})") from None
+        self.precision = self.compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what runs
+        self.metadata = _rt_metadata(model)
+        self.input_shape = tuple(int(d) for d in model.inputs[0].get_shape())
+        self.output_names = [o.get_any_name() for o in model.outputs]
+        self._outputs = [self.compiled.output(n) for n in self.output_names]
+        self.request = self.compiled.create_infer_request()
+        del model
+        self(np.zeros(self.input_shape, np.float32))  # the plugin's buffers are allocated on the first inference
+        release_freed_heap()  # compiling leaves ~25 MB of freed heap resident (far, bf16): an expert holds less
+
+    def __call__(self, x: np.ndarray) -> list[np.ndarray]:
+        # Shared, not copied: the frame's tensor is read in place, and the outputs are decoded before the next call.
+        result = self.request.infer({0: x}, share_inputs=True, share_outputs=True)
+        return [np.asarray(result[o]) for o in self._outputs]
+
+
+def release_freed_heap() -> None:
+    """Give the heap's freed pages back to the OS (glibc's malloc_trim; nothing elsewhere)."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
+def _rt_metadata(model) -> dict[str, str]:
+    """An ONNX file's metadata_props as OpenVINO keeps them (its rt_info under ``framework``), all strings."""
+    if not model.has_rt_info(["framework"]):
+        return {}
+    keys = model.get_rt_info(["framework"]).astype(dict)
+    return {k: model.get_rt_info(["framework", k]).astype(str) for k in keys}
+
+
 def providers(device: str) -> list[str]:
     """ONNX Runtime's execution providers for ``device``; NoDeviceError where it has no CUDA provider."""
     if device == "cpu":
@@ -79,7 +141,7 @@ class NoDeviceError(RuntimeError):
 
 
 class ExportedExpert:
-    """An expert whose network runs from an exported file in ONNX Runtime: the interface of
+    """An expert whose network runs from an exported file in ONNX Runtime or OpenVINO: the interface of
     :class:`detector.expert.Expert`.
 
     Args:
@@ -87,24 +149,35 @@ class ExportedExpert:
         weights: the weights file it must have been exported from (its sha256 is checked).
         conf_threshold, nms_iou: as the torch expert's.
         threads: the runtime's intra-op threads (this session only; inter-op: 1).
+        backend: ``onnxruntime`` or ``openvino``.
+        precision: ``f32``, or ``bf16`` (openvino only; see the module docstring).
     Raises:
         ExportedFileError: ``path`` is refused (one line naming it and why).
         WeightsError: ``weights`` is missing.
+        ValueError: an unknown backend, or a precision the backend does not have.
+        NoDeviceError: the backend cannot run on ``device``.
     """
 
-    backend = "onnxruntime"
-
     def __init__(self, path, weights, *, conf_threshold: float = 0.5, nms_iou: float = 0.5, threads: int = 1,
-                 device: str = "cpu"):
-        self.path, self.device = str(path), device
+                 device: str = "cpu", backend: str = "onnxruntime", precision: str = "f32"):
+        check_precision(backend, precision)
+        self.path, self.device, self.backend = str(path), device, backend
         if not os.path.isfile(self.path):
             raise ExportedFileError(f"{path}: not found (write it with python -m experiments.export)")
-        self.net = OnnxRuntimeNet(path, threads, device)
+        if backend == "openvino":
+            self.net = OpenVinoNet(path, threads, device, precision)
+            if self.net.precision != precision:
+                log.warning("openvino: %s asked for, this CPU runs %s (no bf16 instructions)", precision,
+                            self.net.precision)
+        else:
+            self.net = OnnxRuntimeNet(path, threads, device)
+        self.precision = getattr(self.net, "precision", "f32")
         self.info: ExportInfo = check_metadata(path, self.net.metadata, weights)
         _check_graph(path, self.info, self.net)
         self.input_size = self.info.input_size
         self.conf_threshold, self.nms_iou = float(conf_threshold), float(nms_iou)
-        self.meta = {"exported": self.path, "weights": str(weights), "quantization": self.info.quantization}
+        self.meta = {"exported": self.path, "weights": str(weights), "quantization": self.info.quantization,
+                     "backend": backend, "precision": self.precision}
         self.calibration = self.info.calibration
 
     def detect(self, image_rgb: np.ndarray, with_sigma: bool = False) -> np.ndarray:
@@ -117,6 +190,16 @@ class ExportedExpert:
         return scale_boxes(boxes, self.input_size, image_rgb.shape[:2])
 
 
+def check_precision(backend: str, precision: str) -> None:
+    """ValueError unless ``backend`` is known and can run ``precision`` (bf16: openvino only)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend {backend!r}: expected one of {BACKENDS}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r}: expected one of {PRECISIONS}")
+    if precision == "bf16" and backend != "openvino":
+        raise ValueError(f"precision bf16: only the openvino backend runs bf16 ({backend} runs f32)")
+
+
 def _check_graph(path, info: ExportInfo, net) -> None:
     """The graph's input and outputs are what the metadata says (a file edited by hand, or another network)."""
     want_in = (1, 3, info.input_size, info.input_size)
@@ -127,25 +210,26 @@ def _check_graph(path, info: ExportInfo, net) -> None:
 
 
 def load_expert(weights, backend: str = "torch", *, conf_threshold: float = 0.5, nms_iou: float = 0.5,
-                threads: int = 1, exported: str | None = None, device: str = "cpu"):
+                threads: int = 1, exported: str | None = None, device: str = "cpu", precision: str = "f32"):
     """The expert of weights file ``weights`` on ``backend``; an exported file that is refused, or a
-    runtime that cannot use ``device``, falls back to torch, logged at WARNING naming the file, why, and
-    the fallback.
+    runtime that cannot use ``device``, falls back to torch (f32), logged at WARNING naming the file, why,
+    and the fallback.
 
     Args:
         exported: the exported file (default: beside the weights, :func:`detector.exported.exported_path`).
         device: ``cpu`` or ``cuda`` (see :class:`detector.expert.Expert`).
+        precision: ``f32`` or ``bf16`` (openvino only).
     Raises:
         WeightsError: the weights file itself is missing or bad (no backend can run it).
-        ValueError: ``device`` is not one this machine has (torch cannot run there either).
+        ValueError: an unknown backend or precision, or bf16 on a backend without it; or ``device`` is not
+            one this machine has (torch cannot run there either).
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"backend {backend!r}: expected one of {BACKENDS}")
-    if backend == "onnxruntime":
+    check_precision(backend, precision)
+    if backend in EXPORTED_BACKENDS:
         path = exported or exported_path(weights)
         try:
             return ExportedExpert(path, weights, conf_threshold=conf_threshold, nms_iou=nms_iou, threads=threads,
-                                  device=device)
+                                  device=device, backend=backend, precision=precision)
         except ExportedFileError as e:
             log.warning("%s backend refused %s; falling back to %s with torch", backend, e, weights)
         except ImportError as e:  # a runtime missing from this install: say so, run torch
@@ -158,5 +242,5 @@ def load_expert(weights, backend: str = "torch", *, conf_threshold: float = 0.5,
                   device=device)
 
 
-__all__ = ["BACKENDS", "DEVICES", "ExportedExpert", "ExportedFileError", "NoDeviceError", "OnnxRuntimeNet",
-           "WeightsError", "load_expert"]
+__all__ = ["BACKENDS", "DEVICES", "EXPORTED_BACKENDS", "PRECISIONS", "ExportedExpert", "ExportedFileError",
+           "NoDeviceError", "OnnxRuntimeNet", "OpenVinoNet", "WeightsError", "check_precision", "load_expert"]

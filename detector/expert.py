@@ -204,6 +204,7 @@ class Expert:
     """
 
     backend = "torch"  # what runs the network (detector.backends has the others)
+    precision = "f32"  # the network's arithmetic (detector.backends.PRECISIONS)
 
     def __init__(
         self,

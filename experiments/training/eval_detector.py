@@ -1,7 +1,7 @@
 """COCO evaluation of one expert on a held-out test set, by altitude band.
 
     python -m experiments.eval_detector --expert far|near --weights PATH --out DIR [--test-seed S] [--n-per-band N]
-        [--exported FILE]
+        [--backend torch|onnxruntime|openvino] [--precision f32|bf16] [--exported FILE]
 
 The test set is rendered on the spot from scene seeds no training or
 validation split uses (``--test-seed``, default the test split's first
@@ -16,11 +16,13 @@ pycocotools, each band on its own frames (``bands``) and also with the
 pad-free frames added (``bands_with_negatives``); precision and recall at the operating threshold; decoy false
 positives per 100 pad-free frames; inference ms) and ``DIR/pr_curve.png``.
 
-``--exported FILE`` scores an exported file of the weights (``weights/far.onnx``, or the int8
-``weights/far.int8.onnx`` of ``python -m experiments.export --int8``) on ONNX Runtime instead of the
-weights on torch: the same frames, so two runs' ``metrics.json`` compare band by band (issue 14's int8
-bound: no band's mAP50 lower by more than 0.01, no more decoy false positives). A file that is refused
-(made from other weights, unreadable) ends the run with its one-line reason: never a fallback to torch.
+``--backend onnxruntime|openvino`` scores the exported file of the weights (``weights/far.onnx``; or
+``--exported FILE``, e.g. the int8 ``weights/far.int8.onnx`` of ``python -m experiments.export --int8``,
+on ONNX Runtime unless ``--backend`` says otherwise) instead of the weights on torch, ``--precision bf16``
+in OpenVINO's bfloat16: the same frames, so two runs' ``metrics.json`` compare band by band (issue 14's
+reduced-precision bound: no band's mAP50 lower by more than 0.01, no more decoy false positives). A file
+that is refused (made from other weights, unreadable) ends the run with its one-line reason: never a
+fallback to torch.
 """
 from __future__ import annotations
 
@@ -34,6 +36,7 @@ import numpy as np
 from tqdm import tqdm
 
 from common.argtypes import non_negative_int, positive_int
+from detector.backends import BACKENDS, PRECISIONS
 from detector.errors import ExportedFileError, WeightsError
 from experiments.training.coco import coco_map, iou
 from experiments.training.make_dataset import (DEFAULT_WEATHERS, MAX_OCCLUSION, SPLIT_SEEDS, WEATHER_KINDS,
@@ -113,7 +116,8 @@ def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float, ex=
     curve = overall.pop("precision_curve", None)
     prec, rec, fp100 = precision_recall(items, dets, thr)
     metrics = {"expert": expert_name, "weights": str(weights), "input_size": ex.input_size, "threshold": thr,
-               **({"exported": ex.path, "quantization": ex.info.quantization} if ex.backend != "torch" else {}),
+               **({"exported": ex.path, "quantization": ex.info.quantization, "backend": ex.backend,
+                   "arithmetic": ex.precision} if ex.backend != "torch" else {}),  # f32 or bf16
                "overall": {"map50": overall["map50"], "map50_95": overall["map50_95"]},
                "bands": band_maps(items, dets, []), "bands_with_negatives": band_maps(items, dets, neg),
                "precision": prec, "recall": rec, "decoy_fp_per_100": fp100, "n_images": len(items),
@@ -121,15 +125,18 @@ def evaluate(expert_name: str, weights: Path, items: list[dict], thr: float, ex=
     return metrics, curve
 
 
-def _detector(weights: Path, exported: Path | None):
-    """The weights on torch, or ``exported`` on ONNX Runtime; every box kept (conf >= 0.001) for the curves."""
-    if exported is None:
+def _detector(weights: Path, exported: Path | None, backend: str = "torch", precision: str = "f32"):
+    """The weights on torch, or ``exported`` (default: beside the weights) on ``backend``; every box kept
+    (conf >= 0.001) for the curves."""
+    if backend == "torch" and exported is None:
         from detector.expert import Expert
 
         return Expert(weights, input_size=None, conf_threshold=0.001, threads=1)
     from detector.backends import ExportedExpert
+    from detector.exported import exported_path
 
-    return ExportedExpert(exported, weights, conf_threshold=0.001, threads=1)
+    return ExportedExpert(exported or exported_path(weights), weights, conf_threshold=0.001, threads=1,
+                          backend="onnxruntime" if backend == "torch" else backend, precision=precision)
 
 
 def plot_pr(curve: dict, metrics: dict, path: Path) -> None:
@@ -161,8 +168,14 @@ def parse_args(argv=None):
                    help=f"conditions of the test frames, of {', '.join(WEATHER_KINDS)} (default: the training mix)")
     p.add_argument("--occlusion", type=occlusion_range("--occlusion"), default=None, metavar="LO,HI",
                    help=f"share of each test city's pad covered, 0..{MAX_OCCLUSION} (default: none)")
+    p.add_argument("--backend", choices=BACKENDS, default="torch",
+                   help="what runs the network: torch (the weights file), or onnxruntime / openvino (the exported "
+                        "file beside it, or --exported)")
+    p.add_argument("--precision", choices=PRECISIONS, default="f32",
+                   help="the network's arithmetic: f32, or bf16 (--backend openvino only)")
     p.add_argument("--exported", type=Path, default=None, metavar="FILE",
-                   help="score this exported file of --weights on ONNX Runtime (float or int8) instead of torch")
+                   help="score this exported file of --weights (float or int8) instead of the weights on torch "
+                        "(on ONNX Runtime unless --backend openvino)")
     a = p.parse_args(argv)
     try:
         a.weathers = weather_kinds(a.weathers)
@@ -174,14 +187,16 @@ def parse_args(argv=None):
         p.error(f"--exported: {a.exported} not found (write it with python -m experiments.export)")
     if not 0 < a.conf < 1:
         p.error(f"--conf: {a.conf} outside (0, 1)")
+    if a.precision == "bf16" and a.backend != "openvino":
+        p.error(f"--precision bf16: only --backend openvino runs bf16 (got --backend {a.backend})")
     return a
 
 
 def main(a=None) -> dict:
     a = a if isinstance(a, argparse.Namespace) else parse_args(a)
     try:
-        detector = _detector(a.weights, a.exported)  # a refused file stops here, before the frames are rendered
-    except (ExportedFileError, WeightsError) as e:
+        detector = _detector(a.weights, a.exported, a.backend, a.precision)  # a refused file stops here, before
+    except (ExportedFileError, WeightsError, ImportError) as e:  # the frames are rendered
         raise SystemExit(f"eval_detector: {e}") from None
     items = render_test_set(a.test_seed, a.n_per_band, a.n_negative, a.weathers, a.occlusion)
     metrics, curve = evaluate(a.expert, a.weights, items, a.conf, detector)

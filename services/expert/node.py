@@ -45,7 +45,7 @@ from common.params import check, param  # noqa: E402
 from common.keys import FRAME_SOURCES, Keys  # noqa: E402
 from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
 from common.trial_gate import TrialGate  # noqa: E402
-from detector.backends import BACKENDS, DEVICES  # noqa: E402  (torch-free: numpy and OpenCV)
+from detector.backends import BACKENDS, DEVICES, PRECISIONS  # noqa: E402  (torch-free: numpy and OpenCV)
 
 log = logging.getLogger("expert")
 
@@ -184,7 +184,7 @@ def load_detector(expert: str, args):
 
     try:
         return load_expert(args.weights, args.backend, conf_threshold=args.conf, nms_iou=args.nms_iou,
-                           threads=args.threads, device=args.device)
+                           threads=args.threads, device=args.device, precision=args.precision)
     except WeightsError as e:
         raise SystemExit(f"{expert}_expert: --weights: {e}") from None
     except ValueError as e:  # a device this machine lacks
@@ -226,9 +226,10 @@ def main(expert: str, args: argparse.Namespace) -> None:
         node = ExpertNode(session, keys, ExpertCore(expert, detector), args.frame_source)
         lower_inference_thread(args.nice, args.policy)  # Zenoh's threads are up and keep the process's
         log.info("%s expert ready on %s (frames %s, input %d, conf %.2f, %d threads, inference policy %s nice %d, "
-                 "cpus %s, weights %s, backend %s, confidence %s)", expert, keys.ns, node.frame_key,
+                 "cpus %s, weights %s, backend %s %s, confidence %s)", expert, keys.ns, node.frame_key,
                  detector.input_size, args.conf, args.threads, args.policy, os.nice(0),
                  ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights, detector.backend,
+                 detector.precision,
                  "calibrated" if node.core.calibration else "uncalibrated (no fit in the weights file)")
         node.run(stop)
         skipped = " ".join(f"{k}={n}" for k, n in sorted(node.core.counts.items())) or "none"
@@ -274,10 +275,13 @@ class ExpertConfig:
     """Everything an expert service is told (both experts take the same options)."""
 
     weights: str = param("", "weights file, its input size is the expert's (empty: weights/<far|near>.pt)")
-    backend: str = param("torch", "what runs the network: torch (the weights file), or onnxruntime (the exported "
-                                  "file beside it, weights/<far|near>.onnx from python -m experiments.export; one not "
-                                  "made from the weights file is refused and torch runs, logged)",
+    backend: str = param("torch", "what runs the network: torch (the weights file), or onnxruntime or openvino (the "
+                                  "exported file beside it, weights/<far|near>.onnx from python -m experiments.export; "
+                                  "one not made from the weights file is refused and torch runs, logged)",
                          choices=BACKENDS)
+    precision: str = param("f32", "the network's arithmetic: f32 (torch's boxes within 1e-3 px), or bf16 (openvino "
+                                  "only, on a CPU with AVX512_BF16 or AMX, else f32, logged; held to the test-set "
+                                  "bound of weights/MODEL_CARD.md)", choices=PRECISIONS)
     device: str = param("cpu", "where the network runs: cpu, or cuda (a GPU; resize, decoding and NMS stay on the "
                                "CPU; onnxruntime needs its CUDA provider, else torch runs, logged; refused at start "
                                "on a machine without CUDA)", choices=DEVICES)
@@ -314,8 +318,11 @@ def build_parser(expert: str) -> argparse.ArgumentParser:
 
 
 def parse_args(expert: str, argv=None) -> argparse.Namespace:
-    args = build_parser(expert).parse_args(argv)
+    p = build_parser(expert)
+    args = p.parse_args(argv)
     args.weights = args.weights or DEFAULT_WEIGHTS[expert]
+    if args.precision == "bf16" and args.backend != "openvino":
+        p.error(f"--precision (env EXPERT_PRECISION) bf16: only --backend openvino runs bf16, not {args.backend}")
     return args
 
 

@@ -1,13 +1,18 @@
-"""The ONNX Runtime backend gives the torch expert's boxes on validation frames, and the shipped
-exported files are what experiments.export writes from the shipped weights.
+"""The exported backends (ONNX Runtime, OpenVINO) give the torch expert's boxes on validation frames,
+OpenVINO's bf16 stays within issue 14's bound on the test set, and the shipped exported files are what
+experiments.export writes from the shipped weights.
 
 Frames: each expert's validation split as the training tools render it
 (SampleSource over scene seeds 200000+ for far, 250000+ for near: pads at the
-expert's heights, a quarter pad-free over decoy roofs). On each frame the
-ONNX Runtime expert must return the same number of boxes as torch, in the same
+expert's heights, a quarter pad-free over decoy roofs). On each frame an
+exported expert at f32 must return the same number of boxes as torch, in the same
 order, every box coordinate within 1e-3 px of torch's and the confidence
 within 1e-4; at the services' threshold (0.5) and at the evaluation's
 (0.001), where decoys and duplicates give NMS work to do.
+
+bf16 (OpenVINO): on eval_detector's whole test set (the model card's table),
+no band's mAP50 lower than f32's by more than 0.01 and no more decoy false
+positives; on a CPU without bf16 OpenVINO runs f32 and the bound holds trivially.
 """
 from __future__ import annotations
 
@@ -31,23 +36,24 @@ def frames() -> dict[str, list[np.ndarray]]:
     return {name: validation_frames(name, N_FRAMES, seed=14) for name in ("far", "near")}  # not calibration's (0)
 
 
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
 @pytest.mark.parametrize("conf", [0.5, 0.001])
 @pytest.mark.parametrize("expert", ["far", "near"])
-def test_onnxruntime_gives_torchs_boxes_on_validation_frames(frames, expert, conf):
+def test_an_exported_backend_gives_torchs_boxes_on_validation_frames(frames, expert, conf, backend):
     pt = ROOT / "weights" / f"{expert}.pt"
-    ref, det = (load_expert(pt, b, conf_threshold=conf) for b in ("torch", "onnxruntime"))
-    assert det.backend == "onnxruntime", "the exported file was refused"
+    ref, det = (load_expert(pt, b, conf_threshold=conf) for b in ("torch", backend))
+    assert det.backend == backend and det.precision == "f32", "the exported file was refused"
     worst_px = worst_conf = worst_sigma = 0.0
     total = 0
     for i, img in enumerate(frames[expert]):
         want, got = ref.detect(img, with_sigma=True), det.detect(img, with_sigma=True)
-        assert got.shape == want.shape, f"frame {i}: {len(got)} boxes on onnxruntime, {len(want)} on torch"
+        assert got.shape == want.shape, f"frame {i}: {len(got)} boxes on {backend}, {len(want)} on torch"
         if len(want):
             worst_px = max(worst_px, float(np.abs(got[:, :4] - want[:, :4]).max()))
             worst_conf = max(worst_conf, float(np.abs(got[:, 4] - want[:, 4]).max()))
             worst_sigma = max(worst_sigma, float(np.abs(got[:, 5] - want[:, 5]).max()))  # the DFL spread
         total += len(want)
-    print(f"\n{expert} onnxruntime conf {conf}: {total} boxes on {len(frames[expert])} frames, worst "
+    print(f"\n{expert} {backend} conf {conf}: {total} boxes on {len(frames[expert])} frames, worst "
           f"|d box| {worst_px:.2e} px, |d conf| {worst_conf:.2e}, |d sigma| {worst_sigma:.2e} px")
     assert total >= len(frames[expert]) // 2, "too few boxes for the comparison to mean anything"
     assert worst_px <= MAX_BOX_DIFF_PX and worst_conf <= MAX_CONF_DIFF and worst_sigma <= MAX_BOX_DIFF_PX
@@ -85,6 +91,38 @@ def test_eval_detector_scores_the_exported_file_as_the_weights(tmp_path):
     for band, m in torch_m["bands"].items():
         assert ort_m["bands"][band]["map50"] == pytest.approx(m["map50"], abs=1e-6), band
     assert (ort_m["decoy_fp_per_100"], ort_m["recall"]) == (torch_m["decoy_fp_per_100"], torch_m["recall"])
+    ov_m = eval_detector.main([*argv, "--out", str(tmp_path / "ov"), "--backend", "openvino"])
+    assert ov_m["backend"] == "openvino" and ov_m["exported"].endswith("near.onnx") and ov_m["arithmetic"] == "f32"
+    for band, m in torch_m["bands"].items():
+        assert ov_m["bands"][band]["map50"] == pytest.approx(m["map50"], abs=1e-6), band
+
+
+MAX_MAP50_DROP = 0.01  # issue 14's bound on a reduced-precision expert, per band of the test set
+
+
+@pytest.fixture(scope="module")
+def test_set():
+    """eval_detector's test set as the model card's table scores it (its default seed, sizes and weathers)."""
+    from experiments.training import eval_detector
+
+    a = eval_detector.parse_args(["--expert", "far", "--weights", str(ROOT / "weights/far.pt"), "--out", "unused"])
+    return eval_detector.render_test_set(a.test_seed, a.n_per_band, a.n_negative, a.weathers, a.occlusion)
+
+
+@pytest.mark.parametrize("expert", ["far", "near"])
+def test_openvino_bf16_stays_within_the_bound_on_the_test_set(test_set, expert):
+    from experiments.training.eval_detector import evaluate
+
+    pt = ROOT / "weights" / f"{expert}.pt"
+    ref, _ = evaluate(expert, pt, test_set, 0.5, load_expert(pt, "onnxruntime", conf_threshold=0.001))
+    bf16_ex = load_expert(pt, "openvino", conf_threshold=0.001, precision="bf16")
+    got, _ = evaluate(expert, pt, test_set, 0.5, bf16_ex)
+    drops = {band: round(ref["bands"][band]["map50"] - m["map50"], 4) for band, m in got["bands"].items()}
+    print(f"\n{expert} openvino {bf16_ex.precision}: mAP50 drop per band {drops}, decoy FP/100 "
+          f"{ref['decoy_fp_per_100']} -> {got['decoy_fp_per_100']}")
+    assert got["arithmetic"] == bf16_ex.precision and ref["n_negative"] >= 100
+    assert max(drops.values()) <= MAX_MAP50_DROP, drops
+    assert got["decoy_fp_per_100"] <= ref["decoy_fp_per_100"]
 
 
 def test_eval_detector_refuses_another_experts_exported_file(tmp_path):

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from detector.backends import BACKENDS, ExportedExpert, load_expert
+from detector.backends import BACKENDS, EXPORTED_BACKENDS, ExportedExpert, NoDeviceError, check_precision, load_expert
 from detector.errors import ExportedFileError, WeightsError
 from detector.exported import check_metadata, exported_path, file_sha256, metadata
 from detector.expert import EXPERT_INPUT_SIZE, Expert, preprocess, save_weights
@@ -129,20 +129,22 @@ def _place(tiny_weights: Path, kind: str) -> tuple[Path, str]:
     return onnx_path, phrase
 
 
+@pytest.mark.parametrize("backend", EXPORTED_BACKENDS)
 @pytest.mark.parametrize("kind", list(REFUSED))
-def test_a_bad_exported_file_is_refused_in_one_line_naming_it(tiny_weights, kind):
+def test_a_bad_exported_file_is_refused_in_one_line_naming_it(tiny_weights, kind, backend):
     onnx_path, phrase = _place(tiny_weights, kind)
     with pytest.raises(ExportedFileError, match=phrase) as e:
-        ExportedExpert(onnx_path, tiny_weights)
+        ExportedExpert(onnx_path, tiny_weights, backend=backend)
     assert "\n" not in str(e.value) and str(e.value).startswith(f"{onnx_path}: ")
 
 
-# Two kinds only: each fallback builds a torch expert (3-4 s of tracing in the unit lane).
-@pytest.mark.parametrize("kind", ["corrupt", "other weights"])
-def test_a_refused_exported_file_falls_back_to_torch_and_says_so(tiny_weights, caplog, kind):
+# Three cases only: each fallback builds a torch expert (3-4 s of tracing in the unit lane).
+@pytest.mark.parametrize("kind,backend", [("corrupt", "onnxruntime"), ("other weights", "onnxruntime"),
+                                          ("other weights", "openvino")])
+def test_a_refused_exported_file_falls_back_to_torch_and_says_so(tiny_weights, caplog, kind, backend):
     onnx_path, phrase = _place(tiny_weights, kind)
     with caplog.at_level(logging.WARNING, logger="detector.backends"):
-        det = load_expert(tiny_weights, "onnxruntime")
+        det = load_expert(tiny_weights, backend, precision="bf16" if backend == "openvino" else "f32")
     assert isinstance(det, Expert) and det.backend == "torch" and det.input_size == 128
     lines = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(lines) == 1 and "\n" not in lines[0], lines
@@ -158,24 +160,49 @@ def test_missing_weights_are_an_error_on_every_backend(tmp_path):
         load_expert(ROOT / "weights" / "near.pt", "tensorrt")
 
 
+@pytest.mark.parametrize("backend,precision", [("onnxruntime", "f32"), ("openvino", "f32"), ("openvino", "bf16")])
 @pytest.mark.parametrize("expert", ["far", "near"])
-def test_the_shipped_exported_files_come_from_the_shipped_weights(expert):
+def test_the_shipped_exported_files_come_from_the_shipped_weights(expert, backend, precision):
     pt = ROOT / "weights" / f"{expert}.pt"
-    det = load_expert(pt, "onnxruntime")
-    assert isinstance(det, ExportedExpert) and det.backend == "onnxruntime"
+    det = load_expert(pt, backend, precision=precision)
+    assert isinstance(det, ExportedExpert) and det.backend == backend
+    assert det.precision in (precision, "f32")  # bf16 runs f32 on a CPU without it (said at WARNING)
+    assert det.meta["backend"] == backend and det.meta["precision"] == det.precision
     assert det.input_size == EXPERT_INPUT_SIZE[expert] and det.info.expert == expert
     assert det.info.quantization == "none" and det.net.metadata["source_sha256"] == file_sha256(pt)
     boxes = det.detect(np.zeros((448, 448, 3), np.uint8))
     assert boxes.shape[1:] == (5,) and boxes.dtype == np.float32
 
 
-def test_the_expert_service_takes_the_backend_option_and_env(monkeypatch):
+def test_a_precision_the_backend_lacks_is_refused():
+    check_precision("openvino", "bf16")
+    for backend, precision, phrase in [("onnxruntime", "bf16", "only the openvino backend runs bf16"),
+                                       ("torch", "bf16", "only the openvino backend"),
+                                       ("openvino", "fp8", "precision 'fp8'"), ("tensorrt", "f32", "backend")]:
+        with pytest.raises(ValueError, match=phrase):
+            check_precision(backend, precision)
+    with pytest.raises(ValueError, match="only the openvino backend runs bf16"):
+        load_expert(ROOT / "weights" / "near.pt", "onnxruntime", precision="bf16")
+
+
+def test_openvino_cannot_run_on_cuda_here():
+    with pytest.raises(NoDeviceError, match="openvino"):
+        ExportedExpert(SHIPPED_NEAR, ROOT / "weights" / "near.pt", backend="openvino", device="cuda")
+
+
+def test_the_expert_service_takes_the_backend_option_and_env(monkeypatch, capsys):
     from services.expert.node import parse_args
 
     assert parse_args("far", []).backend == "torch"
     assert parse_args("far", ["--backend", "onnxruntime"]).backend == "onnxruntime"
+    assert parse_args("far", ["--backend", "openvino", "--precision", "bf16"]).precision == "bf16"
     monkeypatch.setenv("EXPERT_BACKEND", "onnxruntime")
     assert parse_args("near", []).backend == "onnxruntime"
+    monkeypatch.setenv("EXPERT_PRECISION", "bf16")
+    with pytest.raises(SystemExit):
+        parse_args("near", [])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "EXPERT_PRECISION" in err and "only --backend openvino runs bf16, not onnxruntime" in err
 
 
 # --------------------------------------------------------------------------- no torch
@@ -226,7 +253,7 @@ def import_closure(start: str) -> set[str]:
 def test_the_exported_path_imports_no_torch(module):
     outside = import_closure(module)
     assert "numpy" in outside and "cv2" in outside  # the walk reaches the helpers
-    assert "torch" not in outside
+    assert not {"torch", "onnxruntime", "openvino"} & outside  # each runtime loads when an expert of it is built
 
 
 def test_the_model_card_says_whether_each_exported_file_is_current(tiny_weights):

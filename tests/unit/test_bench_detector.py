@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.detector import INT8, available, backend_list, best_backend, summary_line, vm_rss_mb
+from bench.detector import BF16, INT8, available, backend_list, best_backend, runtime_of, summary_line, vm_rss_mb
 
 ROOT = Path(__file__).resolve().parents[2]
 MS = {"torch": {"near": 60.0, "far": 150.0}, "onnxruntime": {"near": 40.0, "far": 120.0},
@@ -26,6 +26,14 @@ def test_int8_is_never_the_best_its_boxes_are_not_torchs():
     assert best_backend({"torch": MS["torch"], INT8: MS[INT8]}) == "torch"
 
 
+def test_bf16_may_be_the_best_and_the_line_names_its_runtime():
+    ms = {**MS, BF16: {"near": 32.0, "far": 90.0}, "openvino": {"near": 45.0, "far": 125.0}}
+    assert best_backend(ms) == BF16  # within the test-set bound (tests/training/test_backend_parity.py)
+    assert summary_line(ms) == "near_ms=32.0 far_ms=90.0 backend=openvino torch_near_ms=60.0 torch_far_ms=150.0"
+    assert runtime_of(BF16) == ("openvino", "bf16") and runtime_of(INT8) == ("onnxruntime", "f32")
+    assert runtime_of("openvino") == ("openvino", "f32")
+
+
 def test_vm_rss_is_read_from_the_status_file(tmp_path):
     status = tmp_path / "status"
     status.write_text("Name:\tpython\nVmPeak:\t  900000 kB\nVmRSS:\t  153600 kB\n")
@@ -37,10 +45,13 @@ def test_vm_rss_is_read_from_the_status_file(tmp_path):
 
 def test_backends_list_and_what_can_be_timed(tmp_path):
     assert backend_list("torch, onnxruntime") == ("torch", "onnxruntime")
-    for bad in ("tensorrt", ",", "torch,openvino"):
+    assert backend_list("torch,openvino,openvino-bf16") == ("torch", "openvino", BF16)
+    for bad in ("tensorrt", ",", "torch,openvino-int8"):
         with pytest.raises(argparse.ArgumentTypeError, match="--backends"):
             backend_list(bad)
     assert available("torch", str(tmp_path)) is None
     assert "missing (python -m experiments.export)" in available("onnxruntime", str(tmp_path))
     assert "--int8" in available(INT8, str(tmp_path))
-    assert available("onnxruntime", str(ROOT / "weights")) is None  # the shipped exported files
+    assert "missing (python -m experiments.export)" in available(BF16, str(tmp_path))
+    for backend in ("onnxruntime", "openvino", BF16):
+        assert available(backend, str(ROOT / "weights")) is None  # the shipped exported files
