@@ -69,9 +69,10 @@ services:
       ZENOH_USER: far_expert
       ZENOH_PASSWORD: demo-far_expert-change-me
       EXPERT_WEIGHTS: weights/far.pt   # baked into the image
-      EXPERT_BACKEND: onnxruntime      # or torch, openvino; onnxruntime runs the exported weights/far.onnx (same
-                                       # boxes within 1e-4 px, the same landings, a faster loop; no torch loaded)
-      EXPERT_PRECISION: f32            # or bf16 (openvino only: bfloat16 on a CPU with AVX512_BF16 or AMX)
+      EXPERT_BACKEND: openvino         # or onnxruntime, torch; both exported backends run weights/far.onnx without
+                                       # torch (at f32 torch's boxes within 1e-4 px; bench.detector: the fastest)
+      EXPERT_PRECISION: bf16           # or f32; bf16: openvino only, bfloat16 on a CPU with AVX512_BF16 or AMX (f32
+                                       # elsewhere, logged); within the test-set bound (weights/MODEL_CARD.md)
       EXPERT_CONF: "0.5"               # confidence threshold, 0..1 (chosen on validation scenes: weights/MODEL_CARD.md)
       EXPERT_NMS_IOU: "0.5"            # NMS IoU threshold, 0..1
       EXPERT_THREADS: "1"              # torch intra-op threads (two experts share 2 cores)
@@ -91,8 +92,8 @@ services:
       ZENOH_USER: near_expert
       ZENOH_PASSWORD: demo-near_expert-change-me
       EXPERT_WEIGHTS: weights/near.pt
-      EXPERT_BACKEND: onnxruntime      # or torch (weights/near.pt itself), openvino
-      EXPERT_PRECISION: f32
+      EXPERT_BACKEND: openvino         # or onnxruntime, torch (weights/near.pt itself)
+      EXPERT_PRECISION: bf16
       EXPERT_CONF: "0.5"
       EXPERT_NMS_IOU: "0.5"
       EXPERT_THREADS: "1"

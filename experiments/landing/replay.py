@@ -73,22 +73,33 @@ class OracleDetector:
         return np.array([[*(np.array(box) + self.rng.normal(0, self.noise, 4)), 0.9]])
 
 
-def compose_backend() -> str:
-    """The experts' backend as compose.yaml runs them (the far expert's; both are the same)."""
+def _compose_expert_env() -> dict[str, str]:
     from common.launch import compose_env, load_compose
 
     services = load_compose(Path(__file__).resolve().parents[2] / "compose.yaml")["services"]
-    return compose_env(services["far_expert"]).get("EXPERT_BACKEND", "torch")
+    return compose_env(services["far_expert"])
+
+
+def compose_backend() -> str:
+    """The experts' backend as compose.yaml runs them (the far expert's; both are the same)."""
+    return _compose_expert_env().get("EXPERT_BACKEND", "torch")
+
+
+def precision_for(backend: str) -> str:
+    """compose.yaml's EXPERT_PRECISION when ``backend`` is compose's own, else f32 (bf16 is openvino's alone)."""
+    env = _compose_expert_env()
+    return env.get("EXPERT_PRECISION", "f32") if backend == env.get("EXPERT_BACKEND", "torch") else "f32"
 
 
 def load_experts(mode: str, weights: dict[str, str] | None = None, backend: str | None = None,
                  conf: float | None = None, nms_iou: float | None = None, device: str = "cpu") -> dict[str, ExpertCore]:
     """Each expert's core of ``mode``, loaded as its service loads it (:func:`services.expert.node.load_detector`,
-    one thread): ``weights`` (default weights/<far|near>.pt) on ``backend`` (default compose.yaml's), the
-    services' default thresholds unless given."""
+    one thread): ``weights`` (default weights/<far|near>.pt) on ``backend`` (default compose.yaml's, at its
+    precision; another backend at f32), the services' default thresholds unless given."""
     cfg = ExpertConfig()
     weights = weights or {"far": "weights/far.pt", "near": "weights/near.pt"}
-    args = {"backend": backend or compose_backend(), "conf": cfg.conf if conf is None else conf,
+    backend = backend or compose_backend()
+    args = {"backend": backend, "conf": cfg.conf if conf is None else conf, "precision": precision_for(backend),
             "nms_iou": cfg.nms_iou if nms_iou is None else nms_iou, "threads": 1, "device": device}
     names = ("far", "near") if mode == "dual" else (mode,)
     return {n: ExpertCore(n, load_detector(n, SimpleNamespace(weights=weights[n], **args))) for n in names}

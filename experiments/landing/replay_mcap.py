@@ -147,8 +147,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="experts' confidence threshold 0..1 (default %(default)s, the services')")
     p.add_argument("--nms-iou", type=number("--nms-iou", float, 0.0, 1.0), default=0.5, help="NMS IoU 0..1")
     p.add_argument("--backend", choices=BACKENDS, default=replay.compose_backend(),
-                   help="the experts' inference backend (default %(default)s: compose.yaml's, which flew the "
-                        "recordings; another backend's boxes differ by up to 1e-4 px)")
+                   help="the experts' inference backend (default %(default)s: compose.yaml's, at its "
+                        "EXPERT_PRECISION, which flew the recordings; another backend runs f32, whose boxes differ "
+                        "from bf16's by up to a few tenths of a px)")
     p.add_argument("--device", choices=DEVICES, default="cpu",
                    help="where the experts run (default cpu; cuda is refused in one line on a machine without it)")
     p.add_argument("--smoothing", choices=SMOOTHINGS, default="ma5", help="fusion's smoothing (default ma5)")

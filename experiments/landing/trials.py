@@ -347,6 +347,8 @@ def run_record(a, models, compose: Path = COMPOSE) -> dict:
                          "nms_iou": env.get("EXPERT_NMS_IOU"), "sha256": _sha256(path)}
         if env.get("EXPERT_BACKEND", "torch") != "torch":  # what runs then is the exported file beside the weights
             experts[name].update(backend=env["EXPERT_BACKEND"], exported_sha256=_sha256(path.with_suffix(".onnx")))
+        if env.get("EXPERT_PRECISION", "f32") != "f32":  # absent at f32: run.json of runs before it still resume
+            experts[name]["precision"] = env["EXPERT_PRECISION"]
     return json.loads(json.dumps({"config": config, "experts": experts}))  # as run.json reads back
 
 
@@ -367,7 +369,7 @@ def check_run_record(out: Path, record: dict) -> None:
     changed = [k for k in sorted(set(old.get("config", {})) | set(record["config"]))
                if old.get("config", {}).get(k) != record["config"].get(k)]
     changed += [f"{name} {k}" for name in sorted(record["experts"])
-                for k in ("weights", "sha256", "conf", "nms_iou", "backend", "exported_sha256")
+                for k in ("weights", "sha256", "conf", "nms_iou", "backend", "exported_sha256", "precision")
                 if old.get("experts", {}).get(name, {}).get(k) != record["experts"][name].get(k)]
     if changed:
         raise SystemExit(f"--resume: {out} was flown with other settings ({', '.join(changed)} changed; see "

@@ -239,15 +239,21 @@ def test_bench_latency_pins_the_experts_as_asked(pin):
     assert near == ([last] if pin == "shared" else others)
 
 
-def test_the_onnxruntime_backend_answers_the_same_boxes_without_loading_torch(router, client, link, scene_frame,
-                                                                              tmp_path):
-    """The same frame through a second near expert, ``--backend onnxruntime``, in its own namespace: the
-    boxes equal the torch service's (the parity bound, 1e-3 px), and the process never maps torch."""
+# backend, precision, the largest box difference from torch's (px), a library only that runtime maps
+EXPORTED = [("onnxruntime", "f32", 1e-3, "onnxruntime"), ("openvino", "bf16", 1.0, "libopenvino")]
+
+
+@pytest.mark.parametrize("backend,precision,max_px,library", EXPORTED)
+def test_an_exported_backend_answers_torchs_boxes_without_loading_torch(router, client, link, scene_frame, tmp_path,
+                                                                        backend, precision, max_px, library):
+    """The same frame through a second near expert, ``--backend B``, in its own namespace: the boxes equal
+    the torch service's (f32: the parity bound, 1e-3 px; bf16: the same boxes within a px), and the process
+    never maps torch."""
     img, _ = scene_frame
-    ns = "test/exp-ort"
-    log_path = tmp_path / "near_expert_ort.log"
-    proc = spawn(["-m", "services.near_expert", "--connect", router, "--namespace", ns, "--backend", "onnxruntime"],
-                 log_path)
+    ns = f"test/exp-{backend}"
+    log_path = tmp_path / f"near_expert_{backend}.log"
+    proc = spawn(["-m", "services.near_expert", "--connect", router, "--namespace", ns, "--backend", backend,
+                  "--precision", precision], log_path)
     try:
         keys = Keys(ns)
         deadline = time.monotonic() + READY_S
@@ -255,14 +261,15 @@ def test_the_onnxruntime_backend_answers_the_same_boxes_without_loading_torch(ro
             assert proc.poll() is None, f"exited with {proc.returncode}:\n{log_path.read_text()[-3000:]}"
             assert time.monotonic() < deadline, f"not alive after {READY_S} s:\n{log_path.read_text()[-3000:]}"
             time.sleep(0.2)
-        ort = Link(client, proc, log_path, keys)
-        got = ort.answer(frame(img, seq=31, trial="ort"), seq=31)
-        ort.close()
-        want = link.answer(frame(img, seq=31, trial="ort"), seq=31)
+        exported = Link(client, proc, log_path, keys)
+        got = exported.answer(frame(img, seq=31, trial=backend), seq=31)
+        exported.close()
+        want = link.answer(frame(img, seq=31, trial=backend), seq=31)
         assert len(got.boxes) == len(want.boxes) > 0
-        assert np.abs(np.asarray(got.boxes) - np.asarray(want.boxes)).max() <= 1e-3
+        assert np.abs(np.asarray(got.boxes)[:, :4] - np.asarray(want.boxes)[:, :4]).max() <= max_px
         maps = open(f"/proc/{proc.pid}/maps").read()
-        assert "libtorch" not in maps, "the onnxruntime expert loaded torch"
-        assert "onnxruntime" in maps
+        assert "libtorch" not in maps, f"the {backend} expert loaded torch"
+        assert library in maps
+        assert f"backend {backend} " in log_path.read_text()  # the ready line says what runs, at which precision
     finally:
         stop_process(proc)

@@ -225,7 +225,8 @@ def test_bad_option_values_exit_2_naming_the_option(args, option, tmp_path, tag)
     assert not tagged_pids(tag), f"{args}: processes left running after a refused option"
 
 
-def _compose_with(tmp_path: Path, far_weights: bytes, conf: str = "0.5", far_backend: str = "onnxruntime") -> Path:
+def _compose_with(tmp_path: Path, far_weights: bytes, conf: str = "0.5", far_backend: str = "openvino",
+                  far_precision: str = "bf16") -> Path:
     """A copy of compose.yaml whose far expert reads its own weights file (and threshold)."""
     text = (ROOT / "compose.yaml").read_text()
     assert "EXPERT_WEIGHTS: weights/far.pt" in text and 'EXPERT_CONF: "0.5"' in text
@@ -235,8 +236,10 @@ def _compose_with(tmp_path: Path, far_weights: bytes, conf: str = "0.5", far_bac
     (tmp_path / "weights" / "near.pt").write_bytes(b"near")
     text = text.replace("EXPERT_WEIGHTS: weights/far.pt", "EXPERT_WEIGHTS: w/far.pt")
     path = tmp_path / "compose.yaml"
-    assert "EXPERT_BACKEND: onnxruntime" in text
-    text = text.replace("EXPERT_BACKEND: onnxruntime", f"EXPERT_BACKEND: {far_backend}", 1)  # the far expert's
+    assert "EXPERT_BACKEND: openvino" in text
+    text = text.replace("EXPERT_BACKEND: openvino", f"EXPERT_BACKEND: {far_backend}", 1)  # the far expert's
+    assert "EXPERT_PRECISION: bf16" in text
+    text = text.replace("EXPERT_PRECISION: bf16", f"EXPERT_PRECISION: {far_precision}", 1)
     path.write_text(text.replace('EXPERT_CONF: "0.5"', f'EXPERT_CONF: "{conf}"', 1))
     return path
 
@@ -263,6 +266,7 @@ def test_resume_refuses_a_run_flown_with_other_weights_or_settings(tmp_path):
         "far_expert sha256": run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v2")),
         "far_expert conf": run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v1", conf="0.3")),
         "far_expert backend": run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v1", far_backend="torch")),
+        "far_expert precision": run_record(a, a.models_cfg, _compose_with(tmp_path, b"far v1", far_precision="f32")),
     }
     refused["z0"] = other
     for what, record in refused.items():
