@@ -184,13 +184,18 @@ def merge(reports: list[dict]) -> dict:
     return out
 
 
-def expert_env(pin: str | None, policy: str | None) -> dict:
+def expert_env(pin: str | None, policy: str | None, backend: str | None = None) -> dict:
     """Per-expert environment: ``pin`` "split" puts the far expert (the loop's
     long pole) alone on the last CPU and the near one on the others; "shared"
     puts both on the last CPU, leaving the others to the router, sim, fusion
     and controller (the transport path); ``policy`` is their scheduling policy
-    (``--policy`` of the experts)."""
+    (``--policy`` of the experts); ``backend`` ``NAME[:PRECISION]`` what runs
+    their networks (f32 unless a precision is given)."""
     env = {e: {} for e in ("far_expert", "near_expert")}
+    if backend:
+        name, _, precision = backend.partition(":")
+        for e in env.values():
+            e.update(EXPERT_BACKEND=name, EXPERT_PRECISION=precision or "f32")
     if pin:
         cpus = sorted(os.sched_getaffinity(0))
         far = cpus[-1:]
@@ -203,14 +208,28 @@ def expert_env(pin: str | None, policy: str | None) -> dict:
     return env
 
 
+def expert_backend(text: str) -> str:
+    """``--expert-backend``'s value, checked: a backend and, after a colon, a precision it runs (argparse type)."""
+    from detector.backends import check_precision
+
+    name, _, precision = text.partition(":")
+    try:
+        check_precision(name, precision or "f32")
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--expert-backend: {e}") from None
+    return text
+
+
 def main(a) -> int:
     model = ModelConfig("dual")
     variants = ("plain", "recorded") if a.record else ("plain",)
     reports, results = {v: [] for v in variants}, []
+    print(f"experts: {a.expert_backend or 'compose.yaml backend and precision'}, schedule {a.schedule}, "
+          f"pinned {a.pin_experts or 'no'}, policy {a.expert_policy or 'compose.yaml'}")
     # In real time a frame an expert skipped never comes: decide after ~one frame period.
     env = {"FUSION_DEADLINE_S": f"{DEADLINE_PERIODS / a.camera_hz:.4f}", "FUSION_SCHEDULE": a.schedule}
     with LandingRunner(model, namespace="bench/latency", extra_env=env,
-                       service_env=expert_env(a.pin_experts, a.expert_policy)) as runner:
+                       service_env=expert_env(a.pin_experts, a.expert_policy, a.expert_backend)) as runner:
         for req in requests(a):
             for variant in variants:  # each start flown once per variant, one after the other
                 if variant == "recorded":  # a trial id of its own: the experts skip seqs not newer than a trial's last
@@ -284,6 +303,9 @@ def parse_args(argv=None):
                         "on the others; shared: both experts on the last CPU, the others left to the transport path")
     p.add_argument("--expert-policy", choices=("other", "batch", "idle"), default=None,
                    help="the experts' Linux scheduling policy (default: compose.yaml's EXPERT_POLICY)")
+    p.add_argument("--expert-backend", type=expert_backend, default=None, metavar="NAME[:PRECISION]",
+                   help="what runs the experts' networks, e.g. onnxruntime or openvino:bf16 (default: compose.yaml's "
+                        "EXPERT_BACKEND and EXPERT_PRECISION; f32 unless a precision is given)")
     p.add_argument("--probe-frames", action="store_true",
                    help="also receive every frame here and report its transport to this process (adds load)")
     p.add_argument("--paper-starts", type=positive_int("--paper-starts"), default=None, metavar="K",

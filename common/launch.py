@@ -199,6 +199,10 @@ class Stack:
         """True when nothing runs and nothing will be restarted."""
         return self._supervisor.finished()
 
+    def down(self) -> list[str]:
+        """The processes that exited and will not be restarted (their policy, or too many restarts)."""
+        return self._supervisor.down()
+
     def kill(self, name: str, hold_s: float = 0.0) -> None:
         """SIGKILL a process, as a crash would; its restart policy then applies,
         no sooner than ``hold_s`` from now (a longer outage, for fault tests)."""

@@ -46,3 +46,17 @@ def stop_on_signals(signals=STOP_SIGNALS) -> threading.Event:
 
     threading.Thread(target=watch, name="stop-signals", daemon=True).start()
     return stop
+
+
+def interrupt_on_signals(signals=STOP_SIGNALS) -> None:
+    """Make each of ``signals`` raise KeyboardInterrupt in the main thread, as SIGINT does by default, for a
+    command that stops by unwinding (its stacks stop in their ``with`` blocks and atexit). Python leaves
+    SIGINT ignored when the process starts with it ignored, as a job started with ``&`` by a non-interactive
+    shell does: ``kill -INT`` would then do nothing, and SIGTERM would end it without any unwinding. Call
+    from the main thread."""
+    for s in signals:
+        signal.signal(s, _interrupt)
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)

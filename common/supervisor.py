@@ -506,6 +506,11 @@ class Supervisor:
         with self._lock:
             return all(p.state in ("exited", "stopped") for p in self._procs.values())
 
+    def down(self) -> list[str]:
+        """The processes left down for good: exited, and their restart policy starts them no more."""
+        with self._lock:
+            return [name for name, p in self._procs.items() if p.state == "exited"]
+
     def kill(self, name: str, hold_s: float = 0.0) -> None:
         """SIGKILL a process, as a crash would; its restart policy then applies,
         no sooner than ``hold_s`` from now."""

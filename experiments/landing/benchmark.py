@@ -247,8 +247,11 @@ def main(a) -> dict:
 
 
 if __name__ == "__main__":
+    from common.signals import interrupt_on_signals
+
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    interrupt_on_signals()  # also when started with & (SIGINT ignored) and for SIGTERM: the stacks stop
     try:
         main(parse_args(sys.argv[1:]))
     except KeyboardInterrupt:
-        raise SystemExit("interrupted: pass --resume to continue") from None
+        raise SystemExit("interrupted: pass --resume to continue (finished trials are kept)") from None

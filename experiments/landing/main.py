@@ -32,5 +32,11 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    from common.signals import interrupt_on_signals
+
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    main(sys.argv[1:])
+    interrupt_on_signals()  # also when started with & (SIGINT ignored) and for SIGTERM: the stacks stop
+    try:
+        main(sys.argv[1:])
+    except KeyboardInterrupt:
+        raise SystemExit("interrupted: pass --resume to continue (finished trials are kept)") from None

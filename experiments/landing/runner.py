@@ -33,6 +33,7 @@ MODELS = MODES  # fusion's modes are the models a trial compares
 TERMINAL = ("touchdown", "crash", "timeout", "abort", "decoy_landing")
 SETTLE_S = 2.0  # after the terminal Event, how long the last frame's state and command may still take, s
 RECORD_LINGER_S = 0.5  # after a recorded trial's end, so that its last messages reach the recorder too, s
+DOWN_CHECK_S = 1.0  # how often a trial in flight checks that none of its stack's services is down for good, s
 SERVICES = {"dual": ["sim", "far_expert", "near_expert", "fusion", "controller"],
             "near": ["sim", "near_expert", "fusion", "controller"],
             "far": ["sim", "far_expert", "fusion", "controller"]}
@@ -349,7 +350,7 @@ class LandingRunner:
             reply = self.reset(req)
             if not reply.ok:
                 raise ValueError(reply.error)
-            finished = rec.done.wait(wall_timeout_s)
+            finished = self._wait_done(rec, req.trial, t0 + wall_timeout_s)
             settle_until = time.monotonic() + SETTLE_S
             while finished and not rec.settled() and time.monotonic() < settle_until:
                 time.sleep(0.01)
@@ -386,6 +387,18 @@ class LandingRunner:
             if not res.sim_time_s:
                 res.sim_time_s = round(end.t, 2)
         return res
+
+    def _wait_done(self, rec: "_Recorder", trial: str, deadline: float) -> bool:
+        """Wait for the trial's end (True) or the deadline (False); a service of this stack left down for good
+        raises: its trial would end by timeout and be recorded as a failure of the model, not of the harness."""
+        while not rec.done.wait(DOWN_CHECK_S):
+            down = self.stack.down()
+            if down:
+                raise RuntimeError(f"trial {trial}: {', '.join(down)} exited and will not be restarted (see the "
+                                   "services' log); the trial is not recorded")
+            if time.monotonic() >= deadline:
+                return False
+        return True
 
     def _recorder(self, req: ResetRequest, out: Path):
         from services.recorder.process import RecorderProcess

@@ -25,7 +25,7 @@ import pytest
 
 from experiments.analysis import robustness, stats
 from tests.conftest import ROOT
-from tests.live.test_trials import _tail, harness_env, kill_tagged, lines
+from tests.live.test_trials import _tail, harness_env, kill_tagged, lines, tagged_pids
 
 QUICK = ROOT / "experiments" / "suites" / "quick.yaml"
 SCENARIOS = ("nominal", "wind8", "drop20", "twin")
@@ -128,6 +128,42 @@ def test_resume_after_kill_gives_the_uninterrupted_numbers(whole, tmp_path, tag)
     assert got == want, "resumed numbers differ from the uninterrupted run's"
     assert len(json.loads((out / "run.json").read_text())["sessions"]) == 3  # the copied one, killed, resumed
     assert len(lines(out / "scenarios" / "twin" / "trials.jsonl")) == 1
+
+
+def _ignore_sigint() -> None:  # what a non-interactive shell does to a job started with &
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_whole_run_even_when_started_in_the_background(tmp_path, tag, sig):
+    """A benchmark started with & (SIGINT ignored), two vehicles flying: SIGINT or SIGTERM to its process alone
+    stops it, every stack with it, saying how to go on; no trial in flight is recorded."""
+    out, log = tmp_path / "run", tmp_path / "run.log"
+    with open(log, "ab") as f:
+        proc = subprocess.Popen([sys.executable, "-m", "experiments.benchmark", "--suite", str(QUICK),
+                                 "--out", str(out), "--trials", "2", "--parallel", "2"], cwd=ROOT, env=harness_env(tag),
+                                stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT, preexec_fn=_ignore_sigint)
+    try:
+        services_log = out / "scenarios" / "nominal" / "services.log"
+        deadline = time.monotonic() + 300.0
+        while "t001: start" not in (services_log.read_text(errors="replace") if services_log.exists() else ""):
+            assert proc.poll() is None, f"benchmark exited {proc.returncode} before flying:\n{_tail(log)}"
+            assert time.monotonic() < deadline, f"the vehicles did not start:\n{_tail(log)}"
+            time.sleep(0.2)
+        proc.send_signal(sig)
+        rc = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    text = log.read_text(errors="replace")
+    assert rc != 0 and "interrupted: pass --resume to continue" in text, _tail(log)
+    gone_by = time.monotonic() + 15.0
+    while (left := tagged_pids(tag)) and time.monotonic() < gone_by:
+        time.sleep(0.2)
+    assert not left, f"processes left running after the benchmark stopped: {left}"
+    assert len(lines(out / "scenarios" / "nominal" / "trials.jsonl")) < 2  # not flown on to the end
+    assert not (out / "scenarios" / "wind8").exists(), "the run went on to the next scenario"
 
 
 def test_a_changed_suite_or_plan_is_refused_on_resume(whole, tmp_path, tag):

@@ -239,6 +239,16 @@ def test_bench_latency_pins_the_experts_as_asked(pin):
     assert near == ([last] if pin == "shared" else others)
 
 
+def test_bench_latency_sets_the_experts_backend_as_asked():
+    from bench.latency import expert_env
+
+    assert expert_env(None, None, "openvino:bf16")["far_expert"] == {"EXPERT_BACKEND": "openvino",
+                                                                      "EXPERT_PRECISION": "bf16"}
+    assert expert_env(None, None, "onnxruntime")["near_expert"] == {"EXPERT_BACKEND": "onnxruntime",
+                                                                     "EXPERT_PRECISION": "f32"}
+    assert expert_env(None, None) == {"far_expert": {}, "near_expert": {}}  # compose.yaml's
+
+
 # backend, precision, the largest box difference from torch's (px), a library only that runtime maps
 EXPORTED = [("onnxruntime", "f32", 1e-3, "onnxruntime"), ("openvino", "bf16", 1.0, "libopenvino")]
 

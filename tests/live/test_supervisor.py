@@ -222,8 +222,10 @@ def test_restart_policies(tmp_path, fast, caplog):
         runs = {n: sum(1 for name, _ in lines.lines if name == n) for n in ("fails", "once", "clean")}
         assert runs == {"fails": 3, "once": 1, "clean": 1}
         assert "fails exited with code 3; restart policy 'on-failure': leaving it down" in caplog.text
+        assert sorted(sup.down()) == ["clean", "fails", "once"]  # each left down for good
     finally:
         sup.stop()
+    assert sup.down() == []  # stopped by hand: not "down"
 
 
 def test_always_restarts_up_to_the_cap_per_window(tmp_path, fast, monkeypatch, caplog):
@@ -235,6 +237,7 @@ def test_always_restarts_up_to_the_cap_per_window(tmp_path, fast, monkeypatch, c
         run_until(sup, sup.finished)
         assert len(lines.lines) == 4  # the first run and three restarts
         assert "restarted 3 times in 60 s already, leaving it down" in caplog.text
+        assert sup.down() == ["loop"]
     finally:
         sup.stop()
 

@@ -7,6 +7,10 @@ a race: two runs of the same trial could record different end points).
 """
 from __future__ import annotations
 
+import time
+
+import pytest
+
 from common.messages import Event, VehicleState
 from experiments.landing.runner import _Recorder
 
@@ -128,3 +132,22 @@ def test_the_recorder_sums_each_experts_cpu_time_and_skipped_frames():
     rec.on_detections(Detections(seq=1, trial="t", expert="near", skipped=True))
     rec.on_detections(Detections(seq=1, trial="u", expert="near", cpu_ms=99.0))  # another trial's
     assert rec.cpu_ms == {"far": 82.5, "near": 0.0} and rec.skipped == {"far": 0, "near": 1}
+
+
+def test_a_trial_whose_service_is_left_down_raises_instead_of_timing_out(monkeypatch):
+    """A service down for good mid-trial (its restarts used up, or its exit not one to restart) ends the wait
+    at once with an error naming it: the trial would otherwise end by timeout and be recorded as the model's."""
+    from types import SimpleNamespace
+
+    from experiments.landing import runner
+
+    monkeypatch.setattr(runner, "DOWN_CHECK_S", 0.01)
+    down: list[str] = []
+    fake = SimpleNamespace(stack=SimpleNamespace(down=lambda: list(down)))
+    rec = _Recorder("t")
+    assert runner.LandingRunner._wait_done(fake, rec, "t", time.monotonic() + 0.05) is False  # the deadline
+    down.append("sim")
+    with pytest.raises(RuntimeError, match="trial t: sim exited and will not be restarted"):
+        runner.LandingRunner._wait_done(fake, rec, "t", time.monotonic() + 60.0)
+    rec.done.set()
+    assert runner.LandingRunner._wait_done(fake, rec, "t", time.monotonic() + 60.0) is True
