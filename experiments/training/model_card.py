@@ -121,7 +121,7 @@ def exported_lines(path: Path) -> list[str]:
     except WeightsError as e:
         state = f"STALE, the experts refuse it and run torch: {e}"
     return [f"- `{onnx_path.name}` ({onnx_path.stat().st_size / 1e6:.1f} MB, ONNX opset "
-            f"{proto.opset_import[0].version}, for `EXPERT_BACKEND=onnxruntime`): {state}"]
+            f"{proto.opset_import[0].version}, for `EXPERT_BACKEND=openvino` or `onnxruntime`): {state}"]
 
 
 def _epochs(n) -> str:
