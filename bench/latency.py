@@ -21,7 +21,9 @@ landings, p50/p95/p99 of:
 and the frames each expert never processed. All stamps are this machine's
 wall clock. After the landings it measures the link's floor in the same run:
 bench.transport's raw frame through a router of its own with nothing else
-loading it, at the camera's rate (``--floor-frames``, 0 to leave it out). The
+loading it, at the camera's rate (``--floor-frames``, default 1000: its p99 is then
+the tenth-largest sample, not the second of 200, which moved by 2x between runs; 0
+to leave it out). The
 last line is ``transport_p99_ms=<n> floor_p99_ms=<n> e2e_p95_ms=<n>``. With
 ``--record DIR`` every landing is flown twice, without and then with
 services.recorder recording it, each variant reported on its own, and the
@@ -51,6 +53,7 @@ from services.fusion.core import SCHEDULES
 log = logging.getLogger("bench.latency")
 
 DEADLINE_PERIODS = 0.8  # fusion decides a frame this many camera periods after its first detections
+FLOOR_FRAMES = 1000  # the floor's p99 is its 10th-largest sample (of 200 it was the 2nd, and moved by 2x)
 
 
 class Probe:
@@ -296,8 +299,8 @@ def parse_args(argv=None):
     p.add_argument("--camera-hz", type=positive_float("--camera-hz"), default=10.0, help="camera rate, Hz")
     p.add_argument("--schedule", choices=SCHEDULES, default="both",
                    help="fusion's expert schedule: both (every expert on every frame) or gated")
-    p.add_argument("--floor-frames", type=non_negative_int("--floor-frames"), default=200,
-                   help="frames of the link-floor measurement after the landings (0: none)")
+    p.add_argument("--floor-frames", type=non_negative_int("--floor-frames"), default=FLOOR_FRAMES,
+                   help=f"frames of the link-floor measurement after the landings (default {FLOOR_FRAMES}; 0: none)")
     p.add_argument("--pin-experts", nargs="?", const="split", choices=("split", "shared"), default=None,
                    help="split (the default when given): the far expert alone on the last CPU, the near expert "
                         "on the others; shared: both experts on the last CPU, the others left to the transport path")
