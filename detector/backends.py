@@ -91,17 +91,21 @@ class OpenVinoNet:
             self.compiled = core.compile_model(model, "CPU", {
                 "INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
                 "INFERENCE_PRECISION_HINT": precision, "ENABLE_CPU_PINNING": False})
+            self.metadata = _rt_metadata(model)
+            self.input_shape = tuple(d.get_length() if d.is_static else -1 for d in model.inputs[0].get_partial_shape())
+            self.output_names = [o.get_any_name() for o in model.outputs]
+            self._outputs = [self.compiled.output(n) for n in self.output_names]
         except Exception as exc:  # noqa: BLE001 - OpenVINO raises RuntimeError subclasses of its own for bad bytes
             raise ExportedFileError(f"{path}: not a readable ONNX file ({one_line(exc)})") from None
         self.precision = self.compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what runs
-        self.metadata = _rt_metadata(model)
-        self.input_shape = tuple(int(d) for d in model.inputs[0].get_shape())
-        self.output_names = [o.get_any_name() for o in model.outputs]
-        self._outputs = [self.compiled.output(n) for n in self.output_names]
         self.request = self.compiled.create_infer_request()
-        del model
-        self(np.zeros(self.input_shape, np.float32))  # the plugin's buffers are allocated on the first inference
-        release_freed_heap()  # compiling leaves ~25 MB of freed heap resident (far, bf16): an expert holds less
+        del model  # the compiled network holds what it needs
+
+    def warm_up(self) -> None:
+        """One inference on zeros (the plugin allocates its buffers on the first), then the heap compiling and
+        that first call freed goes back to the OS: ~25 MB less resident for the far expert at bf16."""
+        self(np.zeros(self.input_shape, np.float32))
+        release_freed_heap()
 
     def __call__(self, x: np.ndarray) -> list[np.ndarray]:
         # Shared, not copied: the frame's tensor is read in place, and the outputs are decoded before the next call.
@@ -174,6 +178,8 @@ class ExportedExpert:
         self.precision = getattr(self.net, "precision", "f32")
         self.info: ExportInfo = check_metadata(path, self.net.metadata, weights)
         _check_graph(path, self.info, self.net)
+        if backend == "openvino":
+            self.net.warm_up()  # only once the file is known to be the expert's (its input shape checked)
         self.input_size = self.info.input_size
         self.conf_threshold, self.nms_iou = float(conf_threshold), float(nms_iou)
         self.meta = {"exported": self.path, "weights": str(weights), "quantization": self.info.quantization,
