@@ -265,3 +265,18 @@ def test_the_model_card_says_whether_each_exported_file_is_current(tiny_weights)
     (line,) = exported_lines(tiny_weights)
     assert "STALE" in line and "exported from another weights file" in line
     assert exported_lines(tiny_weights.with_name("none.pt")) == []
+
+
+@pytest.mark.parametrize("backend", EXPORTED_BACKENDS)
+def test_a_file_of_the_right_weights_but_another_input_shape_is_refused(tmp_path, backend):
+    """The shipped near.onnx with a free batch dimension (its metadata still that of near.pt): the graph is
+    not what the metadata says, refused in one line before any frame runs."""
+    import onnx
+
+    proto = onnx.load(str(SHIPPED_NEAR))
+    proto.graph.input[0].type.tensor_type.shape.dim[0].dim_param = "batch"
+    path = tmp_path / "near.onnx"
+    onnx.save(proto, str(path))
+    with pytest.raises(ExportedFileError, match="input shape") as e:
+        ExportedExpert(path, ROOT / "weights" / "near.pt", backend=backend)
+    assert "\n" not in str(e.value) and str(e.value).startswith(f"{path}: ")
