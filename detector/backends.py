@@ -51,6 +51,8 @@ DEVICES = ("cpu", "cuda")  # where the network runs (detector.expert.check_devic
 class OnnxRuntimeNet:
     """The exported network in an ONNX Runtime session: ``net(x)`` -> the head levels, numpy float32."""
 
+    precision = "f32"  # ONNX Runtime's CPU kernels here: no bf16
+
     def __init__(self, path, threads: int = 1, device: str = "cpu"):
         import onnxruntime as ort
 
@@ -175,7 +177,7 @@ class ExportedExpert:
                             self.net.precision)
         else:
             self.net = OnnxRuntimeNet(path, threads, device)
-        self.precision = getattr(self.net, "precision", "f32")
+        self.precision = self.net.precision
         self.info: ExportInfo = check_metadata(path, self.net.metadata, weights)
         _check_graph(path, self.info, self.net)
         if backend == "openvino":
