@@ -194,6 +194,14 @@ def test_kill_9_leaves_every_flushed_chunk_readable(router, client, tmp_path):
     assert all(s is not None for rows in topics.values() for s, _, _ in rows)  # each chunk names its schemas
 
 
+def wait_recorded(path: Path, topic: str, n: int, within_s: float) -> None:
+    """Until the recorder's file (flushed every --flush-s) holds ``n`` messages on ``topic``."""
+    deadline = time.monotonic() + within_s
+    while len(by_topic(path).get(topic, [])) < n:
+        assert time.monotonic() < deadline, f"{topic}: not {n} messages on disk after {within_s} s"
+        time.sleep(0.1)
+
+
 def router_process(port: int, log: Path):
     proc = spawn(["-m", "common.router", "--listen", f"tcp/127.0.0.1:{port}"], log)
     wait_for_tcp(port, proc, ROUTER_READY_S, log)
@@ -209,6 +217,9 @@ def test_router_restart_the_recorder_reconnects_and_records_what_follows(tmp_pat
         proc, log = start_recorder(endpoint, keys.ns, out)
         with open_session(make_config("client", [endpoint]), max_wait_s=10) as s:
             before = publish(s, keys, range(0, 3))
+        # A put returns once the message has left the publisher, not once the router has passed it on:
+        # under load the router could be stopped with frames still in it (seen in CI, [0, 3, 4, 5]).
+        wait_recorded(out, keys.frame, len(before[keys.frame]), within_s=20.0)
         stop_process(router)
         time.sleep(1.0)
         router = router_process(port, tmp_path / "router2.log")
