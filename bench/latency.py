@@ -13,10 +13,14 @@ landings, p50/p95/p99 of:
 
 - frame transport: publish (Frame.stamp_ns) to receipt by each expert's
   subscriber, through the router (pooled, and per expert);
-- each expert's inference (Detections.inference_ms, resize + network + NMS);
+- each expert's inference (Detections.inference_ms, resize + network + NMS) on
+  the frames it ran its network (not those fusion's schedule let it skip; until
+  session 28 these rows counted a skipped frame as 0 ms);
 - fusion: the later expert's Detections published -> Target published;
 - controller: Target published -> VelocityCommand published;
 - end to end: Frame published -> VelocityCommand of that frame received here;
+  also split by the frames on which one expert ran and those on which both did
+  (the schedule's probes and hand-over band, where they compete for the CPUs);
 
 and the frames each expert never processed. All stamps are this machine's
 wall clock. After the landings it measures the link's floor in the same run:
@@ -72,6 +76,7 @@ class Probe:
         self.frames, self.frame_stamp, self.cmd_recv = set(), {}, {}
         self.det_pub = defaultdict(dict)  # expert -> seq -> stamp
         self.infer_ms, self.transport_ms = defaultdict(list), defaultdict(list)  # by expert (or "probe")
+        self.ran = defaultdict(set)  # seq -> the experts that ran their network on it (not skipped by the schedule)
         self.target_pub, self.cmd_pub = {}, {}
         self.unseen = 0  # Targets fusion marked unseen (an expert never answered their frame, no box chosen)
         k, s = runner.keys, runner.session
@@ -106,7 +111,9 @@ class Probe:
         if d:
             with self.lock:
                 self.det_pub[d.expert][d.seq] = d.stamp_ns
-                self.infer_ms[d.expert].append(d.inference_ms)
+                if not d.skipped:  # a skipped frame's 0 ms is no inference time
+                    self.infer_ms[d.expert].append(d.inference_ms)
+                    self.ran[d.seq].add(d.expert)
                 if d.frame_stamp_ns and d.received_ns:
                     self.frame_stamp[d.seq] = d.frame_stamp_ns
                     self.transport_ms[d.expert].append((d.received_ns - d.frame_stamp_ns) / 1e6)
@@ -130,10 +137,11 @@ class Probe:
             fusion = [(self.target_pub[s] - max(d[s] for d in self.det_pub.values() if s in d)) / 1e6
                       for s in self.target_pub if any(s in d for d in self.det_pub.values())]
             ctrl = [(self.cmd_pub[s] - self.target_pub[s]) / 1e6 for s in self.cmd_pub if s in self.target_pub]
-            e2e = [(self.cmd_recv[s] - self.frame_stamp[s]) / 1e6 for s in self.cmd_recv if s in self.frame_stamp]
+            e2e = {s: (self.cmd_recv[s] - self.frame_stamp[s]) / 1e6 for s in self.cmd_recv if s in self.frame_stamp}
             rows = {"frame transport": [v for e in EXPERTS for v in self.transport_ms[e]]}
             rows.update({f"transport to {name}": v for name, v in sorted(self.transport_ms.items())})
-            rows.update({"fusion": fusion, "controller": ctrl, "end to end": e2e})
+            rows.update({"fusion": fusion, "controller": ctrl, "end to end": list(e2e.values())})
+            rows.update(split_by_ran(e2e, self.ran))
             rows.update({f"{e} inference": self.infer_ms[e] for e in EXPERTS})
             dropped = {e: len(self.frames) - len(self.det_pub[e]) for e in EXPERTS}
             gaps = {e: _max_gap(sorted(self.det_pub[e])) for e in EXPERTS}
@@ -143,6 +151,18 @@ class Probe:
     def close(self) -> None:
         for sub in self.subs:
             sub.undeclare()
+
+
+def split_by_ran(e2e: dict[int, float], ran: dict[int, set]) -> dict[str, list[float]]:
+    """The end to end of the frames on which one expert ran its network, and of those on which both did (the
+    schedule's probes and hand-over band: both compete for the CPUs). A frame no expert's answer says ran is in
+    neither."""
+    rows: dict[str, list[float]] = {"e2e, one expert": [], "e2e, both experts": []}
+    for seq, ms in e2e.items():
+        n = len(ran.get(seq, ()))
+        if n:
+            rows["e2e, one expert" if n == 1 else "e2e, both experts"].append(ms)
+    return rows
 
 
 def _pcts(v) -> dict:

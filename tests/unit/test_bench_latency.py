@@ -2,7 +2,7 @@
 benchmark's, run by hand: README)."""
 from __future__ import annotations
 
-from bench.latency import _max_gap, merge, print_report
+from bench.latency import _max_gap, merge, print_report, split_by_ran
 
 
 def _report(frames: int, unseen: int, far_seqs: list[int]) -> dict:
@@ -20,3 +20,8 @@ def test_merge_pools_the_landings_and_counts_unseen_targets(capsys):
     out = capsys.readouterr().out
     assert "far expert: 8 of 16 frames not processed, at most 1 in a row" in out
     assert "fusion: 3 of 16 Targets unseen (no box, and an expert never answered" in out
+
+
+def test_end_to_end_is_split_by_how_many_experts_ran_the_frame():
+    rows = split_by_ran({1: 20.0, 2: 45.0, 3: 30.0, 4: 99.0}, {1: {"far"}, 2: {"far", "near"}, 3: {"near"}})
+    assert rows == {"e2e, one expert": [20.0, 30.0], "e2e, both experts": [45.0]}  # seq 4: nobody said it ran
