@@ -14,8 +14,7 @@ landings, p50/p95/p99 of:
 - frame transport: publish (Frame.stamp_ns) to receipt by each expert's
   subscriber, through the router (pooled, and per expert);
 - each expert's inference (Detections.inference_ms, resize + network + NMS) on
-  the frames it ran its network (not those fusion's schedule let it skip; until
-  session 28 these rows counted a skipped frame as 0 ms);
+  the frames it ran its network (not those fusion's schedule let it skip);
 - fusion: the later expert's Detections published -> Target published;
 - controller: Target published -> VelocityCommand published;
 - end to end: Frame published -> VelocityCommand of that frame received here;
@@ -154,9 +153,8 @@ class Probe:
 
 
 def split_by_ran(e2e: dict[int, float], ran: dict[int, set]) -> dict[str, list[float]]:
-    """The end to end of the frames on which one expert ran its network, and of those on which both did (the
-    schedule's probes and hand-over band: both compete for the CPUs). A frame no expert's answer says ran is in
-    neither."""
+    """``e2e`` (seq -> ms) in two rows: the frames on which one expert ran its network, and those on which both
+    did. A frame no expert's answer says ran is in neither."""
     rows: dict[str, list[float]] = {"e2e, one expert": [], "e2e, both experts": []}
     for seq, ms in e2e.items():
         n = len(ran.get(seq, ()))
