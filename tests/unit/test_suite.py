@@ -189,7 +189,7 @@ def test_the_pad_prior_is_the_pad_plus_an_error_drawn_per_trial():
     assert pad_prior(parse_args([]), plain[0]) is None
 
 
-@pytest.mark.parametrize("name", ["standard", "quick", "gating", "schedule"])
+@pytest.mark.parametrize("name", ["standard", "quick", "gating", "schedule", "schedule_both"])
 def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(name):
     from pathlib import Path
 
@@ -210,3 +210,10 @@ def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(n
             mine = {k: v for k, v in sc.settings.items() if k != "schedule"}
             assert sc.settings["schedule"] == "gated" and sc.seed == gating.scenarios[sc_name].seed
             assert mine == gating.scenarios[sc_name].settings and sc.trials == gating.scenarios[sc_name].trials
+    if name == "schedule_both":  # the schedule suite's trials and order, only the schedule differs
+        gated = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "schedule.yaml")
+        assert list(suite.scenarios) == list(gated.scenarios) and suite.models() == gated.models()
+        for sc_name, sc in suite.scenarios.items():
+            other = gated.scenarios[sc_name]
+            assert sc.settings["schedule"] == "both" and sc.seed == other.seed and sc.trials == other.trials
+            assert {**sc.settings, "schedule": "gated"} == other.settings
