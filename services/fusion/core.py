@@ -109,7 +109,8 @@ class FusionConfig:
     uncertainty: UncertaintyParams = nested(UncertaintyParams, "uncertainty")
     # Compute-aware scheduling: which experts run on the next frame.
     schedule: str = param("both", "both: every expert on every frame (the paper); gated: publish {ns}/fusion/schedule "
-                                  "asking only for the expert in use while the pad is deep inside its regime",
+                                  "asking for one expert alone while the chosen box's size puts the pad deep inside "
+                                  "that expert's regime",
                           choices=SCHEDULES)
     # The defaults follow the experts' test bands (weights/MODEL_CARD.md): both find the pad at 30-60 m (mAP50
     # >= 0.98); above 60 m the near expert's falls to 0.41, below 30 m the far one's to 0.11. The pad's side is
