@@ -21,7 +21,9 @@ landings, p50/p95/p99 of:
   also split by the frames on which one expert ran and those on which both did
   (the schedule's probes and hand-over band, where they compete for the CPUs);
 
-and the frames each expert never processed. All stamps are this machine's
+and the frames each expert never processed; an expert whose median inference
+is longer than the camera's period is named (that host cannot keep up at this
+rate, whatever the schedule). All stamps are this machine's
 wall clock. After the landings it measures the link's floor in the same run:
 bench.transport's raw frame through a router of its own with nothing else
 loading it, at the camera's rate (``--floor-frames``, default 1000: its p99 is then
@@ -272,6 +274,8 @@ def main(a) -> int:
     for v, rep in reps.items():
         print_report(f"{v} ({'services.recorder writing ' + str(a.record) if v == 'recorded' else 'no recorder'})"
                      if a.record else None, rep)
+    for line in too_slow(reps["plain"], a.camera_hz):
+        print(line)
     t99 = reps["plain"]["rows"]["frame transport"].get("p99", float("nan"))
     e95 = {v: rep["rows"]["end to end"].get("p95", float("nan")) for v, rep in reps.items()}
     floor = link_floor_p99(a.floor_frames, a.camera_hz)
@@ -293,6 +297,20 @@ def link_floor_p99(frames: int, hz: float) -> float:
     p99 = float(np.percentile(arrivals, 99)) if arrivals else float("nan")
     print(f"link floor (bench.transport, tcp, {hz:g} Hz): {len(arrivals)} frames, {lost} lost, p99 {p99:.2f} ms")
     return p99
+
+
+def too_slow(rep: dict, camera_hz: float) -> list[str]:
+    """A line for each expert whose median inference (over the frames it ran) is longer than the camera's frame
+    period: on such a host it cannot keep up with the camera, and no schedule brings its frames inside the period,
+    so the run says little about the loop."""
+    period_ms = 1000.0 / camera_hz
+    lines = []
+    for e in EXPERTS:
+        r = rep["rows"].get(f"{e} inference", {})
+        if r.get("n") and r["p50"] > period_ms:
+            lines.append(f"{e} expert: inference p50 {r['p50']:.1f} ms over the {camera_hz:g} Hz camera's "
+                         f"{period_ms:.0f} ms period: this host cannot keep up at this rate")
+    return lines
 
 
 def print_report(title: str | None, rep: dict) -> None:

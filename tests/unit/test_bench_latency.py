@@ -2,7 +2,7 @@
 benchmark's, run by hand: README)."""
 from __future__ import annotations
 
-from bench.latency import _max_gap, merge, print_report, split_by_ran
+from bench.latency import _max_gap, merge, print_report, split_by_ran, too_slow
 
 
 def _report(frames: int, unseen: int, far_seqs: list[int]) -> dict:
@@ -25,3 +25,10 @@ def test_merge_pools_the_landings_and_counts_unseen_targets(capsys):
 def test_end_to_end_is_split_by_how_many_experts_ran_the_frame():
     rows = split_by_ran({1: 20.0, 2: 45.0, 3: 30.0, 4: 99.0}, {1: {"far"}, 2: {"far", "near"}, 3: {"near"}})
     assert rows == {"e2e, one expert": [20.0, 30.0], "e2e, both experts": [45.0]}  # seq 4: nobody said it ran
+
+
+def test_an_expert_slower_than_the_frame_period_is_named():
+    rep = merge([_report(10, 0, list(range(10)))])  # far inference 60 ms a frame
+    assert too_slow(rep, 10.0) == []  # a 100 ms period: it keeps up
+    assert too_slow(rep, 20.0) == ["far expert: inference p50 60.0 ms over the 20 Hz camera's 50 ms period: "
+                                   "this host cannot keep up at this rate"]
