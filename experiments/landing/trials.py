@@ -450,7 +450,7 @@ def parse_args(argv=None):
                                      "error drawn per trial and axis from N(0, S), m; 0 = no prior sent")
     p.add_argument("--schedule", choices=SCHEDULES, default="both",
                    help="fusion's expert schedule for every model: both (every expert on every frame, the paper) or "
-                        "gated (one expert alone while the pad's box size is deep in its regime; rows count each "
+                        "gated (only the expert in use while the pad is deep in its regime; rows count each "
                         "expert's CPU seconds)")
     p.add_argument("--clock", choices=CLOCKS, default="lockstep",
                    help="lockstep: the sim waits for each frame's command (results do not depend on the host); "

@@ -23,12 +23,11 @@ valid or not (the lock-step simulator waits for the command of every frame):
 4. **schedule** (``schedule = gated``, beyond the paper: the paper runs both
    experts on every frame and its gate then throws one away): after each
    Target, which experts should run on the next frame (:meth:`Fusion.schedule_after`):
-   by the size of the chosen box, whichever expert drew it (the pad's apparent
-   size is what says whose regime it is in): the far expert alone while it is
-   small (side under ``schedule_far_below_px``, high up), the near expert alone
-   while it is large (over ``schedule_near_above_px``, low down), else both.
-   The experts answer a skipped frame with an empty ``skipped`` Detections, so
-   pairing never waits for them.
+   the far expert alone while it is in use and its box is small (side under
+   ``schedule_far_below_px``), the near expert alone while it is in use and
+   its box is large (over ``schedule_near_above_px``), else both. The experts
+   answer a skipped frame with an empty ``skipped`` Detections, so pairing never
+   waits for them.
 
 State (pending frames, smoothing window, track, last seq) resets on a trial's
 reset Event and when detections of a new trial id arrive; late detections of
@@ -109,16 +108,11 @@ class FusionConfig:
     uncertainty: UncertaintyParams = nested(UncertaintyParams, "uncertainty")
     # Compute-aware scheduling: which experts run on the next frame.
     schedule: str = param("both", "both: every expert on every frame (the paper); gated: publish {ns}/fusion/schedule "
-                                  "asking for one expert alone while the chosen box's size puts the pad deep inside "
-                                  "that expert's regime",
+                                  "asking only for the expert in use while the pad is deep inside its regime",
                           choices=SCHEDULES)
-    # The defaults follow the experts' test bands (weights/MODEL_CARD.md): both find the pad at 30-60 m (mAP50
-    # >= 0.98); above 60 m the near expert's falls to 0.41, below 30 m the far one's to 0.11. The pad's side is
-    # about 55 px at 60 m and 60 px at 55 m, so both run only in a narrow hand-over band (and on the probes).
-    schedule_far_below_px: float = param(55.0, "gated: the far expert alone while the chosen box's side sqrt(w h), "
-                                               "whichever expert drew it, is under this (the pad small: high up)",
-                                         "px", above=0.0)
-    schedule_near_above_px: float = param(60.0, "gated: the near expert alone while the chosen box's side is over "
+    schedule_far_below_px: float = param(40.0, "gated: the far expert alone while its chosen box's side "
+                                               "sqrt(w h) is under this (the pad small: high up)", "px", above=0.0)
+    schedule_near_above_px: float = param(60.0, "gated: the near expert alone while its chosen box's side is over "
                                                 "this (the pad large: low down)", "px", above=0.0)
     schedule_probe_every: int = param(5, "gated: every expert runs on each N-th frame (seq % N == 0) all the same, "
                                          "so a skipped expert is never blind for long", "frames", lo=1, hi=1000)
@@ -514,20 +508,20 @@ class Fusion:
         return target
 
     def schedule_after(self, target: Target) -> Schedule | None:
-        """With ``schedule = gated`` in dual mode, which experts should run on the frame after ``target``'s: one
-        expert alone while the chosen box's size puts the pad deep inside its regime (module docstring), else
-        both."""
+        """With ``schedule = gated`` in dual mode, which experts should run on the frame after ``target``'s: the
+        expert in use alone while the pad's box is deep inside its regime (module docstring), else both."""
         cfg = self.cfg
         if cfg.schedule != "gated" or cfg.mode != "dual":
             return None
         run = list(EXPERTS)
         if target.valid and len(target.box) == 4:
             side = math.sqrt(max(target.box[2], 0.0) * max(target.box[3], 0.0))
-            # By size alone: when both experts see the pad their boxes are alike and the gate picks either about
-            # half the time, so a rule keyed on the expert chosen flipped to both on every such pick.
-            if side < cfg.schedule_far_below_px:
+            # One expert alone hands the paper's gate that expert's best box unchallenged (no other expert's box
+            # to weigh by D_k), so the band of both is kept wide; a rule by size alone with the far expert alone
+            # to 55 px was flown and not kept: docs/results/schedule/README.md, session 29.
+            if target.expert == "far" and side < cfg.schedule_far_below_px:
                 run = ["far"]
-            elif side > cfg.schedule_near_above_px:
+            elif target.expert == "near" and side > cfg.schedule_near_above_px:
                 run = ["near"]
         self.counts[f"scheduled_{'both' if len(run) > 1 else run[0]}"] += 1
         return Schedule(seq=target.seq + 1, t=target.t, trial=target.trial, run=run,

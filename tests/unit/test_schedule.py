@@ -13,14 +13,12 @@ def target(expert, side, valid=True, seq=7):
 
 
 @pytest.mark.parametrize("expert, side, run", [
-    ("far", 20.0, ["far"]),           # a small pad: high up, the near expert is not needed
-    ("far", 57.0, ["far", "near"]),   # between the regimes (55-60 px): both
-    ("near", 120.0, ["near"]),        # a large pad: low down, the far expert is not needed
-    ("near", 57.0, ["far", "near"]),
-    ("near", 20.0, ["far"]),          # the size decides, whichever expert drew the box
-    ("far", 120.0, ["near"]),
-    ("far", 54.9, ["far"]),
-    ("near", 60.1, ["near"]),
+    ("far", 20.0, ["far"]),           # a small pad, far in use: high up, the near expert is not needed
+    ("far", 50.0, ["far", "near"]),   # between the regimes: both
+    ("near", 120.0, ["near"]),        # a large pad, near in use: low down, the far expert is not needed
+    ("near", 50.0, ["far", "near"]),
+    ("near", 20.0, ["far", "near"]),  # the near expert on a small box: outside its regime, ask both
+    ("far", 120.0, ["far", "near"]),
 ])
 def test_gated_fusion_asks_only_for_the_expert_deep_in_its_regime(expert, side, run):
     core = Fusion(FusionConfig(schedule="gated"))
@@ -32,7 +30,7 @@ def test_thresholds_that_leave_no_band_are_refused_naming_both():
     with pytest.raises(ValueError, match="--schedule-far-below-px .70. must not exceed --schedule-near-above-px .60."):
         FusionConfig(schedule="gated", schedule_far_below_px=70.0)
     assert Fusion(FusionConfig(schedule="gated", schedule_far_below_px=60.0)).schedule_after(
-        target("near", 59.0)).run == ["far"]  # equal thresholds: no band at all, allowed
+        target("far", 59.0)).run == ["far"]  # equal thresholds: no band at all, allowed
 
 
 def test_no_box_asks_for_both_and_the_paper_default_publishes_no_schedule():
