@@ -75,6 +75,18 @@ class OnnxRuntimeNet:
         return self.session.run(self.output_names, {INPUT_NAME: x})
 
 
+def cpu_precision(precision: str) -> str:
+    """What OpenVINO's CPU plugin runs when asked for ``precision`` on this machine: bf16 only where the CPU has
+    bf16 instructions (OPTIMIZATION_CAPABILITIES), else f32, as :class:`OpenVinoNet` compiles it. A run's record
+    holds this, not the request: boxes at bf16 and at f32 differ, so trials flown on two kinds of CPU must not
+    be mixed in one run."""
+    if precision != "bf16":
+        return precision
+    import openvino as ov
+
+    return "bf16" if "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES") else "f32"
+
+
 class OpenVinoNet:
     """The exported network compiled by OpenVINO's CPU plugin: ``net(x)`` -> the head levels, numpy float32.
 

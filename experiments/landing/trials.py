@@ -47,6 +47,7 @@ from tqdm import tqdm
 from common.launch import Stack, compose_env, free_port, load_compose
 from common.keys import EXPERTS
 from common.messages import MODES as CLOCKS, WEATHERS, PadPrior, ResetRequest
+from detector.backends import cpu_precision
 from experiments.analysis import stats
 from common.argtypes import (altitudes, floats, int_range, interval, join_negative_values, namespace, non_negative,
                              non_negative_int, number, positive_int, unit_interval)
@@ -348,7 +349,9 @@ def run_record(a, models, compose: Path = COMPOSE) -> dict:
         if env.get("EXPERT_BACKEND", "torch") != "torch":  # what runs then is the exported file beside the weights
             experts[name].update(backend=env["EXPERT_BACKEND"], exported_sha256=_sha256(path.with_suffix(".onnx")))
         if env.get("EXPERT_PRECISION", "f32") != "f32":  # absent at f32: run.json of runs before it still resume
-            experts[name]["precision"] = env["EXPERT_PRECISION"]
+            # what this CPU runs (bf16 asked runs f32 without bf16 instructions): a resume on another kind of CPU
+            # is refused rather than mixing two numerics in one run
+            experts[name]["precision"] = cpu_precision(env["EXPERT_PRECISION"])
     return json.loads(json.dumps({"config": config, "experts": experts}))  # as run.json reads back
 
 

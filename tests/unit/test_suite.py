@@ -138,6 +138,22 @@ def test_without_world_options_the_run_record_is_the_papers():
     assert config_of(b, b.models_cfg)["twin_pad"] is True and config_of(b, b.models_cfg)["frame_drop"] == 0.5
 
 
+def test_the_run_record_holds_the_precision_this_cpu_runs_not_the_one_asked():
+    from pathlib import Path
+
+    from detector.backends import OpenVinoNet
+    from experiments.landing.trials import parse_args, run_record
+
+    a = parse_args([])
+    record = run_record(a, a.models_cfg)
+    root = Path(__file__).resolve().parents[2]
+    for name in ("near_expert", "far_expert"):
+        asked = record["experts"][name]
+        assert asked["backend"] == "openvino"  # compose.yaml's default
+        net = OpenVinoNet(root / "weights" / f"{name.split('_')[0]}.onnx", precision="bf16")
+        assert asked["precision"] == net.precision  # bf16 on a CPU with it, f32 on one without
+
+
 def test_the_gated_schedule_reaches_every_stack_and_the_run_record():
     from experiments.landing.trials import config_of, parse_args, schedule_env
 
