@@ -146,8 +146,11 @@ def test_a_refused_exported_file_falls_back_to_torch_and_says_so(tiny_weights, c
     with caplog.at_level(logging.WARNING, logger="detector.backends"):
         det = load_expert(tiny_weights, backend, precision="bf16" if backend == "openvino" else "f32")
     assert isinstance(det, Expert) and det.backend == "torch" and det.input_size == 128
-    lines = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert len(lines) == 1 and "\n" not in lines[0], lines
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert all("\n" not in w for w in warnings), warnings
+    # on a CPU without bf16 OpenVINO also says it runs f32 (its own line, before the file is checked)
+    lines = [w for w in warnings if "no bf16 instructions" not in w]
+    assert len(lines) == 1, warnings
     assert str(onnx_path) in lines[0] and f"falling back to {tiny_weights} with torch" in lines[0]
     assert phrase in lines[0]  # why, in the same line
 
