@@ -31,6 +31,7 @@ on either runtime.
 from __future__ import annotations
 
 import ctypes
+import functools
 import logging
 import os
 
@@ -75,6 +76,7 @@ class OnnxRuntimeNet:
         return self.session.run(self.output_names, {INPUT_NAME: x})
 
 
+@functools.cache  # one OpenVINO Core per process, not one per expert recorded
 def cpu_precision(precision: str) -> str:
     """What OpenVINO's CPU plugin runs when asked for ``precision`` on this machine: bf16 only where the CPU has
     bf16 instructions (OPTIMIZATION_CAPABILITIES), else f32, as :class:`OpenVinoNet` compiles it. A run's record
