@@ -53,7 +53,7 @@ from common.argtypes import (altitudes, floats, int_range, interval, join_negati
                              non_negative_int, number, positive_int, unit_interval)
 from experiments.training.make_dataset import SPLIT_SEEDS, TRIAL_SEEDS_END
 from experiments.landing.runner import MODELS, LandingRunner, ModelConfig, result_dict
-from services.fusion.core import SCHEDULES, SMOOTHINGS
+from services.fusion.core import SCHEDULE_RULES, SCHEDULES, SMOOTHINGS
 from services.fusion.gates import GATES
 from world.scene import HELD_OUT_STYLES, PAD_STYLES, SceneConfig
 
@@ -278,8 +278,10 @@ def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, r
 
 
 def schedule_env(a) -> dict[str, str]:
-    """Fusion's expert schedule for every model (``--schedule``; both = the paper, fusion's default)."""
-    return {"FUSION_SCHEDULE": a.schedule} if a.schedule != "both" else {}
+    """Fusion's expert schedule for every model (``--schedule``; both = the paper, fusion's default) and, gated,
+    its rule (``--schedule-rule``; expert = fusion's default)."""
+    env = {"FUSION_SCHEDULE": a.schedule} if a.schedule != "both" else {}
+    return env | ({"FUSION_SCHEDULE_RULE": a.schedule_rule} if env and a.schedule_rule != "expert" else {})
 
 
 def fly_trial(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path | None = None) -> tuple:
@@ -330,7 +332,8 @@ def world_options(a) -> dict:
     """The benchmark's world options that differ from the plain world (none: the paper's run.json as it was)."""
     given = {"pad_style": a.pad_style, "twin_pad": a.twin_pad, "occlusion": a.occlusion, "frame_drop": a.frame_drop,
              "camera_latency_ms": a.camera_latency_ms, "pad_prior_sigma_m": a.pad_prior_sigma_m,
-             "schedule": a.schedule if a.schedule != "both" else None}
+             "schedule": a.schedule if a.schedule != "both" else None,
+             "schedule_rule": a.schedule_rule if a.schedule != "both" and a.schedule_rule != "expert" else None}
     return {k: v for k, v in given.items() if v not in ("", False, None, 0.0)}
 
 
@@ -455,6 +458,9 @@ def parse_args(argv=None):
                    help="fusion's expert schedule for every model: both (every expert on every frame, the paper) or "
                         "gated (only the expert in use while the pad is deep in its regime; rows count each "
                         "expert's CPU seconds)")
+    p.add_argument("--schedule-rule", choices=SCHEDULE_RULES, default="expert",
+                   help="with --schedule gated, fusion's rule: expert (one expert alone only while it is in use and "
+                        "deep in its regime) or size (by the chosen box's size alone, whichever expert drew it)")
     p.add_argument("--clock", choices=CLOCKS, default="lockstep",
                    help="lockstep: the sim waits for each frame's command (results do not depend on the host); "
                         "realtime: wall-clock rate, latency enters the results")

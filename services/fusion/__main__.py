@@ -190,8 +190,9 @@ def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     with open_session(config_from_args(args), stop) as session:
         svc = FusionService(session, keys, cfg)
         schedule = cfg.schedule if cfg.schedule == "both" else (
-            f"{cfg.schedule} (far alone while its box is under {cfg.schedule_far_below_px:g} px, near alone while "
-            f"its box is over {cfg.schedule_near_above_px:g} px, probe every {cfg.schedule_probe_every})")
+            f"{cfg.schedule} (rule {cfg.schedule_rule}: far alone while its box is under "
+            f"{cfg.schedule_far_below_px:g} px, near alone while its box is over {cfg.schedule_near_above_px:g} px, "
+            f"probe every {cfg.schedule_probe_every})")
         log.info("fusion up: mode=%s gate=%s smoothing=%s window=%d deadline=%.3f s schedule=%s, publishing %s",
                  cfg.mode, cfg.gate, cfg.smoothing, cfg.window, cfg.deadline_s, schedule, keys.target)
         while not stop.wait(POLL_S):

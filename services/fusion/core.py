@@ -25,7 +25,9 @@ valid or not (the lock-step simulator waits for the command of every frame):
    Target, which experts should run on the next frame (:meth:`Fusion.schedule_after`):
    the far expert alone while it is in use and its box is small (side under
    ``schedule_far_below_px``), the near expert alone while it is in use and
-   its box is large (over ``schedule_near_above_px``), else both. The experts
+   its box is large (over ``schedule_near_above_px``), else both. With
+   ``schedule_rule = size`` the box's size alone decides, whichever expert drew
+   it (a candidate, judged in docs/results/schedule/README.md). The experts
    answer a skipped frame with an empty ``skipped`` Detections, so pairing never
    waits for them.
 
@@ -59,6 +61,7 @@ TRUTH_KEPT = 64  # frames of truth (or poses) the oracle (prior) gate holds whil
 PRIORS_KEPT = 16  # trials' priors kept (a trial's arrives before its reset)
 SMOOTHINGS = ("ma5", "kalman", "none")
 SCHEDULES = ("both", "gated")
+SCHEDULE_RULES = ("expert", "size")  # what gated keys on: the expert in use and its box, or the box alone
 
 
 @dataclass(frozen=True)
@@ -114,6 +117,9 @@ class FusionConfig:
                                                "sqrt(w h) is under this (the pad small: high up)", "px", above=0.0)
     schedule_near_above_px: float = param(60.0, "gated: the near expert alone while its chosen box's side is over "
                                                 "this (the pad large: low down)", "px", above=0.0)
+    schedule_rule: str = param("expert", "gated: expert = one expert alone only while it is the one in use and its "
+                                         "box is deep in its regime (as judged); size = by the chosen box's size "
+                                         "alone, whichever expert drew it", choices=SCHEDULE_RULES)
     schedule_probe_every: int = param(5, "gated: every expert runs on each N-th frame (seq % N == 0) all the same, "
                                          "so a skipped expert is never blind for long", "frames", lo=1, hi=1000)
     # Learned gate (gate = "learned"): the model file.
@@ -518,10 +524,11 @@ class Fusion:
             side = math.sqrt(max(target.box[2], 0.0) * max(target.box[3], 0.0))
             # One expert alone hands the paper's gate that expert's best box unchallenged (no other expert's box
             # to weigh by D_k), so the band of both is kept wide; a rule by size alone with the far expert alone
-            # to 55 px was flown and not kept: docs/results/schedule/README.md, session 29.
-            if target.expert == "far" and side < cfg.schedule_far_below_px:
+            # to 55 px was flown and not kept, at 40 px it is schedule_rule = size: docs/results/schedule/README.md.
+            by_size = cfg.schedule_rule == "size"
+            if (by_size or target.expert == "far") and side < cfg.schedule_far_below_px:
                 run = ["far"]
-            elif target.expert == "near" and side > cfg.schedule_near_above_px:
+            elif (by_size or target.expert == "near") and side > cfg.schedule_near_above_px:
                 run = ["near"]
         self.counts[f"scheduled_{'both' if len(run) > 1 else run[0]}"] += 1
         return Schedule(seq=target.seq + 1, t=target.t, trial=target.trial, run=run,

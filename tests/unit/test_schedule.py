@@ -26,6 +26,16 @@ def test_gated_fusion_asks_only_for_the_expert_deep_in_its_regime(expert, side, 
     assert s.run == run and s.seq == 8 and s.trial == "t" and s.probe_every == 5
 
 
+@pytest.mark.parametrize("expert, side, run", [
+    ("near", 20.0, ["far"]),          # a small box: far alone, though the gate took the near expert's box
+    ("far", 120.0, ["near"]),         # a large box: near alone, whichever expert drew it
+    ("far", 50.0, ["far", "near"]),   # the hand-over band: both
+    ("near", 30.0, ["far"]),
+])
+def test_the_size_rule_decides_by_the_box_alone(expert, side, run):
+    assert Fusion(FusionConfig(schedule="gated", schedule_rule="size")).schedule_after(target(expert, side)).run == run
+
+
 def test_thresholds_that_leave_no_band_are_refused_naming_both():
     with pytest.raises(ValueError, match="--schedule-far-below-px .70. must not exceed --schedule-near-above-px .60."):
         FusionConfig(schedule="gated", schedule_far_below_px=70.0)

@@ -161,6 +161,11 @@ def test_the_gated_schedule_reaches_every_stack_and_the_run_record():
     assert schedule_env(a) == {} and "schedule" not in config_of(a, a.models_cfg)  # the paper: fusion's default
     g = parse_args(["--schedule", "gated"])
     assert schedule_env(g) == {"FUSION_SCHEDULE": "gated"} and config_of(g, g.models_cfg)["schedule"] == "gated"
+    assert "schedule_rule" not in config_of(g, g.models_cfg)  # the judged rule: run.json as before, resumable
+    r = parse_args(["--schedule", "gated", "--schedule-rule", "size"])
+    assert schedule_env(r) == {"FUSION_SCHEDULE": "gated", "FUSION_SCHEDULE_RULE": "size"}
+    assert config_of(r, r.models_cfg)["schedule_rule"] == "size"
+    assert schedule_env(parse_args(["--schedule-rule", "size"])) == {}  # the paper's schedule has no rule
 
 
 @pytest.mark.parametrize("argv, option", [
@@ -205,7 +210,7 @@ def test_the_pad_prior_is_the_pad_plus_an_error_drawn_per_trial():
     assert pad_prior(parse_args([]), plain[0]) is None
 
 
-@pytest.mark.parametrize("name", ["standard", "quick", "gating", "schedule", "schedule_both"])
+@pytest.mark.parametrize("name", ["standard", "quick", "gating", "schedule", "schedule_both", "schedule_size"])
 def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(name):
     from pathlib import Path
 
@@ -233,3 +238,10 @@ def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(n
             other = gated.scenarios[sc_name]
             assert sc.settings["schedule"] == "both" and sc.seed == other.seed and sc.trials == other.trials
             assert {**sc.settings, "schedule": "gated"} == other.settings
+    if name == "schedule_size":  # the schedule suite's trials and order, only the gated rule differs
+        gated = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "schedule.yaml")
+        assert list(suite.scenarios) == list(gated.scenarios) and suite.models() == gated.models()
+        for sc_name, sc in suite.scenarios.items():
+            other = gated.scenarios[sc_name]
+            assert sc.settings["schedule_rule"] == "size" and sc.seed == other.seed and sc.trials == other.trials
+            assert {k: v for k, v in sc.settings.items() if k != "schedule_rule"} == other.settings
