@@ -1,7 +1,8 @@
 """Latency of the loop in real time, from real-time landings.
 
     python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K] [--pin-experts [split|shared]]
-                            [--camera-hz H] [--schedule both|gated] [--record DIR] [--floor-frames N]
+                            [--camera-hz H] [--schedule both|gated] [--schedule-rule expert|size]
+                            [--record DIR] [--floor-frames N]
 
 Runs the dual stack (router and service processes from compose.yaml) with
 the sim in real-time mode (wall-clock pacing, ``--camera-hz`` camera, default
@@ -52,8 +53,8 @@ from common.keys import EXPERTS
 from common.messages import Detections, Frame, MessageError, ResetRequest, Target, VehicleState, VelocityCommand
 from common.argtypes import floats, join_negative_values, non_negative_int, positive_float, positive_int
 from experiments.runner import LandingRunner, ModelConfig
-from experiments.trials import PAPER_PROTOCOL as PAPER
-from services.fusion.core import SCHEDULES
+from experiments.trials import PAPER_PROTOCOL as PAPER, schedule_env
+from services.fusion.core import SCHEDULE_RULES, SCHEDULES
 
 log = logging.getLogger("bench.latency")
 
@@ -247,10 +248,12 @@ def main(a) -> int:
     model = ModelConfig("dual")
     variants = ("plain", "recorded") if a.record else ("plain",)
     reports, results = {v: [] for v in variants}, []
-    print(f"experts: {a.expert_backend or 'compose.yaml backend and precision'}, schedule {a.schedule}, "
+    print(f"experts: {a.expert_backend or 'compose.yaml backend and precision'}, schedule {a.schedule}"
+          f"{f' (rule {a.schedule_rule})' if a.schedule == 'gated' else ''}, "
           f"pinned {a.pin_experts or 'no'}, policy {a.expert_policy or 'compose.yaml'}")
     # In real time a frame an expert skipped never comes: decide after ~one frame period.
-    env = {"FUSION_DEADLINE_S": f"{DEADLINE_PERIODS / a.camera_hz:.4f}", "FUSION_SCHEDULE": a.schedule}
+    env = {"FUSION_DEADLINE_S": f"{DEADLINE_PERIODS / a.camera_hz:.4f}", "FUSION_SCHEDULE": a.schedule,
+           **schedule_env(a)}
     with LandingRunner(model, namespace="bench/latency", extra_env=env,
                        service_env=expert_env(a.pin_experts, a.expert_policy, a.expert_backend)) as runner:
         for req in requests(a):
@@ -335,6 +338,8 @@ def parse_args(argv=None):
     p.add_argument("--camera-hz", type=positive_float("--camera-hz"), default=10.0, help="camera rate, Hz")
     p.add_argument("--schedule", choices=SCHEDULES, default="both",
                    help="fusion's expert schedule: both (every expert on every frame) or gated")
+    p.add_argument("--schedule-rule", choices=SCHEDULE_RULES, default="expert",
+                   help="with --schedule gated, fusion's rule: expert (as judged) or size (by the box's size alone)")
     p.add_argument("--floor-frames", type=non_negative_int("--floor-frames"), default=FLOOR_FRAMES,
                    help=f"frames of the link-floor measurement after the landings (default {FLOOR_FRAMES}; 0: none)")
     p.add_argument("--pin-experts", nargs="?", const="split", choices=("split", "shared"), default=None,

@@ -2,6 +2,7 @@
 benchmark's, run by hand: README)."""
 from __future__ import annotations
 
+from bench import latency
 from bench.latency import _max_gap, merge, print_report, split_by_ran, too_slow
 
 
@@ -32,3 +33,11 @@ def test_an_expert_slower_than_the_frame_period_is_named():
     assert too_slow(rep, 10.0) == []  # a 100 ms period: it keeps up
     assert too_slow(rep, 20.0) == ["far expert: inference p50 60.0 ms over the 20 Hz camera's 50 ms period: "
                                    "this host cannot keep up at this rate"]
+
+
+def test_the_size_rule_reaches_fusion_only_with_the_gated_schedule():
+    from experiments.trials import schedule_env
+
+    a = latency.parse_args(["--schedule", "gated", "--schedule-rule", "size"])
+    assert schedule_env(a) == {"FUSION_SCHEDULE": "gated", "FUSION_SCHEDULE_RULE": "size"}
+    assert schedule_env(latency.parse_args(["--schedule-rule", "size"])) == {}  # both: the paper, no rule

@@ -179,7 +179,8 @@ BAD_OPTIONS = [
     case("bench_latency", ["--time-limit-s", "-1"]), case("bench_latency", ["--scene-seed", "x"]),
     case("bench_latency", ["--paper-starts", "0"]), case("bench_latency", ["--expert-policy", "fifo"]),
     case("bench_latency", ["--pin-experts", "bogus"]), case("bench_latency", ["--camera-hz", "0"]),
-    case("bench_latency", ["--schedule", "some"]), case("bench_latency", ["--expert-backend", "onnxruntime:bf16"]),
+    case("bench_latency", ["--schedule", "some"]),
+    case("bench_latency", ["--schedule-rule", "box"]), case("bench_latency", ["--expert-backend", "onnxruntime:bf16"]),
     case("bench_latency", ["--expert-backend", "tensorrt"], "--expert-backend"), case("bench_latency", ["--floor-frames", "-1"]),
     case("bench_latency", ["--record", str(ROOT / "README.md")], "--record"),  # a file, not a directory
     case("bench_transport", ["--frames", "0"]), case("bench_transport", ["--hz", "nan"]),
