@@ -2,7 +2,7 @@
 
     python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K] [--pin-experts [split|shared]]
                             [--camera-hz H] [--schedule both|gated] [--schedule-rule expert|size]
-                            [--record DIR] [--floor-frames N]
+                            [--schedule-ambiguous-both] [--record DIR] [--floor-frames N]
 
 Runs the dual stack (router and service processes from compose.yaml) with
 the sim in real-time mode (wall-clock pacing, ``--camera-hz`` camera, default
@@ -248,8 +248,8 @@ def main(a) -> int:
     model = ModelConfig("dual")
     variants = ("plain", "recorded") if a.record else ("plain",)
     reports, results = {v: [] for v in variants}, []
-    print(f"experts: {a.expert_backend or 'compose.yaml backend and precision'}, schedule {a.schedule}"
-          f"{f' (rule {a.schedule_rule})' if a.schedule == 'gated' else ''}, "
+    rule = f" (rule {a.schedule_rule}{', ambiguous both' * a.schedule_ambiguous_both})" * (a.schedule == "gated")
+    print(f"experts: {a.expert_backend or 'compose.yaml backend and precision'}, schedule {a.schedule}{rule}, "
           f"pinned {a.pin_experts or 'no'}, policy {a.expert_policy or 'compose.yaml'}")
     # In real time a frame an expert skipped never comes: decide after ~one frame period.
     env = {"FUSION_DEADLINE_S": f"{DEADLINE_PERIODS / a.camera_hz:.4f}", "FUSION_SCHEDULE": a.schedule,
@@ -340,6 +340,8 @@ def parse_args(argv=None):
                    help="fusion's expert schedule: both (every expert on every frame) or gated")
     p.add_argument("--schedule-rule", choices=SCHEDULE_RULES, default="expert",
                    help="with --schedule gated, fusion's rule: expert (as judged) or size (by the box's size alone)")
+    p.add_argument("--schedule-ambiguous-both", action="store_true",
+                   help="with --schedule gated: both experts after a frame with several boxes of an expert")
     p.add_argument("--floor-frames", type=non_negative_int("--floor-frames"), default=FLOOR_FRAMES,
                    help=f"frames of the link-floor measurement after the landings (default {FLOOR_FRAMES}; 0: none)")
     p.add_argument("--pin-experts", nargs="?", const="split", choices=("split", "shared"), default=None,

@@ -279,9 +279,12 @@ def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, r
 
 def schedule_env(a) -> dict[str, str]:
     """Fusion's expert schedule for every model (``--schedule``; both = the paper, fusion's default) and, gated,
-    its rule (``--schedule-rule``; expert = fusion's default)."""
-    env = {"FUSION_SCHEDULE": a.schedule} if a.schedule != "both" else {}
-    return env | ({"FUSION_SCHEDULE_RULE": a.schedule_rule} if env and a.schedule_rule != "expert" else {})
+    its rule (``--schedule-rule``; expert = fusion's default) and ``--schedule-ambiguous-both``."""
+    if a.schedule == "both":
+        return {}
+    return ({"FUSION_SCHEDULE": a.schedule} | ({"FUSION_SCHEDULE_RULE": a.schedule_rule} if a.schedule_rule != "expert"
+                                                else {})
+            | ({"FUSION_SCHEDULE_AMBIGUOUS_BOTH": "true"} if a.schedule_ambiguous_both else {}))
 
 
 def fly_trial(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path | None = None) -> tuple:
@@ -333,7 +336,8 @@ def world_options(a) -> dict:
     given = {"pad_style": a.pad_style, "twin_pad": a.twin_pad, "occlusion": a.occlusion, "frame_drop": a.frame_drop,
              "camera_latency_ms": a.camera_latency_ms, "pad_prior_sigma_m": a.pad_prior_sigma_m,
              "schedule": a.schedule if a.schedule != "both" else None,
-             "schedule_rule": a.schedule_rule if a.schedule != "both" and a.schedule_rule != "expert" else None}
+             "schedule_rule": a.schedule_rule if a.schedule != "both" and a.schedule_rule != "expert" else None,
+             "schedule_ambiguous_both": a.schedule != "both" and a.schedule_ambiguous_both}
     return {k: v for k, v in given.items() if v not in ("", False, None, 0.0)}
 
 
@@ -461,6 +465,9 @@ def parse_args(argv=None):
     p.add_argument("--schedule-rule", choices=SCHEDULE_RULES, default="expert",
                    help="with --schedule gated, fusion's rule: expert (one expert alone only while it is in use and "
                         "deep in its regime) or size (by the chosen box's size alone, whichever expert drew it)")
+    p.add_argument("--schedule-ambiguous-both", action="store_true",
+                   help="with --schedule gated: both experts after a frame on which an expert reported more than one "
+                        "box (a second pad or a decoy in view)")
     p.add_argument("--clock", choices=CLOCKS, default="lockstep",
                    help="lockstep: the sim waits for each frame's command (results do not depend on the host); "
                         "realtime: wall-clock rate, latency enters the results")

@@ -191,7 +191,8 @@ def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         svc = FusionService(session, keys, cfg)
         schedule = cfg.schedule if cfg.schedule == "both" else (
             f"{cfg.schedule} (rule {cfg.schedule_rule}: far alone while its box is under "
-            f"{cfg.schedule_far_below_px:g} px, near alone while its box is over {cfg.schedule_near_above_px:g} px, "
+            f"{cfg.schedule_far_below_px:g} px, near alone while its box is over {cfg.schedule_near_above_px:g} px"
+            f"{', both after a frame with several boxes of an expert' * cfg.schedule_ambiguous_both}, "
             f"probe every {cfg.schedule_probe_every})")
         log.info("fusion up: mode=%s gate=%s smoothing=%s window=%d deadline=%.3f s schedule=%s, publishing %s",
                  cfg.mode, cfg.gate, cfg.smoothing, cfg.window, cfg.deadline_s, schedule, keys.target)

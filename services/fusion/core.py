@@ -27,7 +27,10 @@ valid or not (the lock-step simulator waits for the command of every frame):
    ``schedule_far_below_px``), the near expert alone while it is in use and
    its box is large (over ``schedule_near_above_px``), else both. With
    ``schedule_rule = size`` the box's size alone decides, whichever expert drew
-   it (a candidate, judged in docs/results/schedule/README.md). The experts
+   it (a candidate, judged in docs/results/schedule/README.md); with
+   ``schedule_ambiguous_both`` a frame on which an expert reported more than one
+   box (a second pad or a decoy in view) puts the next one on both, so that the
+   gate weighs a box of each expert rather than one expert's best. The experts
    answer a skipped frame with an empty ``skipped`` Detections, so pairing never
    waits for them.
 
@@ -120,6 +123,8 @@ class FusionConfig:
     schedule_rule: str = param("expert", "gated: expert = one expert alone only while it is the one in use and its "
                                          "box is deep in its regime (as judged); size = by the chosen box's size "
                                          "alone, whichever expert drew it", choices=SCHEDULE_RULES)
+    schedule_ambiguous_both: bool = param(False, "gated: both experts after a frame on which an expert reported "
+                                                 "more than one box (a second pad or a decoy in view)")
     schedule_probe_every: int = param(5, "gated: every expert runs on each N-th frame (seq % N == 0) all the same, "
                                          "so a skipped expert is never blind for long", "frames", lo=1, hi=1000)
     # Learned gate (gate = "learned"): the model file.
@@ -297,6 +302,7 @@ class Fusion:
         self._last_expert = "none"
         self._prev_pick: list[float] | None = None  # the learned gate's previous box (its temporal context)
         self._misses = 0
+        self._ambiguous: dict[int, bool] = {}  # the gated schedule's: seq -> an expert reported several boxes
         self._smoother.reset()
         if self._tracked is not None:
             self._tracked.reset()
@@ -488,6 +494,8 @@ class Fusion:
         chosen = self._gate(best, every, dt, p.t, p.seq, _intrinsics(p))
         self.gate.accept(p.seq)
         self._last_t = p.t
+        if self.cfg.schedule_ambiguous_both:
+            self._note_ambiguity(p.seq, every)
         target = Target(seq=p.seq, t=p.t, trial=self.trial, mode=self.cfg.mode,
                         distances_px={e: l1_distance(c, self.cx, self.cy) for e, c in best.items()},
                         width=self.cfg.width, height=self.cfg.height, **_intrinsics(p))
@@ -520,7 +528,9 @@ class Fusion:
         if cfg.schedule != "gated" or cfg.mode != "dual":
             return None
         run = list(EXPERTS)
-        if target.valid and len(target.box) == 4:
+        ambiguous = self._ambiguous.pop(target.seq, False)
+        self.counts["scheduled_ambiguous"] += ambiguous
+        if target.valid and len(target.box) == 4 and not ambiguous:
             side = math.sqrt(max(target.box[2], 0.0) * max(target.box[3], 0.0))
             # One expert alone hands the paper's gate that expert's best box unchallenged (no other expert's box
             # to weigh by D_k), so the band of both is kept wide; a rule by size alone with the far expert alone
@@ -533,6 +543,13 @@ class Fusion:
         self.counts[f"scheduled_{'both' if len(run) > 1 else run[0]}"] += 1
         return Schedule(seq=target.seq + 1, t=target.t, trial=target.trial, run=run,
                         probe_every=cfg.schedule_probe_every)
+
+    def _note_ambiguity(self, seq: int, every: list) -> None:
+        """Whether an expert reported more than one box on ``seq`` (read once by :meth:`schedule_after`)."""
+        per_expert = Counter(c.expert for c in every)
+        self._ambiguous[seq] = max(per_expert.values(), default=0) > 1
+        while len(self._ambiguous) > 64:  # frames decided but never scheduled after (a test's direct calls)
+            del self._ambiguous[next(iter(self._ambiguous))]
 
     def _miss(self) -> None:
         """A frame without a chosen box; a long run of them clears the smoother."""
@@ -548,7 +565,7 @@ class Fusion:
             extra = f" track_rejected={self._tracked.rejected} track_drops={self._tracked.drops}"
         if self.cfg.schedule == "gated":
             extra += "".join(f" {k}={c[k]}" for k in ("scheduled_far", "scheduled_near", "scheduled_both",
-                                                      "skipped_far", "skipped_near"))
+                                                      "scheduled_ambiguous", "skipped_far", "skipped_near"))
         return (f"frames={c['frames']} valid={c['valid']} far={c['chose_far']} near={c['chose_near']} "
                 f"switches={c['switches']} deadline={c['deadline']} overtaken={c['overtaken']} unseen={c['unseen']} "
                 f"stale={c['stale']} duplicate={c['duplicate']} old_trial={c['old_trial']} "

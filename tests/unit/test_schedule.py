@@ -36,6 +36,23 @@ def test_the_size_rule_decides_by_the_box_alone(expert, side, run):
     assert Fusion(FusionConfig(schedule="gated", schedule_rule="size")).schedule_after(target(expert, side)).run == run
 
 
+@pytest.mark.parametrize("ambiguous_both, far_boxes, run", [
+    (True, [[224.0, 224.0, 30.0, 30.0, 0.9], [120.0, 300.0, 28.0, 28.0, 0.8]], ["far", "near"]),  # twin pads
+    (True, [[224.0, 224.0, 30.0, 30.0, 0.9]], ["far"]),  # one pad: far alone
+    (False, [[224.0, 224.0, 30.0, 30.0, 0.9], [120.0, 300.0, 28.0, 28.0, 0.8]], ["far"]),
+])
+def test_several_boxes_of_an_expert_put_the_next_frame_on_both(ambiguous_both, far_boxes, run):
+    core = Fusion(FusionConfig(schedule="gated", schedule_rule="size", schedule_ambiguous_both=ambiguous_both,
+                               smoothing="none"))
+    core.set_expected(["far", "near"])
+    core.on_event(Event(kind="reset", trial="t"))
+    assert core.on_detections(Detections(seq=1, trial="t", expert="near", skipped=True), 0.0) == []
+    (t,) = core.on_detections(Detections(seq=1, trial="t", expert="far", boxes=far_boxes), 0.0)
+    assert t.valid and t.expert == "far" and core.schedule_after(t).run == run
+    assert core.counts["scheduled_ambiguous"] == (len(run) == 2)
+    assert core.schedule_after(t).run == ["far"]  # read once: a Target scheduled again has no ambiguity noted
+
+
 def test_thresholds_that_leave_no_band_are_refused_naming_both():
     with pytest.raises(ValueError, match="--schedule-far-below-px .70. must not exceed --schedule-near-above-px .60."):
         FusionConfig(schedule="gated", schedule_far_below_px=70.0)

@@ -166,6 +166,10 @@ def test_the_gated_schedule_reaches_every_stack_and_the_run_record():
     assert schedule_env(r) == {"FUSION_SCHEDULE": "gated", "FUSION_SCHEDULE_RULE": "size"}
     assert config_of(r, r.models_cfg)["schedule_rule"] == "size"
     assert schedule_env(parse_args(["--schedule-rule", "size"])) == {}  # the paper's schedule has no rule
+    m = parse_args(["--schedule", "gated", "--schedule-ambiguous-both"])
+    assert schedule_env(m) == {"FUSION_SCHEDULE": "gated", "FUSION_SCHEDULE_AMBIGUOUS_BOTH": "true"}
+    assert config_of(m, m.models_cfg)["schedule_ambiguous_both"] is True
+    assert "schedule_ambiguous_both" not in config_of(g, g.models_cfg)
 
 
 @pytest.mark.parametrize("argv, option", [
@@ -210,7 +214,8 @@ def test_the_pad_prior_is_the_pad_plus_an_error_drawn_per_trial():
     assert pad_prior(parse_args([]), plain[0]) is None
 
 
-@pytest.mark.parametrize("name", ["standard", "quick", "gating", "schedule", "schedule_both", "schedule_size"])
+@pytest.mark.parametrize("name", ["standard", "quick", "gating", "schedule", "schedule_both", "schedule_size",
+                                  "schedule_size_ambiguous"])
 def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(name):
     from pathlib import Path
 
@@ -245,3 +250,10 @@ def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(n
             other = gated.scenarios[sc_name]
             assert sc.settings["schedule_rule"] == "size" and sc.seed == other.seed and sc.trials == other.trials
             assert {k: v for k, v in sc.settings.items() if k != "schedule_rule"} == other.settings
+    if name == "schedule_size_ambiguous":  # the size rule's suite, both experts after a frame of several boxes
+        size = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "schedule_size.yaml")
+        assert list(suite.scenarios) == list(size.scenarios) and suite.models() == size.models()
+        for sc_name, sc in suite.scenarios.items():
+            other = size.scenarios[sc_name]
+            assert sc.settings["schedule_ambiguous_both"] is True and sc.seed == other.seed
+            assert {k: v for k, v in sc.settings.items() if k != "schedule_ambiguous_both"} == other.settings
