@@ -277,14 +277,19 @@ def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, r
                          "them (--parallel 0 and every worker gone?); --resume flies them")
 
 
-def schedule_env(a) -> dict[str, str]:
-    """Fusion's expert schedule for every model (``--schedule``; both = the paper, fusion's default) and, gated,
-    its rule (``--schedule-rule``; expert = fusion's default) and ``--schedule-ambiguous-both``."""
+def schedule_options(a) -> dict:
+    """Fusion's schedule options that differ from its defaults (``--schedule``, and with gated its rule and
+    ``--schedule-ambiguous-both``): the paper's schedule has none."""
     if a.schedule == "both":
         return {}
-    return ({"FUSION_SCHEDULE": a.schedule} | ({"FUSION_SCHEDULE_RULE": a.schedule_rule} if a.schedule_rule != "expert"
-                                                else {})
-            | ({"FUSION_SCHEDULE_AMBIGUOUS_BOTH": "true"} if a.schedule_ambiguous_both else {}))
+    given = {"schedule": a.schedule, "schedule_rule": a.schedule_rule if a.schedule_rule != "expert" else None,
+             "schedule_ambiguous_both": a.schedule_ambiguous_both}
+    return {k: v for k, v in given.items() if v not in (None, False)}
+
+
+def schedule_env(a) -> dict[str, str]:
+    """:func:`schedule_options` as fusion's environment, for every model."""
+    return {f"FUSION_{k.upper()}": "true" if v is True else str(v) for k, v in schedule_options(a).items()}
 
 
 def fly_trial(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path | None = None) -> tuple:
@@ -335,9 +340,7 @@ def world_options(a) -> dict:
     """The benchmark's world options that differ from the plain world (none: the paper's run.json as it was)."""
     given = {"pad_style": a.pad_style, "twin_pad": a.twin_pad, "occlusion": a.occlusion, "frame_drop": a.frame_drop,
              "camera_latency_ms": a.camera_latency_ms, "pad_prior_sigma_m": a.pad_prior_sigma_m,
-             "schedule": a.schedule if a.schedule != "both" else None,
-             "schedule_rule": a.schedule_rule if a.schedule != "both" and a.schedule_rule != "expert" else None,
-             "schedule_ambiguous_both": a.schedule != "both" and a.schedule_ambiguous_both}
+             **schedule_options(a)}
     return {k: v for k, v in given.items() if v not in ("", False, None, 0.0)}
 
 

@@ -494,7 +494,7 @@ class Fusion:
         chosen = self._gate(best, every, dt, p.t, p.seq, _intrinsics(p))
         self.gate.accept(p.seq)
         self._last_t = p.t
-        if self.cfg.schedule_ambiguous_both:
+        if self.cfg.schedule == "gated" and self.cfg.schedule_ambiguous_both:
             self._note_ambiguity(p.seq, every)
         target = Target(seq=p.seq, t=p.t, trial=self.trial, mode=self.cfg.mode,
                         distances_px={e: l1_distance(c, self.cx, self.cy) for e, c in best.items()},
@@ -546,9 +546,8 @@ class Fusion:
 
     def _note_ambiguity(self, seq: int, every: list) -> None:
         """Whether an expert reported more than one box on ``seq`` (read once by :meth:`schedule_after`)."""
-        per_expert = Counter(c.expert for c in every)
-        self._ambiguous[seq] = max(per_expert.values(), default=0) > 1
-        while len(self._ambiguous) > 64:  # frames decided but never scheduled after (a test's direct calls)
+        self._ambiguous[seq] = len(every) > len({c.expert for c in every})  # more boxes than experts with one
+        while len(self._ambiguous) > TRUTH_KEPT:  # frames decided but never scheduled after (a test's direct calls)
             del self._ambiguous[next(iter(self._ambiguous))]
 
     def _miss(self) -> None:
