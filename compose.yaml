@@ -80,6 +80,8 @@ services:
       EXPERT_NICE: "10"                # yield the CPU to the light services (router, sim, fusion, controller)
       EXPERT_POLICY: "other"           # Linux scheduling policy: other, batch or idle (SCHED_IDLE)
       EXPERT_CPUS: ""                  # CPU numbers to run on, e.g. "1"; empty = any (bench.latency --pin-experts)
+      EXPERT_WINDOW_INPUT: "0"         # px; 416: read only fusion's window of the frame when it names one
+                                       # (FUSION_SCHEDULE_WINDOW); 0 = always the whole frame
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "common.health", "far_expert", "--timeout", "5"]
@@ -101,6 +103,7 @@ services:
       EXPERT_NICE: "10"
       EXPERT_POLICY: "other"
       EXPERT_CPUS: ""
+      EXPERT_WINDOW_INPUT: "0"
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "common.health", "near_expert", "--timeout", "5"]

@@ -2,7 +2,8 @@
 
     python -m bench.latency [--start X,Y,Z] [--scene-seed S] [--paper-starts K] [--pin-experts [split|shared]]
                             [--camera-hz H] [--schedule both|gated] [--schedule-rule expert|size]
-                            [--schedule-ambiguous-both] [--record DIR] [--floor-frames N]
+                            [--schedule-ambiguous-both] [--schedule-window] [--expert-threads N]
+                            [--record DIR] [--floor-frames N]
 
 Runs the dual stack (router and service processes from compose.yaml) with
 the sim in real-time mode (wall-clock pacing, ``--camera-hz`` camera, default
@@ -53,7 +54,7 @@ from common.keys import EXPERTS
 from common.messages import Detections, Frame, MessageError, ResetRequest, Target, VehicleState, VelocityCommand
 from common.argtypes import floats, join_negative_values, non_negative_int, positive_float, positive_int
 from experiments.runner import LandingRunner, ModelConfig
-from experiments.trials import PAPER_PROTOCOL as PAPER, schedule_env
+from experiments.trials import PAPER_PROTOCOL as PAPER, schedule_env, schedule_service_env
 from services.fusion.core import SCHEDULE_RULES, SCHEDULES
 
 log = logging.getLogger("bench.latency")
@@ -208,13 +209,14 @@ def merge(reports: list[dict]) -> dict:
     return out
 
 
-def expert_env(pin: str | None, policy: str | None, backend: str | None = None) -> dict:
+def expert_env(pin: str | None, policy: str | None, backend: str | None = None, threads: int | None = None) -> dict:
     """Per-expert environment: ``pin`` "split" puts the far expert (the loop's
     long pole) alone on the last CPU and the near one on the others; "shared"
     puts both on the last CPU, leaving the others to the router, sim, fusion
     and controller (the transport path); ``policy`` is their scheduling policy
     (``--policy`` of the experts); ``backend`` ``NAME[:PRECISION]`` what runs
-    their networks (f32 unless a precision is given)."""
+    their networks (f32 unless a precision is given); ``threads`` each
+    expert's intra-op threads (EXPERT_THREADS)."""
     env = {e: {} for e in ("far_expert", "near_expert")}
     if backend:
         name, _, precision = backend.partition(":")
@@ -226,9 +228,19 @@ def expert_env(pin: str | None, policy: str | None, backend: str | None = None) 
         near = far if pin == "shared" else (cpus[:-1] or far)  # one CPU only: nothing to split
         env["far_expert"]["EXPERT_CPUS"] = ",".join(map(str, far))
         env["near_expert"]["EXPERT_CPUS"] = ",".join(map(str, near))
-    if policy:
-        for e in env.values():
+    for e in env.values():
+        if policy:
             e["EXPERT_POLICY"] = policy
+        if threads:
+            e["EXPERT_THREADS"] = str(threads)
+    return env
+
+
+def service_env(a) -> dict:
+    """Each expert's environment: :func:`expert_env`'s, with the schedule's (the far expert's window input)."""
+    env = expert_env(a.pin_experts, a.expert_policy, a.expert_backend, a.expert_threads)
+    for name, extra in schedule_service_env(a).items():
+        env[name].update(extra)
     return env
 
 
@@ -248,14 +260,16 @@ def main(a) -> int:
     model = ModelConfig("dual")
     variants = ("plain", "recorded") if a.record else ("plain",)
     reports, results = {v: [] for v in variants}, []
-    rule = f" (rule {a.schedule_rule}{', ambiguous both' * a.schedule_ambiguous_both})" * (a.schedule == "gated")
+    rule = (f" (rule {a.schedule_rule}{', ambiguous both' * a.schedule_ambiguous_both}"
+            f"{', far expert in a window' * a.schedule_window})") * (a.schedule == "gated")
     print(f"experts: {a.expert_backend or 'compose.yaml backend and precision'}, schedule {a.schedule}{rule}, "
-          f"pinned {a.pin_experts or 'no'}, policy {a.expert_policy or 'compose.yaml'}")
+          f"pinned {a.pin_experts or 'no'}, policy {a.expert_policy or 'compose.yaml'}, "
+          f"threads {a.expert_threads or 'compose.yaml'}")
     # In real time a frame an expert skipped never comes: decide after ~one frame period.
     env = {"FUSION_DEADLINE_S": f"{DEADLINE_PERIODS / a.camera_hz:.4f}", "FUSION_SCHEDULE": a.schedule,
            **schedule_env(a)}
     with LandingRunner(model, namespace="bench/latency", extra_env=env,
-                       service_env=expert_env(a.pin_experts, a.expert_policy, a.expert_backend)) as runner:
+                       service_env=service_env(a)) as runner:
         for req in requests(a):
             for variant in variants:  # each start flown once per variant, one after the other
                 if variant == "recorded":  # a trial id of its own: the experts skip seqs not newer than a trial's last
@@ -342,6 +356,9 @@ def parse_args(argv=None):
                    help="with --schedule gated, fusion's rule: expert (as judged) or size (by the box's size alone)")
     p.add_argument("--schedule-ambiguous-both", action="store_true",
                    help="with --schedule gated: both experts after a frame with several boxes of an expert")
+    p.add_argument("--schedule-window", action="store_true",
+                   help="with --schedule gated: the far expert reads only a window of the frame around the chosen box "
+                        "(experiments.trials --schedule-window)")
     p.add_argument("--floor-frames", type=non_negative_int("--floor-frames"), default=FLOOR_FRAMES,
                    help=f"frames of the link-floor measurement after the landings (default {FLOOR_FRAMES}; 0: none)")
     p.add_argument("--pin-experts", nargs="?", const="split", choices=("split", "shared"), default=None,
@@ -349,6 +366,9 @@ def parse_args(argv=None):
                         "on the others; shared: both experts on the last CPU, the others left to the transport path")
     p.add_argument("--expert-policy", choices=("other", "batch", "idle"), default=None,
                    help="the experts' Linux scheduling policy (default: compose.yaml's EXPERT_POLICY)")
+    p.add_argument("--expert-threads", type=positive_int("--expert-threads"), default=None, metavar="N",
+                   help="each expert's intra-op threads (default: compose.yaml's EXPERT_THREADS); with more than one, "
+                        "leave --pin-experts out so an expert alone on a frame has every CPU")
     p.add_argument("--expert-backend", type=expert_backend, default=None, metavar="NAME[:PRECISION]",
                    help="what runs the experts' networks, e.g. onnxruntime or openvino:bf16 (default: compose.yaml's "
                         "EXPERT_BACKEND and EXPERT_PRECISION; f32 unless a precision is given)")

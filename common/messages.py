@@ -40,7 +40,7 @@ import numpy as np
 
 from common.keys import EXPERTS
 
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 SCHEMA_HISTORY = {
     1: "the header and every field not listed under a later version (Detections gained frame_stamp_ns and "
        "received_ns within version 1: optional there)",
@@ -57,6 +57,8 @@ SCHEMA_HISTORY = {
        "detection's CPU time); the message Schedule (which experts run on the next frame)",
     7: "Target: unseen (no box chosen because an expert of the mode never looked at the frame: in real time it "
        "was still busy with an earlier one; no news rather than a miss)",
+    8: "Schedule: window (the centre of the part of the next frame an expert with a window input reads); "
+       "Detections: window (the part of the frame it read)",
 }
 MAX_BOXES = 300  # detections per frame after NMS; more is a malformed message
 MAX_NAMES = 16  # names in a list of names (a Schedule's experts)
@@ -257,11 +259,15 @@ class PadPrior(Message):
 class Schedule(Message):
     """Fusion's word on which experts run on frame ``seq`` (of ``trial``): the others skip it, except on
     every ``probe_every``-th seq (seq % probe_every == 0), when all run. An expert holding no schedule for
-    this frame or the one before runs (a dead fusion never starves them)."""
+    this frame or the one before runs (a dead fusion never starves them). ``window``: ``[u, v]`` frame px, the
+    centre of the part of the frame an expert with a window input reads on that frame (the pad's last box;
+    fusion's ``--schedule-window``), empty = the whole frame."""
 
     run: list[str] = field(default_factory=list)
     probe_every: int = 5
+    window: list[float] = field(default_factory=list)
     KIND: ClassVar[str] = "Schedule"
+    MAX_WINDOW_PX: ClassVar[float] = 1e5  # |u|, |v| at most: a centre beyond it is no frame's
 
     def validate(self, key: str) -> None:
         bad = [e for e in self.run if e not in EXPERTS]
@@ -269,6 +275,9 @@ class Schedule(Message):
             raise MessageError(key, f"Schedule.run: {self.run} must be distinct experts of {EXPERTS}")
         if not 1 <= self.probe_every <= 1000:
             raise MessageError(key, f"Schedule.probe_every: {self.probe_every} outside 1..1000 frames")
+        _box(key, "Schedule.window", self.window, 2)
+        if not all(abs(x) <= self.MAX_WINDOW_PX for x in self.window):
+            raise MessageError(key, f"Schedule.window: {self.window} outside +-{self.MAX_WINDOW_PX:g} px")
 
     def asks(self, expert: str, seq: int) -> bool:
         """Whether ``expert`` runs on frame ``seq`` by this schedule (the probe included)."""
@@ -377,6 +386,8 @@ class Detections(Message):
     # True: the expert skipped this frame as fusion's schedule asked (no boxes: it did not look).
     skipped: bool = False
     cpu_ms: float = 0.0  # CPU time of the detection (the detecting thread's), ms; 0 = not measured
+    # The part of the frame the expert read, [x0, y0, w, h] frame px (fusion's schedule window); empty = all.
+    window: list[float] = field(default_factory=list)
     KIND: ClassVar[str] = "Detections"
 
     def validate(self, key: str) -> None:
@@ -398,6 +409,9 @@ class Detections(Message):
             raise MessageError(key, "Detections.skipped: a skipped frame has no boxes")
         if not 0.0 <= self.cpu_ms <= 1e6:
             raise MessageError(key, f"Detections.cpu_ms: {self.cpu_ms} outside 0..1e6 ms")
+        _box(key, "Detections.window", self.window, 4)
+        if self.window and not (self.window[2] > 0 and self.window[3] > 0):
+            raise MessageError(key, f"Detections.window: {self.window} must have a positive width and height")
 
     def best(self) -> list[float] | None:
         """The highest-confidence box, or None."""
@@ -559,12 +573,15 @@ class ResetReply(Message):
 _OPTIONAL[ResetRequest] = tuple(f.name for f in dataclasses.fields(ResetRequest))
 _INTRINSICS = ("fx", "fy", "cx", "cy")
 # Detections gained frame_stamp_ns and received_ns within schema 1; the others came later.
-_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS, "sigma_px", "conf_cal", "skipped", "cpu_ms")
+_OPTIONAL[Detections] = ("frame_stamp_ns", "received_ns", *_INTRINSICS, "sigma_px", "conf_cal", "skipped", "cpu_ms",
+                         "window")
+_OPTIONAL[Schedule] = ("window",)
 _OPTIONAL[Target] = (*_INTRINSICS, "sigma_px", "unseen")
 # The schema version that introduced each later field (SCHEMA_HISTORY), and each later Event kind.
 _BENCHMARK = ("pad_style", "twin_pad", "occlusion", "frame_drop", "camera_latency_ms")
 _SINCE: dict[type, dict[str, int]] = {Detections: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4, "conf_cal": 5,
-                                                   "skipped": 6, "cpu_ms": 6},
+                                                   "skipped": 6, "cpu_ms": 6, "window": 8},
+                                      Schedule: {"window": 8},
                                       Target: {**{k: 2 for k in _INTRINSICS}, "sigma_px": 4, "unseen": 7},
                                       ResetRequest: {k: 3 for k in _BENCHMARK}}
 _TYPE_SINCE = {Truth: 3, PadPrior: 3, Schedule: 6}  # message types added after version 1

@@ -39,7 +39,8 @@ import numpy as np
 
 from detector.errors import ExportedFileError, WeightsError, one_line
 from detector.exported import INPUT_NAME, ExportInfo, check_metadata, exported_path
-from detector.inference import decode, preprocess_nchw, scale_boxes, validate_frame
+from detector.inference import (WindowInputError, check_window_input, decode, preprocess_nchw, scale_boxes, shift_boxes,
+                                validate_frame, window_view)
 
 log = logging.getLogger(__name__)
 
@@ -94,9 +95,11 @@ class OpenVinoNet:
 
     ``precision``: ``f32``, or ``bf16`` where the CPU has it (else f32, :attr:`precision` says which ran).
     The inference runs on the calling thread's request (one stream, ``threads`` threads, no pinning: the
-    experts share the cores with the light services, and EXPERT_CPUS is the process's own affinity)."""
+    experts share the cores with the light services, and EXPERT_CPUS is the process's own affinity).
+    ``side``: compile the (fully convolutional) network for a square input of this side instead of the file's
+    (the expert's window, :attr:`ExportedExpert.window_input`)."""
 
-    def __init__(self, path, threads: int = 1, device: str = "cpu", precision: str = "f32"):
+    def __init__(self, path, threads: int = 1, device: str = "cpu", precision: str = "f32", side: int = 0):
         import openvino as ov
 
         if device != "cpu":
@@ -104,6 +107,8 @@ class OpenVinoNet:
         core = ov.Core()
         try:
             model = core.read_model(str(path))
+            if side:
+                model.reshape([1, 3, side, side])
             self.compiled = core.compile_model(model, "CPU", {
                 "INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
                 "INFERENCE_PRECISION_HINT": precision, "ENABLE_CPU_PINNING": False})
@@ -171,15 +176,18 @@ class ExportedExpert:
         threads: the runtime's intra-op threads (this session only; inter-op: 1).
         backend: ``onnxruntime`` or ``openvino``.
         precision: ``f32``, or ``bf16`` (openvino only; see the module docstring).
+        window_input: the side, px, of the network compiled a second time for :meth:`detect`'s window
+            (0: none; openvino only).
     Raises:
         ExportedFileError: ``path`` is refused (one line naming it and why).
+        WindowInputError: ``window_input`` is not one this backend and expert can run.
         WeightsError: ``weights`` is missing.
         ValueError: an unknown backend, or a precision the backend does not have.
         NoDeviceError: the backend cannot run on ``device``.
     """
 
     def __init__(self, path, weights, *, conf_threshold: float = 0.5, nms_iou: float = 0.5, threads: int = 1,
-                 device: str = "cpu", backend: str = "onnxruntime", precision: str = "f32"):
+                 device: str = "cpu", backend: str = "onnxruntime", precision: str = "f32", window_input: int = 0):
         check_precision(backend, precision)
         self.path, self.device, self.backend = str(path), device, backend
         if not os.path.isfile(self.path):
@@ -194,22 +202,34 @@ class ExportedExpert:
         self.precision = self.net.precision
         self.info: ExportInfo = check_metadata(path, self.net.metadata, weights)
         _check_graph(path, self.info, self.net)
+        self.input_size = self.info.input_size
+        self.window_input, self.window_net = check_window_input(window_input, self.input_size, backend), None
         if backend == "openvino":
             self.net.warm_up()  # only once the file is known to be the expert's (its input shape checked)
-        self.input_size = self.info.input_size
+            if self.window_input:
+                self.window_net = OpenVinoNet(path, threads, device, precision, side=self.window_input)
+                self.window_net.warm_up()
         self.conf_threshold, self.nms_iou = float(conf_threshold), float(nms_iou)
         self.meta = {"exported": self.path, "weights": str(weights), "quantization": self.info.quantization,
                      "backend": backend, "precision": self.precision}
         self.calibration = self.info.calibration
 
-    def detect(self, image_rgb: np.ndarray, with_sigma: bool = False) -> np.ndarray:
+    def detect(self, image_rgb: np.ndarray, with_sigma: bool = False, window=None) -> np.ndarray:
         """Helipad boxes ``(N, 5)`` [u, v, w, h, conf] (``(N, 6)`` with the centre's sigma) in frame px,
-        conf descending (as Expert.detect)."""
+        conf descending (as Expert.detect); ``window`` ``(x0, y0, w, h)``: only that part of the frame, read
+        by the network at :attr:`window_input` (:func:`detector.inference.window_at`)."""
         validate_frame(image_rgb)
-        levels = self.net(preprocess_nchw(image_rgb, self.input_size))
+        net, size = (self.net, self.input_size) if window is None else (self._window_net(), self.window_input)
+        img = window_view(image_rgb, window)
+        levels = net(preprocess_nchw(img, size))
         boxes = decode(levels, reg_max=self.info.reg_max, strides=self.info.strides,
                        conf_threshold=self.conf_threshold, nms_iou=self.nms_iou, with_sigma=with_sigma)
-        return scale_boxes(boxes, self.input_size, image_rgb.shape[:2])
+        return shift_boxes(scale_boxes(boxes, size, img.shape[:2]), window)
+
+    def _window_net(self):
+        if self.window_net is None:
+            raise ValueError("a window was given, but this expert has no window network (window_input 0)")
+        return self.window_net
 
 
 def check_precision(backend: str, precision: str) -> None:
@@ -232,7 +252,8 @@ def _check_graph(path, info: ExportInfo, net) -> None:
 
 
 def load_expert(weights, backend: str = "torch", *, conf_threshold: float = 0.5, nms_iou: float = 0.5,
-                threads: int = 1, exported: str | None = None, device: str = "cpu", precision: str = "f32"):
+                threads: int = 1, exported: str | None = None, device: str = "cpu", precision: str = "f32",
+                window_input: int = 0):
     """The expert of weights file ``weights`` on ``backend``; an exported file that is refused, or a
     runtime that cannot use ``device``, falls back to torch (f32), logged at WARNING naming the file, why,
     and the fallback.
@@ -241,6 +262,8 @@ def load_expert(weights, backend: str = "torch", *, conf_threshold: float = 0.5,
         exported: the exported file (default: beside the weights, :func:`detector.exported.exported_path`).
         device: ``cpu`` or ``cuda`` (see :class:`detector.expert.Expert`).
         precision: ``f32`` or ``bf16`` (openvino only).
+        window_input: the side, px, of a second network input for a window of the frame (0: none; openvino
+            or torch; :func:`check_window_input`).
     Raises:
         WeightsError: the weights file itself is missing or bad (no backend can run it).
         ValueError: an unknown backend or precision, or bf16 on a backend without it; or ``device`` is not
@@ -251,7 +274,7 @@ def load_expert(weights, backend: str = "torch", *, conf_threshold: float = 0.5,
         path = exported or exported_path(weights)
         try:
             return ExportedExpert(path, weights, conf_threshold=conf_threshold, nms_iou=nms_iou, threads=threads,
-                                  device=device, backend=backend, precision=precision)
+                                  device=device, backend=backend, precision=precision, window_input=window_input)
         except ExportedFileError as e:
             log.warning("%s backend refused %s; falling back to %s with torch", backend, e, weights)
         except ImportError as e:  # a runtime missing from this install: say so, run torch
@@ -261,8 +284,9 @@ def load_expert(weights, backend: str = "torch", *, conf_threshold: float = 0.5,
     from detector.expert import Expert  # torch is imported only here
 
     return Expert(str(weights), input_size=None, conf_threshold=conf_threshold, nms_iou=nms_iou, threads=threads,
-                  device=device)
+                  device=device, window_input=window_input)
 
 
 __all__ = ["BACKENDS", "DEVICES", "EXPORTED_BACKENDS", "PRECISIONS", "ExportedExpert", "ExportedFileError",
-           "NoDeviceError", "OnnxRuntimeNet", "OpenVinoNet", "WeightsError", "check_precision", "load_expert"]
+           "NoDeviceError", "OnnxRuntimeNet", "OpenVinoNet", "WeightsError", "WindowInputError", "check_precision",
+           "check_window_input", "load_expert"]

@@ -24,7 +24,8 @@ import torch
 
 from detector.calibration import Calibration
 from detector.errors import WeightsError, one_line
-from detector.inference import EXPERT_INPUT_SIZE, resize, scale_boxes, validate_frame
+from detector.inference import (EXPERT_INPUT_SIZE, check_window_input, resize, scale_boxes, shift_boxes, validate_frame,
+                                window_view)
 from detector.model import Detector, DetectorConfig, build_model, fuse_for_inference
 from detector.postprocess import postprocess
 
@@ -201,6 +202,8 @@ class Expert:
             :func:`check_device` refuses a device this machine lacks.
         trace: False runs the network eagerly (same outputs): for a handful of
             frames, where tracing (seconds) costs more than it saves.
+        window_input: the side, px, of a second network input for :meth:`detect`'s window of
+            the frame (0: none; detector.backends.check_window_input).
     """
 
     backend = "torch"  # what runs the network (detector.backends has the others)
@@ -218,6 +221,7 @@ class Expert:
         cfg: DetectorConfig | None = None,
         device: str = "cpu",
         trace: bool = True,
+        window_input: int = 0,
     ):
         self.meta: dict = {}
         self.device = check_device(device)
@@ -238,6 +242,10 @@ class Expert:
             torch.set_num_threads(int(threads))
         self.model.to(self.device)
         self.net = frozen(self.model, self.input_size, self.device) if trace else self.model.eval()
+        self.window_input = check_window_input(window_input, self.input_size, "torch")
+        self.window_net = None
+        if self.window_input:
+            self.window_net = frozen(self.model, self.window_input, self.device) if trace else self.net
 
     @staticmethod
     def _model_without_file(model, cfg):
@@ -247,26 +255,32 @@ class Expert:
         log.warning("expert has no weights: using a randomly initialised model (%s)", cfg)
         return fuse_for_inference(build_model(cfg)), cfg
 
-    def detect(self, image_rgb: np.ndarray, with_sigma: bool = False) -> np.ndarray:
+    def detect(self, image_rgb: np.ndarray, with_sigma: bool = False, window=None) -> np.ndarray:
         """Helipad boxes in one camera frame.
 
         Args:
             image_rgb: ``(H, W, 3)`` RGB uint8 frame (default 448x448).
             with_sigma: add a sixth column, the box centre's standard deviation from the
                 DFL head's distributions, frame px (:func:`detector.inference.centre_sigma`).
+            window: ``(x0, y0, w, h)`` frame px: only that part of the frame, read by the
+                network at :attr:`window_input` (:func:`detector.inference.window_at`).
         Returns:
             float32 ``(N, 5)`` rows ``[u, v, w, h, conf]``: box centre (u, v) and
             size (w, h) in frame px, confidence 0..1, sorted by conf descending.
         """
         validate_frame(image_rgb)
-        x = preprocess(image_rgb, self.input_size).to(self.device)
+        net, size = (self.net, self.input_size) if window is None else (self.window_net, self.window_input)
+        if net is None:
+            raise ValueError("a window was given, but this expert has no window network (window_input 0)")
+        img = window_view(image_rgb, window)
+        x = preprocess(img, size).to(self.device)
         with torch.inference_mode():
-            outputs = [o.cpu() for o in self.net(x)] if self.device != "cpu" else self.net(x)
+            outputs = [o.cpu() for o in net(x)] if self.device != "cpu" else net(x)
         boxes = postprocess(
             outputs, reg_max=self.cfg.reg_max, strides=self.model.strides,
             conf_threshold=self.conf_threshold, nms_iou=self.nms_iou, with_sigma=with_sigma,
         )[0]
-        return scale_boxes(boxes, self.input_size, image_rgb.shape[:2])
+        return shift_boxes(scale_boxes(boxes, size, img.shape[:2]), window)
 
 
 def calibration_of(meta: dict, source: str) -> Calibration:

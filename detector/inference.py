@@ -57,6 +57,54 @@ def scale_boxes(boxes: np.ndarray, input_size: int, frame_hw: tuple[int, int]) -
     return boxes
 
 
+def window_at(frame_hw: tuple[int, int], centre_uv, window_input: int, input_size: int) -> tuple[int, int, int, int]:
+    """``(x0, y0, w, h)`` in frame px: the window around ``centre_uv`` that a network of side ``window_input``
+    reads so that the pad keeps the scale it has in the whole frame at ``input_size`` (each side of the frame
+    times ``window_input / input_size``), moved inside the frame where the centre is near an edge."""
+    fh, fw = frame_hw
+    w = min(fw, max(1, round(window_input * fw / input_size)))
+    h = min(fh, max(1, round(window_input * fh / input_size)))
+    x0 = min(max(round(float(centre_uv[0]) - w / 2), 0), fw - w)
+    y0 = min(max(round(float(centre_uv[1]) - h / 2), 0), fh - h)
+    return int(x0), int(y0), int(w), int(h)
+
+
+class WindowInputError(ValueError):
+    """A window input the expert cannot run (EXPERT_WINDOW_INPUT)."""
+
+
+def check_window_input(window_input: int, input_size: int, backend: str) -> int:
+    """``window_input`` (0: none) if ``backend`` can run a window of that side for an expert of ``input_size``,
+    else WindowInputError naming why: a positive multiple of 32 below the input; ONNX Runtime runs the exported
+    file's fixed input only."""
+    window_input = int(window_input)
+    if not window_input:
+        return 0
+    if window_input % 32 or not 0 < window_input < input_size:
+        raise WindowInputError(f"window input {window_input} px: expected a multiple of 32 below the expert's input "
+                         f"{input_size} px")
+    if backend == "onnxruntime":
+        raise WindowInputError("a window needs the openvino or torch backend (onnxruntime runs the exported file's "
+                         "fixed input only)")
+    return window_input
+
+
+def window_view(image_rgb: np.ndarray, window: tuple[int, int, int, int] | None) -> np.ndarray:
+    """The part of the frame a detection reads: all of it, or ``window``'s pixels (a view, not a copy)."""
+    if window is None:
+        return image_rgb
+    x0, y0, w, h = window
+    return image_rgb[y0:y0 + h, x0:x0 + w]
+
+
+def shift_boxes(boxes: np.ndarray, window: tuple[int, int, int, int] | None) -> np.ndarray:
+    """Boxes in ``window`` px moved to frame px (in place, returned)."""
+    if window is not None:
+        boxes[:, 0] += window[0]
+        boxes[:, 1] += window[1]
+    return boxes
+
+
 def centre_sigma(probs: np.ndarray, stride: np.ndarray) -> np.ndarray:
     """``(n,)`` the box centre's standard deviation, px, from each side's DFL distribution ``probs``
     ``(n, 4, reg_max)``: u = (x1 + x2) / 2 has variance (var_l + var_r) / 4 (sides independent), v likewise;

@@ -100,7 +100,7 @@ def load_experts(mode: str, weights: dict[str, str] | None = None, backend: str 
     weights = weights or {"far": "weights/far.pt", "near": "weights/near.pt"}
     backend = backend or compose_backend()
     args = {"backend": backend, "conf": cfg.conf if conf is None else conf, "precision": precision_for(backend),
-            "nms_iou": cfg.nms_iou if nms_iou is None else nms_iou, "threads": 1, "device": device}
+            "nms_iou": cfg.nms_iou if nms_iou is None else nms_iou, "threads": 1, "device": device, "window_input": 0}
     names = ("far", "near") if mode == "dual" else (mode,)
     return {n: ExpertCore(n, load_detector(n, SimpleNamespace(weights=weights[n], **args))) for n in names}
 

@@ -32,7 +32,7 @@ import yaml
 SCENARIO_KEYS = ("scene_seeds", "scene_seed", "x0", "y0", "z0", "helipad", "wind", "gust", "weather", "frame_drop",
                  "camera_latency_ms", "twin_pad", "occlusion", "pad_style", "pad_prior_sigma_m", "clock", "camera_hz",
                  "time_limit_s", "schedule", "schedule_rule",
-                 "schedule_ambiguous_both")
+                 "schedule_ambiguous_both", "schedule_window")
 TOP_KEYS = ("trials", "seed", "models", "scenarios", "defaults")
 DEFAULT_CITIES = "0,9999"  # a scenario without scene_seed(s) draws each trial's city from these (never trained on)
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")  # a scenario name is a folder name

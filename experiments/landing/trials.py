@@ -218,7 +218,8 @@ class _Dispatch:
 def _local_vehicle(d: _Dispatch, w: int, router_port: int) -> None:
     a, model = d.a, d.model
     with LandingRunner(model, namespace=f"{a.namespace}/{slug(model.name)}/w{w}", log_path=d.out / "services.log",
-                       router_port=router_port, extra_env=schedule_env(a)) as runner:
+                       router_port=router_port, extra_env=schedule_env(a),
+                       service_env=schedule_service_env(a)) as runner:
         while (s := d.take()) is not None:
             d.record(s, fly_one(a, runner, model, s, d.out), f"w{w}")
 
@@ -277,19 +278,31 @@ def run_model(a, model: ModelConfig, starts: list[dict], out: Path, bar: tqdm, r
                          "them (--parallel 0 and every worker gone?); --resume flies them")
 
 
+FAR_WINDOW_INPUT = 416  # px: the far expert's window network with --schedule-window (224 of a 448 px frame)
+
+
 def schedule_options(a) -> dict:
-    """Fusion's schedule options that differ from its defaults (``--schedule``, and with gated its rule and
-    ``--schedule-ambiguous-both``): the paper's schedule has none."""
+    """Fusion's schedule options that differ from its defaults (``--schedule``, and with gated its rule,
+    ``--schedule-ambiguous-both`` and ``--schedule-window``): the paper's schedule has none."""
     if a.schedule == "both":
         return {}
     given = {"schedule": a.schedule, "schedule_rule": a.schedule_rule if a.schedule_rule != "expert" else None,
-             "schedule_ambiguous_both": a.schedule_ambiguous_both}
+             "schedule_ambiguous_both": a.schedule_ambiguous_both,
+             "schedule_window": getattr(a, "schedule_window", False)}
     return {k: v for k, v in given.items() if v not in (None, False)}
 
 
 def schedule_env(a) -> dict[str, str]:
     """:func:`schedule_options` as fusion's environment, for every model."""
     return {f"FUSION_{k.upper()}": "true" if v is True else str(v) for k, v in schedule_options(a).items()}
+
+
+def schedule_service_env(a) -> dict[str, dict[str, str]]:
+    """The per-service environment of the schedule options: with ``--schedule-window`` the far expert's
+    window input (the near expert reads whole frames: its network is the cheap one)."""
+    if not schedule_options(a).get("schedule_window"):
+        return {}
+    return {"far_expert": {"EXPERT_WINDOW_INPUT": str(FAR_WINDOW_INPUT)}}
 
 
 def fly_trial(a, runner: LandingRunner, model: ModelConfig, s: dict, out: Path | None = None) -> tuple:
@@ -471,6 +484,10 @@ def parse_args(argv=None):
     p.add_argument("--schedule-ambiguous-both", action="store_true",
                    help="with --schedule gated: both experts after a frame on which an expert reported more than one "
                         "box (a second pad or a decoy in view)")
+    p.add_argument("--schedule-window", action="store_true",
+                   help=f"with --schedule gated: the far expert reads only a window of the next frame around the "
+                        f"chosen box (its network at {FAR_WINDOW_INPUT} px instead of 832; the whole frame every "
+                        f"100th frame and after a frame without a box)")
     p.add_argument("--clock", choices=CLOCKS, default="lockstep",
                    help="lockstep: the sim waits for each frame's command (results do not depend on the host); "
                         "realtime: wall-clock rate, latency enters the results")

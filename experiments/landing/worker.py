@@ -116,12 +116,13 @@ class Worker:
         return {"row": row, "track": track, "diagnosis": diagnosis}
 
     def _runner(self, model, a):
-        from experiments.landing.trials import LandingRunner, schedule_env, slug
+        from experiments.landing.trials import LandingRunner, schedule_env, schedule_service_env, slug
 
         if model.name not in self.runners:
             log_path = self.log_dir / "services.log" if self.log_dir else None
             self.runners[model.name] = LandingRunner(model, namespace=f"worker/{slug(model.name)}",
-                                                     log_path=log_path, extra_env=schedule_env(a))
+                                                     log_path=log_path, extra_env=schedule_env(a),
+                                                     service_env=schedule_service_env(a))
         return self.runners[model.name]
 
     def close(self) -> None:

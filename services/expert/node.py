@@ -46,6 +46,7 @@ from common.keys import FRAME_SOURCES, Keys  # noqa: E402
 from common.service import Inbox, Latest, payload_bytes, stop_on_signals  # noqa: E402
 from common.trial_gate import TrialGate  # noqa: E402
 from detector.backends import BACKENDS, DEVICES, PRECISIONS  # noqa: E402  (torch-free: numpy and OpenCV)
+from detector.inference import window_at  # noqa: E402
 
 log = logging.getLogger("expert")
 
@@ -71,6 +72,9 @@ class ExpertCore:
         # protecting, so a late frame of an old trial is simply processed (no ended trials).
         self.gate = TrialGate(log, remember_ended=False)
         self.counts = self.gate.counts
+        # The side, px, of its network for a window of the frame (0: always the whole frame), and frames read so.
+        self.window_input = int(getattr(detector, "window_input", 0) or 0)
+        self.windowed = 0
 
     def admit(self, frame: Frame) -> bool:
         kind = self.gate.seq_fault(frame.trial, frame.seq)
@@ -80,16 +84,25 @@ class ExpertCore:
                                f"processed, seq {self.gate.last_seq}")
         return False
 
-    def skips(self, frame: Frame, schedule: Schedule | None, fusion_alive: bool) -> bool:
-        """Whether fusion's ``schedule`` lets this expert skip ``frame``: only a schedule of the frame's trial,
-        made for this frame or the one before, that does not ask for this expert (nor probes this seq), while
-        fusion is alive. Anything else (no schedule, an older one, fusion gone) runs: a dead fusion or a lost
-        message never starves the experts."""
+    @staticmethod
+    def standing(frame: Frame, schedule: Schedule | None, fusion_alive: bool) -> Schedule | None:
+        """Fusion's ``schedule`` if it stands for ``frame``: of the frame's trial, made for this frame or the one
+        before, while fusion is alive. Anything else (no schedule, an older one, fusion gone) is no schedule:
+        the expert runs on the whole frame, so a dead fusion or a lost message never starves the experts."""
         if schedule is None or not fusion_alive or schedule.trial != frame.trial:
-            return False
-        if not 0 <= frame.seq - schedule.seq <= 1:
-            return False
-        return not schedule.asks(self.name, frame.seq)
+            return None
+        return schedule if 0 <= frame.seq - schedule.seq <= 1 else None
+
+    def skips(self, frame: Frame, schedule: Schedule | None, fusion_alive: bool) -> bool:
+        """Whether a standing schedule does not ask for this expert on ``frame`` (nor probes this seq)."""
+        standing = self.standing(frame, schedule, fusion_alive)
+        return standing is not None and not standing.asks(self.name, frame.seq)
+
+    def window_centre(self, frame: Frame, schedule: Schedule | None, fusion_alive: bool) -> list[float] | None:
+        """The centre of the window to read ``frame`` in (a standing schedule's, for an expert with a window
+        input), or None: the whole frame."""
+        standing = self.standing(frame, schedule, fusion_alive)
+        return standing.window if self.window_input and standing is not None and standing.window else None
 
     def skipped(self, frame: Frame, received_ns: int = 0) -> Detections:
         """The answer to a skipped frame: no boxes, ``skipped`` set (fusion pairs it and does not wait)."""
@@ -100,13 +113,21 @@ class ExpertCore:
                           input_size=int(self.detector.input_size), frame_stamp_ns=frame.stamp_ns,
                           received_ns=received_ns, fx=frame.fx, fy=frame.fy, cx=frame.cx, cy=frame.cy)
 
-    def update(self, frame: Frame, key: str = "frame", received_ns: int = 0) -> Detections:
+    def update(self, frame: Frame, key: str = "frame", received_ns: int = 0,
+               window_centre: list[float] | None = None) -> Detections:
         """Detect on ``frame`` (raises MessageError for a JPEG that does not decode).
         ``received_ns``: wall clock when the frame arrived (0 = unknown), passed on
-        with the frame's stamp so that transport is measured where frames are used."""
+        with the frame's stamp so that transport is measured where frames are used.
+        ``window_centre``: read only the window around it (:meth:`window_centre`; needs a window input)."""
         img = frame.image(key)
+        window = None
+        if window_centre and self.window_input:
+            window = window_at(img.shape[:2], window_centre, self.window_input, self.detector.input_size)
+            self.windowed += 1
         t0, c0 = time.perf_counter(), time.thread_time()
-        boxes = np.asarray(self.detector.detect(img, with_sigma=True), dtype=np.float64)
+        found = self.detector.detect(img, with_sigma=True, window=window) if window else \
+            self.detector.detect(img, with_sigma=True)
+        boxes = np.asarray(found, dtype=np.float64)
         ms = (time.perf_counter() - t0) * 1000.0
         cpu_ms = (time.thread_time() - c0) * 1000.0  # one intra-op thread: the runtime computes on this one
         rows = boxes.reshape(len(boxes), -1) if boxes.size else np.zeros((0, 6))
@@ -117,7 +138,7 @@ class ExpertCore:
         self.gate.follow(frame.trial)
         self.gate.accept(frame.seq)
         return Detections(seq=frame.seq, t=frame.t, trial=frame.trial, expert=self.name, boxes=rows[:, :5].tolist(),
-                          sigma_px=sigma, conf_cal=conf_cal, cpu_ms=cpu_ms,
+                          sigma_px=sigma, conf_cal=conf_cal, cpu_ms=cpu_ms, window=list(window or ()),
                           inference_ms=ms, input_size=int(self.detector.input_size),
                           frame_stamp_ns=frame.stamp_ns, received_ns=received_ns,
                           fx=frame.fx, fy=frame.fy, cx=frame.cx, cy=frame.cy)
@@ -169,7 +190,8 @@ class ExpertNode:
                 self.pub.put(self.core.skipped(frame, received_ns).encode())
                 continue
             try:
-                det = self.core.update(frame, self.frame_key, received_ns)
+                det = self.core.update(frame, self.frame_key, received_ns,
+                                       self.core.window_centre(frame, self.schedule, self.fusion_alive))
             except (MessageError, ValueError) as e:  # undecodable JPEG, impossible image
                 self.inbox.drop(self.frame_key, e.reason if isinstance(e, MessageError) else str(e))
                 continue
@@ -180,13 +202,16 @@ class ExpertNode:
 def load_detector(expert: str, args):
     """The detector of its weights file on ``args.backend`` (torch is imported only for the torch backend, or
     when a refused exported file falls back to it, which is logged); a bad weights file is a one-line SystemExit."""
-    from detector.backends import WeightsError, load_expert
+    from detector.backends import WeightsError, WindowInputError, load_expert
 
     try:
         return load_expert(args.weights, args.backend, conf_threshold=args.conf, nms_iou=args.nms_iou,
-                           threads=args.threads, device=args.device, precision=args.precision)
+                           threads=args.threads, device=args.device, precision=args.precision,
+                           window_input=args.window_input)
     except WeightsError as e:
         raise SystemExit(f"{expert}_expert: --weights: {e}") from None
+    except WindowInputError as e:
+        raise SystemExit(f"{expert}_expert: --window-input (env EXPERT_WINDOW_INPUT): {e}") from None
     except ValueError as e:  # a device this machine lacks
         raise SystemExit(f"{expert}_expert: --device (env EXPERT_DEVICE): {e}") from None
 
@@ -201,18 +226,29 @@ def claim_cpu(cpus: set[int] | None) -> None:
         os.sched_setaffinity(0, cpus)
 
 
-def lower_inference_thread(nice: int, policy: str = "other") -> None:
-    """Lower the calling thread alone, the one that runs the network with its one intra-op thread: scheduling
+def process_threads() -> set[int]:
+    """Native ids of this process's threads now (Linux's /proc/self/task)."""
+    return {int(t) for t in os.listdir("/proc/self/task")}
+
+
+def lower_inference_thread(nice: int, policy: str = "other", tids: set[int] | None = None) -> None:
+    """Lower the threads that run the network, the calling thread unless ``tids`` are given (main: every thread
+    up after the warm-up, i.e. this one and the runtime's intra-op pool, before Zenoh starts): scheduling
     ``policy``, then ``nice`` added (Linux keeps both per thread). Called once Zenoh's threads run, which keep
     the process's: a frame for this expert is taken off the link at once, not behind its own convolution on a
     shared core (the loop's transport tail at 20 Hz). The light services (router, sim, fusion, controller)
     preempt the convolution; ``idle`` (SCHED_IDLE) makes every normal thread that wakes preempt it (the
-    scheduler's rule for that class); it still gets every idle cycle."""
-    tid = threading.get_native_id()
-    if policy != "other":
-        os.sched_setscheduler(tid, POLICIES[policy], os.sched_param(0))
-    if nice:
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    scheduler's rule for that class); it still gets every idle cycle. All of the pool, not the calling thread
+    alone: with ``--threads 2`` a pool thread left at the process's niceness starves the other expert's lowered
+    share of the same frame (measured, session 31: the far expert 61 ms a frame in the loop, 32 alone)."""
+    for tid in {threading.get_native_id()} if tids is None else tids:
+        try:
+            if policy != "other":
+                os.sched_setscheduler(tid, POLICIES[policy], os.sched_param(0))
+            if nice:
+                os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+        except ProcessLookupError:  # a pool thread that has ended since
+            continue
 
 
 def main(expert: str, args: argparse.Namespace) -> None:
@@ -221,20 +257,23 @@ def main(expert: str, args: argparse.Namespace) -> None:
     claim_cpu(cpu_set(args.cpus))
     detector = load_detector(expert, args)
     warm_up(detector)
+    compute = process_threads()  # this thread and the runtime's pool, which the warm-up started; not Zenoh's
     stop = stop_on_signals()
     with zs.open_session(conf, stop) as session:
         node = ExpertNode(session, keys, ExpertCore(expert, detector), args.frame_source)
-        lower_inference_thread(args.nice, args.policy)  # Zenoh's threads are up and keep the process's
-        log.info("%s expert ready on %s (frames %s, input %d, conf %.2f, %d threads, inference policy %s nice %d, "
-                 "cpus %s, weights %s, backend %s %s, confidence %s)", expert, keys.ns, node.frame_key,
-                 detector.input_size, args.conf, args.threads, args.policy, os.nice(0),
+        lower_inference_thread(args.nice, args.policy, compute)  # Zenoh's threads are up and keep the process's
+        log.info("%s expert ready on %s (frames %s, input %d, window input %s, conf %.2f, %d threads, inference "
+                 "policy %s nice %d, cpus %s, weights %s, backend %s %s, confidence %s)", expert, keys.ns,
+                 node.frame_key, detector.input_size, node.core.window_input or "none", args.conf, args.threads,
+                 args.policy, os.nice(0),
                  ",".join(map(str, sorted(os.sched_getaffinity(0)))), args.weights, detector.backend,
                  detector.precision,
                  "calibrated" if node.core.calibration else "uncalibrated (no fit in the weights file)")
         node.run(stop)
         skipped = " ".join(f"{k}={n}" for k, n in sorted(node.core.counts.items())) or "none"
-        log.info("%s expert stopped: %d frames processed, %d overwritten unseen, %d bad dropped, skipped: %s", expert,
-                 node.processed, node.slot.overwritten, node.inbox.dropped, skipped)
+        log.info("%s expert stopped: %d frames processed (%d in a window), %d overwritten unseen, %d bad dropped, "
+                 "skipped: %s", expert, node.processed, node.core.windowed, node.slot.overwritten, node.inbox.dropped,
+                 skipped)
 
 
 def warm_up(detector, calls: int = 2) -> None:
@@ -288,6 +327,11 @@ class ExpertConfig:
     conf: float = param(0.5, "confidence threshold, chosen on validation scenes (weights/MODEL_CARD.md)", lo=0.0,
                         hi=1.0)
     nms_iou: float = param(0.5, "NMS IoU threshold", lo=0.0, hi=1.0)
+    window_input: int = param(0, "side of the network's input for a window of the frame, read when fusion's "
+                                 "schedule names one (fusion --schedule-window): the window is this / the input "
+                                 "of each frame side, so the pad keeps its whole-frame scale (0: always the whole "
+                                 "frame; a multiple of 32 below the input; openvino or torch backend)", "px",
+                              lo=0, hi=4096)
     threads: int = param(1, "intra-op threads of torch or the backend's runtime (two experts share two cores)",
                          "threads", lo=1, hi=64)
     nice: int = param(10, "niceness added to the inference thread (Zenoh's threads keep the process's): the "

@@ -193,7 +193,8 @@ def main(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
             f"{cfg.schedule} (rule {cfg.schedule_rule}: far alone while its box is under "
             f"{cfg.schedule_far_below_px:g} px, near alone while its box is over {cfg.schedule_near_above_px:g} px"
             f"{', both after a frame with several boxes of an expert' * cfg.schedule_ambiguous_both}, "
-            f"probe every {cfg.schedule_probe_every})")
+            f"probe every {cfg.schedule_probe_every}"
+            f"{f', window on the box, whole frame every {cfg.schedule_window_full_every}' * cfg.schedule_window})")
         log.info("fusion up: mode=%s gate=%s smoothing=%s window=%d deadline=%.3f s schedule=%s, publishing %s",
                  cfg.mode, cfg.gate, cfg.smoothing, cfg.window, cfg.deadline_s, schedule, keys.target)
         while not stop.wait(POLL_S):

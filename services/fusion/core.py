@@ -32,7 +32,13 @@ valid or not (the lock-step simulator waits for the command of every frame):
    box (a second pad or a decoy in view) puts the next one on both, so that the
    gate weighs a box of each expert rather than one expert's best. The experts
    answer a skipped frame with an empty ``skipped`` Detections, so pairing never
-   waits for them.
+   waits for them. With ``schedule_window`` the schedule also names a window:
+   the centre of the chosen raw box, so that an expert with a window input
+   (the far expert's EXPERT_WINDOW_INPUT) reads only the part of the next frame
+   around the pad, at the pad's whole-frame scale; none (the whole frame) on
+   every ``schedule_window_full_every``-th frame, so that a better pad is found
+   again, and after a frame looked at without a box, unless the last box was
+   large (the last metres, below the far expert's range).
 
 State (pending frames, smoothing window, track, last seq) resets on a trial's
 reset Event and when detections of a new trial id arrive; late detections of
@@ -127,6 +133,12 @@ class FusionConfig:
                                                  "more than one box (a second pad or a decoy in view)")
     schedule_probe_every: int = param(5, "gated: every expert runs on each N-th frame (seq % N == 0) all the same, "
                                          "so a skipped expert is never blind for long", "frames", lo=1, hi=1000)
+    schedule_window: bool = param(False, "gated: name the chosen box's centre as the next frame's window, which an "
+                                         "expert with a window input (EXPERT_WINDOW_INPUT) reads instead of the "
+                                         "whole frame")
+    schedule_window_full_every: int = param(100, "gated, with a window: no window (the whole frame) on each N-th "
+                                                "frame (seq % N == 0), and after a frame without a box",
+                                            "frames", lo=1, hi=100000)
     # Learned gate (gate = "learned"): the model file.
     learned_model: str = param("weights/gate.json", "the learned gate's model (gate=learned), from python -m "
                                                     "experiments.train_gate")
@@ -303,6 +315,7 @@ class Fusion:
         self._prev_pick: list[float] | None = None  # the learned gate's previous box (its temporal context)
         self._misses = 0
         self._ambiguous: dict[int, bool] = {}  # the gated schedule's: seq -> an expert reported several boxes
+        self._window: list[float] = []  # the schedule's window: [u, v, side] of the pad's last box, frame px
         self._smoother.reset()
         if self._tracked is not None:
             self._tracked.reset()
@@ -541,8 +554,27 @@ class Fusion:
             elif (by_size or target.expert == "near") and side > cfg.schedule_near_above_px:
                 run = ["near"]
         self.counts[f"scheduled_{'both' if len(run) > 1 else run[0]}"] += 1
+        window = self._window_after(target)
+        self.counts["scheduled_window"] += bool(window)
         return Schedule(seq=target.seq + 1, t=target.t, trial=target.trial, run=run,
-                        probe_every=cfg.schedule_probe_every)
+                        probe_every=cfg.schedule_probe_every, window=window)
+
+    def _window_after(self, target: Target) -> list[float]:
+        """The next frame's window centre, frame px: the chosen raw box's (the pad where it was last seen, not
+        the smoothed box, which lags it), or none (the whole frame) on each frame of the full-frame cadence and
+        after a frame looked at without a box, unless that box was over ``schedule_near_above_px``. Kept over
+        such a frame and over an unseen one (in real time an expert still busy: no news): the whole frame is the
+        far expert's slow one (a slow answer makes the next frame unseen again), and a pad last seen that large
+        is below the far expert's range (the last metres, where the pad fills the frame)."""
+        cfg = self.cfg
+        if not cfg.schedule_window:
+            return []
+        if target.valid and len(target.raw_box) == 4:
+            w, h = target.raw_box[2:]
+            self._window = [round(target.raw_box[0], 2), round(target.raw_box[1], 2), math.sqrt(max(w * h, 0.0))]
+        elif not target.unseen and self._window and self._window[2] <= cfg.schedule_near_above_px:
+            self._window = []
+        return [] if (target.seq + 1) % cfg.schedule_window_full_every == 0 else self._window[:2]
 
     def _note_ambiguity(self, seq: int, every: list) -> None:
         """Whether an expert reported more than one box on ``seq`` (read once by :meth:`schedule_after`)."""
@@ -564,7 +596,8 @@ class Fusion:
             extra = f" track_rejected={self._tracked.rejected} track_drops={self._tracked.drops}"
         if self.cfg.schedule == "gated":
             extra += "".join(f" {k}={c[k]}" for k in ("scheduled_far", "scheduled_near", "scheduled_both",
-                                                      "scheduled_ambiguous", "skipped_far", "skipped_near"))
+                                                      "scheduled_ambiguous", "scheduled_window", "skipped_far",
+                                                      "skipped_near"))
         return (f"frames={c['frames']} valid={c['valid']} far={c['chose_far']} near={c['chose_near']} "
                 f"switches={c['switches']} deadline={c['deadline']} overtaken={c['overtaken']} unseen={c['unseen']} "
                 f"stale={c['stale']} duplicate={c['duplicate']} old_trial={c['old_trial']} "

@@ -131,3 +131,33 @@ def test_eval_detector_refuses_another_experts_exported_file(tmp_path):
     with pytest.raises(SystemExit, match="near.onnx"):
         eval_detector.main(["--expert", "far", "--weights", str(ROOT / "weights/far.pt"), "--out", str(tmp_path),
                             "--exported", str(ROOT / "weights/near.onnx")])
+
+
+@pytest.fixture(scope="module")
+def far_windowed():
+    """The shipped far expert with its window network (fusion's --schedule-window), on torch and OpenVINO."""
+    pt = ROOT / "weights" / "far.pt"
+    return {b: load_expert(pt, b, window_input=416) for b in ("torch", "openvino")}
+
+
+def test_the_far_experts_window_finds_the_pad_where_the_whole_frame_does(frames, far_windowed):
+    """On validation frames, a window of the frame centred 20 px off the whole frame's top box (the pad as
+    fusion last saw it, one frame earlier) gives that box again, in frame px, within 2 px; OpenVINO's window
+    gives torch's window boxes within 1e-3 px, as on the whole frame."""
+    from detector.inference import window_at
+
+    ref, ov = far_windowed["torch"], far_windowed["openvino"]
+    assert ov.backend == "openvino" and ov.window_input == 416 == ref.window_input
+    compared = 0
+    for i, img in enumerate(frames["far"]):
+        whole = ref.detect(img, with_sigma=True)
+        if not len(whole):
+            continue  # a pad-free frame: nothing to centre a window on
+        window = window_at(img.shape[:2], whole[0, :2] + np.array([20.0, -12.0]), 416, 832)
+        want, got = ref.detect(img, with_sigma=True, window=window), ov.detect(img, with_sigma=True, window=window)
+        assert len(want), f"frame {i}: the window {window} lost the pad at {whole[0, :4]}"
+        assert np.abs(want[0, :2] - whole[0, :2]).max() <= 2.0, f"frame {i}: {want[0, :4]} vs {whole[0, :4]}"
+        assert abs(float(want[0, 4]) - float(whole[0, 4])) <= 0.15
+        assert got.shape == want.shape and np.abs(got[:, :4] - want[:, :4]).max() <= MAX_BOX_DIFF_PX
+        compared += 1
+    assert compared >= len(frames["far"]) // 2, "too few frames with a pad for the comparison to mean anything"

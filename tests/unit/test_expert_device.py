@@ -58,7 +58,7 @@ def test_cuda_without_a_gpu_is_refused_in_one_line_on_every_backend(tiny_weights
     with caplog.at_level(logging.WARNING), pytest.raises(ValueError, match="no CUDA device here"):
         load_expert(tiny_weights, "onnxruntime", device="cuda")  # no file beside it: refused, then torch refuses
     args = argparse.Namespace(weights=str(tiny_weights), backend="torch", conf=0.5, nms_iou=0.5, threads=1,
-                              device="cuda", precision="f32")
+                              device="cuda", precision="f32", window_input=0)
     with pytest.raises(SystemExit, match=r"near_expert: --device \(env EXPERT_DEVICE\): device 'cuda'"):
         load_detector("near", args)
 

@@ -1,4 +1,4 @@
-"""The expert lowers the priority of its inference thread alone (services.expert.node.lower_inference_thread):
+"""The expert lowers the priority of the threads that run its network (services.expert.node.lower_inference_thread):
 its scheduling policy and niceness; Zenoh's threads, which take its frames off the link, keep the process's
 (issue 14 §3's transport tail). Each test lowers a thread of its own, which takes its priority with it."""
 from __future__ import annotations
@@ -67,3 +67,39 @@ def test_the_policy_is_the_inference_threads_alone(policy, want):
     t.join(10)
     assert seen["inference"] == getattr(os, want)
     assert os.sched_getscheduler(threading.get_native_id()) == os.SCHED_OTHER
+
+
+def test_given_threads_are_lowered_and_one_started_after_the_snapshot_keeps_its_niceness():
+    """main lowers every thread up after the warm-up (the runtime's intra-op pool beside the calling thread),
+    none that Zenoh starts later."""
+    from services.expert.node import process_threads
+
+    seen, pool_up, snapshot_taken, lowered = {}, threading.Event(), threading.Event(), threading.Event()
+
+    def waiter(name, up=None):  # a thread that reports its niceness once the lowering is done
+        if up:
+            up.set()
+        lowered.wait(10)
+        seen[name] = _niceness()
+
+    def owner():  # owns the lowering, as main's thread does; its own niceness goes with it
+        pool = threading.Thread(target=waiter, args=("pool", pool_up))
+        pool.start()
+        pool_up.wait(10)
+        tids = process_threads()
+        snapshot_taken.set()
+        later = threading.Thread(target=waiter, args=("later",))
+        later.start()
+        assert pool.native_id in tids and later.native_id not in tids
+        lower_inference_thread(4, tids={pool.native_id, threading.get_native_id()})
+        seen["owner"] = _niceness()
+        lowered.set()
+        pool.join(10)
+        later.join(10)
+
+    before = _niceness()
+    t = threading.Thread(target=owner)
+    t.start()
+    t.join(20)
+    assert seen == {"owner": min(19, before + 4), "pool": min(19, before + 4), "later": before}
+    assert _niceness() == before

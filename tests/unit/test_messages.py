@@ -56,7 +56,8 @@ SAMPLES: dict[type, Message] = {
                                pitch=-0.02, yaw=3.0, agl=70.0, on_ground=False),
     Detections: Detections(**_header(), expert="far", boxes=[[224.0, 200.5, 30.0, 31.0, 0.9],
                                                               [10.0, 20.0, 5.0, 6.0, 0.25]],
-                           inference_ms=41.5, input_size=832, sigma_px=[1.5, 4.25], conf_cal=[0.95, 0.125]),
+                           inference_ms=41.5, input_size=832, sigma_px=[1.5, 4.25], conf_cal=[0.95, 0.125],
+                           window=[112.0, 96.0, 224.0, 224.0]),
     Target: Target(**_header(), mode="dual", expert="near", raw_box=[220.0, 230.0, 40.0, 41.0],
                    box=[221.0, 229.0, 39.5, 40.5], conf=0.8, distances_px={"far": 12.5, "near": 4.0},
                    valid=True, sigma_px=1.25),
@@ -67,7 +68,7 @@ SAMPLES: dict[type, Message] = {
                                wind_mps=3.0, wind_dir_deg=45.0, gust_mps=0.5, weather="dusk",
                                camera_hz=10.0, time_limit_s=120.0),
     ResetReply: ResetReply(**_header(seq=0), ok=True, error=""),
-    Schedule: Schedule(**_header(), run=["far"], probe_every=5),
+    Schedule: Schedule(**_header(), run=["far"], probe_every=5, window=[230.5, 210.0]),
 }
 CLASSES = list(SAMPLES)
 
@@ -109,7 +110,7 @@ def test_encode_fills_version_and_wall_clock_stamp():
 
 
 def test_the_version_says_which_optional_fields_a_payload_carries():
-    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 7
+    assert SCHEMA_VERSION == max(SCHEMA_HISTORY) == 8
     old = _wire(Detections(seq=1, expert="far", frame_stamp_ns=5))
     assert old["v"] == 1 and "fx" not in old and old["frame_stamp_ns"] == 5  # readable by version-1 code
     new = _wire(Detections(seq=1, expert="far", fx=224.0, fy=224.0, cx=224.0, cy=224.0))
@@ -131,6 +132,8 @@ def test_the_version_says_which_optional_fields_a_payload_carries():
     assert Detections.decode(msgpack.packb(cal), "k").conf_cal == []
     assert _wire(Detections(seq=1, expert="near", skipped=True))["v"] == 6
     assert _wire(Detections(seq=1, expert="near", cpu_ms=3.5))["v"] == 6
+    assert _wire(Schedule(seq=1, run=["far"]))["v"] == 6 and _wire(Schedule(seq=1, window=[1.0, 2.0]))["v"] == 8
+    assert _wire(Detections(seq=1, expert="far", window=[0, 0, 224, 224]))["v"] == 8
 
 
 @pytest.mark.parametrize("conf_cal, why", [([0.5, 0.5], "2 values for 1 boxes"),
@@ -483,6 +486,18 @@ def test_the_schedule_is_a_schema_6_message_with_its_probe():
             Schedule.decode(Schedule(run=bad).encode(), "k")
     with pytest.raises(MessageError, match="Schedule.probe_every"):
         Schedule.decode(Schedule(probe_every=0).encode(), "k")
+
+
+@pytest.mark.parametrize("cls,window,why", [
+    (Schedule, [1.0], "Schedule.window: expected 2 numbers or none"),
+    (Schedule, [2e5, 1.0], "Schedule.window: .* outside"),
+    (Detections, [0.0, 0.0, 224.0], "Detections.window: expected 4 numbers or none"),
+    (Detections, [0.0, 0.0, 0.0, 224.0], "Detections.window: .* positive width and height"),
+])
+def test_a_bad_window_is_named(cls, window, why):
+    kw = {"expert": "far"} if cls is Detections else {}
+    with pytest.raises(MessageError, match=why):
+        cls.decode(cls(seq=1, window=window, **kw).encode(), "k")
 
 
 def test_a_skipped_frame_has_no_boxes_and_cpu_time_is_bounded():

@@ -214,46 +214,42 @@ def test_the_pad_prior_is_the_pad_plus_an_error_drawn_per_trial():
     assert pad_prior(parse_args([]), plain[0]) is None
 
 
-@pytest.mark.parametrize("name", ["standard", "quick", "gating", "schedule", "schedule_both", "schedule_size",
-                                  "schedule_size_ambiguous"])
+# Each suite flown beside another and paired with it: (the other, the only settings that differ).
+DERIVED_SUITES = {
+    "schedule_both": ("schedule", {"schedule": "both"}),  # the paper's schedule
+    "schedule_size": ("schedule", {"schedule_rule": "size"}),  # the gated rule by the box's size alone
+    "schedule_size_ambiguous": ("schedule_size", {"schedule_ambiguous_both": True}),  # both after several boxes
+    "schedule_window": ("schedule", {"schedule_window": True}),  # the far expert in a window
+}
+
+
+@pytest.mark.parametrize("name", ["standard", "quick", "gating", "schedule", *DERIVED_SUITES])
 def test_the_shipped_suites_load_and_pair_their_trials_with_the_standard_table(name):
     from pathlib import Path
 
     from experiments.landing.suite import load_suite
 
-    suite = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / f"{name}.yaml")
+    suites = Path(__file__).resolve().parents[2] / "experiments" / "suites"
+    suite = load_suite(suites / f"{name}.yaml")
     assert suite.scenarios and all(sc.trials >= 1 and sc.models for sc in suite.scenarios.values())
     if name == "gating":  # the same seed and settings as the standard scenarios of the same name
-        standard = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "standard.yaml")
+        standard = load_suite(suites / "standard.yaml")
         for sc_name, sc in suite.scenarios.items():
             mine = {k: v for k, v in sc.settings.items() if k != "pad_prior_sigma_m"}
             assert sc.seed == standard.scenarios[sc_name].seed and mine == standard.scenarios[sc_name].settings
         assert "dual:oracle" in suite.models() and "dual:prior" in suite.models()
     if name == "schedule":  # the gating suite's trials, the paper's dual, only the schedule differs
-        gating = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "gating.yaml")
+        gating = load_suite(suites / "gating.yaml")
         assert suite.scenarios.keys() == gating.scenarios.keys() and suite.models() == ["dual"]
         for sc_name, sc in suite.scenarios.items():
             mine = {k: v for k, v in sc.settings.items() if k != "schedule"}
             assert sc.settings["schedule"] == "gated" and sc.seed == gating.scenarios[sc_name].seed
             assert mine == gating.scenarios[sc_name].settings and sc.trials == gating.scenarios[sc_name].trials
-    if name == "schedule_both":  # the schedule suite's trials and order, only the schedule differs
-        gated = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "schedule.yaml")
-        assert list(suite.scenarios) == list(gated.scenarios) and suite.models() == gated.models()
+    if name in DERIVED_SUITES:  # the other suite's trials and order; only the named settings differ
+        base_name, delta = DERIVED_SUITES[name]
+        base = load_suite(suites / f"{base_name}.yaml")
+        assert list(suite.scenarios) == list(base.scenarios) and suite.models() == base.models()
         for sc_name, sc in suite.scenarios.items():
-            other = gated.scenarios[sc_name]
-            assert sc.settings["schedule"] == "both" and sc.seed == other.seed and sc.trials == other.trials
-            assert {**sc.settings, "schedule": "gated"} == other.settings
-    if name == "schedule_size":  # the schedule suite's trials and order, only the gated rule differs
-        gated = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "schedule.yaml")
-        assert list(suite.scenarios) == list(gated.scenarios) and suite.models() == gated.models()
-        for sc_name, sc in suite.scenarios.items():
-            other = gated.scenarios[sc_name]
-            assert sc.settings["schedule_rule"] == "size" and sc.seed == other.seed and sc.trials == other.trials
-            assert {k: v for k, v in sc.settings.items() if k != "schedule_rule"} == other.settings
-    if name == "schedule_size_ambiguous":  # the size rule's suite, both experts after a frame of several boxes
-        size = load_suite(Path(__file__).resolve().parents[2] / "experiments" / "suites" / "schedule_size.yaml")
-        assert list(suite.scenarios) == list(size.scenarios) and suite.models() == size.models()
-        for sc_name, sc in suite.scenarios.items():
-            other = size.scenarios[sc_name]
-            assert sc.settings["schedule_ambiguous_both"] is True and sc.seed == other.seed
-            assert {k: v for k, v in sc.settings.items() if k != "schedule_ambiguous_both"} == other.settings
+            other = base.scenarios[sc_name]
+            assert sc.seed == other.seed and sc.trials == other.trials
+            assert sc.settings == {**other.settings, **delta} and sc.settings != other.settings
