@@ -9,7 +9,8 @@ same cities, starts and wind draws). For each scenario in both, the trials flown
 success counts, mean error by the paper's rule (a failure counts max(error, 10 m)), mean error where it
 landed, and the Wilcoxon signed-rank p of the paired errors; whether the after run's success count lies in the
 before run's Wilson 95 % interval and its mean error in the before run's bootstrap 95 % interval of the mean
-(a change that should cost nothing, such as issue 14's gated schedule, must stay inside both); and, where
+(a change that should cost nothing, such as issue 14's gated schedule, must stay inside both; the table says
+on which side a scenario outside lies: ``no: better``, nothing worse, or ``no: worse``); and, where
 the rows count them (``expert_cpu_s``), the experts' CPU seconds per landing. Writes ``before_after.json`` and
 ``before_after.md`` to ``--out`` (default: the after folder), prints the table and ends with
 
@@ -84,6 +85,17 @@ def inside_before(r: dict) -> bool:
     return lo - eps <= a["success"] / n <= hi + eps and elo - eps <= a["mean_error_m"] <= ehi + eps
 
 
+def outside_side(r: dict) -> str:
+    """``yes`` (inside both of the before run's intervals), else on which side the after run lies outside:
+    ``no: better`` (more landings or a lower mean error, nothing worse) or ``no: worse``."""
+    if r["inside_before_ci95"]:
+        return "yes"
+    b, a, n = r["before"], r["after"], r["n"]
+    eps = 1e-9
+    no_worse = a["success"] / n >= b["success_ci95"][0] - eps and a["mean_error_m"] <= b["mean_error_ci95"][1] + eps
+    return "no: better" if no_worse else "no: worse"
+
+
 def cpu_change_pct(result: dict) -> float | None:
     """After against before, % of the experts' CPU seconds over every paired trial that counts them."""
     pairs = [(r["before"]["expert_cpu_s"] * r["n"], r["after"]["expert_cpu_s"] * r["n"]) for r in result.values()
@@ -120,7 +132,7 @@ def table(result: dict, model: str) -> str:
         lines.append(f"| {name} | {r['n']} | {b['success']} / {a['success']} | {_m(b['mean_error_m'])} / "
                      f"{_m(a['mean_error_m'])} | {_m(b['mean_success_error_m'])} / {_m(a['mean_success_error_m'])} | "
                      f"{_m(b['max_error_m'])} / {_m(a['max_error_m'])} | {p} | "
-                     f"{'yes' if r['inside_before_ci95'] else 'no'} | "
+                     f"{outside_side(r)} | "
                      f"{_m(b['expert_cpu_s'])} / {_m(a['expert_cpu_s'])} |")
     return "\n".join(lines) + "\n"
 

@@ -283,3 +283,41 @@ def test_an_exported_backend_answers_torchs_boxes_without_loading_torch(router, 
         assert f"backend {backend} " in log_path.read_text()  # the ready line says what runs, at which precision
     finally:
         stop_process(proc)
+
+
+def test_a_window_named_by_a_live_fusions_schedule_is_read_and_the_whole_frame_once_fusion_is_gone(
+        router, client, link, scene_frame, tmp_path):
+    """An expert with ``--window-input`` reads only the window a standing Schedule names (reported in its
+    Detections, the pad's box in frame px as on the whole frame), and the whole frame once fusion's
+    liveliness token is gone."""
+    from common.messages import Schedule
+
+    img, truth = scene_frame
+    ns = "test/exp-window"
+    keys, log_path = Keys(ns), tmp_path / "near_expert_window.log"
+    proc = spawn(["-m", "services.near_expert", "--connect", router, "--namespace", ns, "--backend", "openvino",
+                  "--window-input", "256"], log_path)
+    try:
+        deadline = time.monotonic() + READY_S
+        while not any(r.ok is not None for r in client.liveliness().get(keys.alive("near_expert"), timeout=1.0)):
+            assert proc.poll() is None, f"exited with {proc.returncode}:\n{log_path.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, f"not alive after {READY_S} s:\n{log_path.read_text()[-3000:]}"
+            time.sleep(0.2)
+        assert "window input 256" in log_path.read_text()
+        windowed = Link(client, proc, log_path, keys)
+        fusion = client.liveliness().declare_token(keys.alive("fusion"))
+        time.sleep(0.5)  # the expert's liveliness subscriber sees fusion arrive
+        centre = [float(truth[0]) + 15.0, float(truth[1]) - 10.0]
+        client.put(keys.schedule, Schedule(seq=41, trial="win", run=["near"], window=centre).encode())
+        time.sleep(0.3)
+        got = windowed.answer(frame(img, seq=41, trial="win"), seq=41)
+        whole = link.answer(frame(img, seq=41, trial="win-whole"), seq=41)
+        assert got.window and got.window[2:] == [224.0, 224.0]  # 256 / 512 of each side of the 448 px frame
+        assert got.boxes and iou(got.boxes[0][:4], whole.boxes[0][:4]) > 0.8
+        fusion.undeclare()
+        time.sleep(0.5)
+        client.put(keys.schedule, Schedule(seq=42, trial="win", run=["near"], window=centre).encode())
+        assert windowed.answer(frame(img, seq=42, trial="win"), seq=42).window == []  # fusion gone: all of it
+        windowed.close()
+    finally:
+        stop_process(proc)

@@ -363,11 +363,16 @@ def prior_faults(d, r: Draws) -> None:
 
 
 def schedule_bases() -> list[Schedule]:
-    return [Schedule(seq=s, t=0.1 * s, trial=TRIAL, run=[["far"], ["near"], ["far", "near"]][s % 3]) for s in range(3)]
+    return [Schedule(seq=s, t=0.1 * s, trial=TRIAL, run=[["far"], ["near"], ["far", "near"]][s % 3],
+                     window=[224.0 + s, 200.0] if s % 2 else []) for s in range(3)]
 
 
 def schedule_faults(d, r: Draws) -> None:
-    d[r.pick(("run", "probe_every"))] = r.pick((["mid"], ["far", "far"], 0, -5, "far", [1], 10**9))
+    field = r.pick(("run", "probe_every", "window"))
+    if field == "window":
+        d["window"] = r.pick(([1.0], [float("nan"), 2.0], [1e9, 0.0], "centre", [1.0, 2.0, 3.0]))
+    else:
+        d[field] = r.pick((["mid"], ["far", "far"], 0, -5, "far", [1], 10**9))
 
 
 def command_bases() -> list[VelocityCommand]:

@@ -67,7 +67,18 @@ def test_expert_cpu_seconds_and_the_before_runs_intervals(tmp_path, capsys):
     assert before_after.cpu_change_pct(result) == pytest.approx(-25.0)
     out = capsys.readouterr().out
     assert out.rstrip().splitlines()[-1] == "within_ci=1/2 expert_cpu_change_pct=-25.0"
-    assert "| yes | 40.00 / 20.00 |" in out
+    assert "| yes | 40.00 / 20.00 |" in out and "| no: worse | 40.00 / 40.00 |" in out
+
+
+def test_outside_the_before_runs_intervals_says_on_which_side(tmp_path):
+    before, after = tmp_path / "before", tmp_path / "after"
+    write(before, "twin", [row(f"t{i:03d}", 0.1 if i < 5 else 20.0, success=i < 5) for i in range(10)])
+    write(after, "twin", [row(f"t{i:03d}", 0.1) for i in range(10)])  # every landing where half landed
+    result = before_after.main(before_after.parse_args(["--before", str(before), "--after", str(after)]))
+    assert not result["twin"]["inside_before_ci95"] and before_after.outside_side(result["twin"]) == "no: better"
+    swapped = before_after.main(before_after.parse_args(["--before", str(after), "--after", str(before),
+                                                         "--out", str(tmp_path / "o")]))
+    assert before_after.outside_side(swapped["twin"]) == "no: worse"
 
 
 def test_rows_without_cpu_seconds_give_no_change():

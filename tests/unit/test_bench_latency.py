@@ -41,3 +41,15 @@ def test_the_size_rule_reaches_fusion_only_with_the_gated_schedule():
     a = latency.parse_args(["--schedule", "gated", "--schedule-rule", "size"])
     assert schedule_env(a) == {"FUSION_SCHEDULE": "gated", "FUSION_SCHEDULE_RULE": "size"}
     assert schedule_env(latency.parse_args(["--schedule-rule", "size"])) == {}  # both: the paper, no rule
+
+
+def test_the_window_reaches_fusion_and_the_far_expert_only_with_the_gated_schedule():
+    from experiments.trials import FAR_WINDOW_INPUT, schedule_env
+
+    a = latency.parse_args(["--schedule", "gated", "--schedule-window", "--expert-threads", "2"])
+    assert schedule_env(a) == {"FUSION_SCHEDULE": "gated", "FUSION_SCHEDULE_WINDOW": "true"}
+    env = latency.service_env(a)
+    assert env["far_expert"] == {"EXPERT_WINDOW_INPUT": str(FAR_WINDOW_INPUT), "EXPERT_THREADS": "2"}
+    assert env["near_expert"] == {"EXPERT_THREADS": "2"}  # the near expert reads whole frames
+    plain = latency.parse_args(["--schedule-window"])  # both: the paper, no window
+    assert schedule_env(plain) == {} and latency.service_env(plain) == {"far_expert": {}, "near_expert": {}}

@@ -172,6 +172,19 @@ def test_the_gated_schedule_reaches_every_stack_and_the_run_record():
     assert "schedule_ambiguous_both" not in config_of(g, g.models_cfg)
 
 
+def test_the_window_reaches_fusion_the_far_expert_alone_and_the_run_record():
+    from experiments.landing.trials import (FAR_WINDOW_INPUT, config_of, parse_args, schedule_env,
+                                            schedule_service_env)
+
+    w = parse_args(["--schedule", "gated", "--schedule-window"])
+    assert schedule_env(w) == {"FUSION_SCHEDULE": "gated", "FUSION_SCHEDULE_WINDOW": "true"}
+    assert schedule_service_env(w) == {"far_expert": {"EXPERT_WINDOW_INPUT": str(FAR_WINDOW_INPUT)}}
+    assert config_of(w, w.models_cfg)["schedule_window"] is True
+    g = parse_args(["--schedule", "gated"])
+    assert schedule_service_env(g) == {} and "schedule_window" not in config_of(g, g.models_cfg)
+    assert schedule_service_env(parse_args(["--schedule-window"])) == {}  # the paper's schedule reads it all
+
+
 @pytest.mark.parametrize("argv, option", [
     (["--occlusion", "0.6"], "--occlusion"), (["--occlusion", "0.3,0.1"], "--occlusion"),
     (["--frame-drop", "1.5"], "--frame-drop"), (["--frame-drop", "nan"], "--frame-drop"),
