@@ -39,8 +39,8 @@ import numpy as np
 
 from detector.errors import ExportedFileError, WeightsError, one_line
 from detector.exported import INPUT_NAME, ExportInfo, check_metadata, exported_path
-from detector.inference import (WindowInputError, check_window_input, decode, preprocess_nchw, scale_boxes, shift_boxes,
-                                validate_frame, window_view)
+from detector.inference import (WindowInputError, check_window_input, decode, network_for, preprocess_nchw, scale_boxes,
+                                shift_boxes, validate_frame, window_view)
 
 log = logging.getLogger(__name__)
 
@@ -219,17 +219,12 @@ class ExportedExpert:
         conf descending (as Expert.detect); ``window`` ``(x0, y0, w, h)``: only that part of the frame, read
         by the network at :attr:`window_input` (:func:`detector.inference.window_at`)."""
         validate_frame(image_rgb)
-        net, size = (self.net, self.input_size) if window is None else (self._window_net(), self.window_input)
+        net, size = network_for(window, (self.net, self.input_size), (self.window_net, self.window_input))
         img = window_view(image_rgb, window)
         levels = net(preprocess_nchw(img, size))
         boxes = decode(levels, reg_max=self.info.reg_max, strides=self.info.strides,
                        conf_threshold=self.conf_threshold, nms_iou=self.nms_iou, with_sigma=with_sigma)
         return shift_boxes(scale_boxes(boxes, size, img.shape[:2]), window)
-
-    def _window_net(self):
-        if self.window_net is None:
-            raise ValueError("a window was given, but this expert has no window network (window_input 0)")
-        return self.window_net
 
 
 def check_precision(backend: str, precision: str) -> None:

@@ -24,8 +24,8 @@ import torch
 
 from detector.calibration import Calibration
 from detector.errors import WeightsError, one_line
-from detector.inference import (EXPERT_INPUT_SIZE, check_window_input, resize, scale_boxes, shift_boxes, validate_frame,
-                                window_view)
+from detector.inference import (EXPERT_INPUT_SIZE, check_window_input, network_for, resize, scale_boxes, shift_boxes,
+                                validate_frame, window_view)
 from detector.model import Detector, DetectorConfig, build_model, fuse_for_inference
 from detector.postprocess import postprocess
 
@@ -269,9 +269,7 @@ class Expert:
             size (w, h) in frame px, confidence 0..1, sorted by conf descending.
         """
         validate_frame(image_rgb)
-        net, size = (self.net, self.input_size) if window is None else (self.window_net, self.window_input)
-        if net is None:
-            raise ValueError("a window was given, but this expert has no window network (window_input 0)")
+        net, size = network_for(window, (self.net, self.input_size), (self.window_net, self.window_input))
         img = window_view(image_rgb, window)
         x = preprocess(img, size).to(self.device)
         with torch.inference_mode():

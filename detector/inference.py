@@ -81,12 +81,22 @@ def check_window_input(window_input: int, input_size: int, backend: str) -> int:
     if not window_input:
         return 0
     if window_input % 32 or not 0 < window_input < input_size:
-        raise WindowInputError(f"window input {window_input} px: expected a multiple of 32 below the expert's input "
-                         f"{input_size} px")
+        raise WindowInputError(f"window input {window_input} px: expected a multiple of 32 below the expert's "
+                               f"input {input_size} px")
     if backend == "onnxruntime":
-        raise WindowInputError("a window needs the openvino or torch backend (onnxruntime runs the exported file's "
-                         "fixed input only)")
+        raise WindowInputError("a window needs the openvino or torch backend (onnxruntime runs the exported "
+                               "file's fixed input only)")
     return window_input
+
+
+def network_for(window, whole: tuple, windowed: tuple) -> tuple:
+    """``(net, input side)`` that reads ``window``: ``whole`` for the whole frame (None), else ``windowed``,
+    which an expert without a window input (its net None) cannot give: ValueError."""
+    if window is None:
+        return whole
+    if windowed[0] is None:
+        raise ValueError("a window was given, but this expert has no window network (window_input 0)")
+    return windowed
 
 
 def window_view(image_rgb: np.ndarray, window: tuple[int, int, int, int] | None) -> np.ndarray:

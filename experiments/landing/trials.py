@@ -288,7 +288,7 @@ def schedule_options(a) -> dict:
         return {}
     given = {"schedule": a.schedule, "schedule_rule": a.schedule_rule if a.schedule_rule != "expert" else None,
              "schedule_ambiguous_both": a.schedule_ambiguous_both,
-             "schedule_window": getattr(a, "schedule_window", False)}
+             "schedule_window": a.schedule_window}
     return {k: v for k, v in given.items() if v not in (None, False)}
 
 

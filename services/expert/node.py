@@ -125,9 +125,7 @@ class ExpertCore:
             window = window_at(img.shape[:2], window_centre, self.window_input, self.detector.input_size)
             self.windowed += 1
         t0, c0 = time.perf_counter(), time.thread_time()
-        found = self.detector.detect(img, with_sigma=True, window=window) if window else \
-            self.detector.detect(img, with_sigma=True)
-        boxes = np.asarray(found, dtype=np.float64)
+        boxes = np.asarray(self.detector.detect(img, with_sigma=True, window=window), dtype=np.float64)
         ms = (time.perf_counter() - t0) * 1000.0
         cpu_ms = (time.thread_time() - c0) * 1000.0  # one intra-op thread: the runtime computes on this one
         rows = boxes.reshape(len(boxes), -1) if boxes.size else np.zeros((0, 6))

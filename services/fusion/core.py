@@ -137,7 +137,8 @@ class FusionConfig:
                                          "expert with a window input (EXPERT_WINDOW_INPUT) reads instead of the "
                                          "whole frame")
     schedule_window_full_every: int = param(100, "gated, with a window: no window (the whole frame) on each N-th "
-                                                "frame (seq % N == 0), and after a frame without a box",
+                                                "frame (seq % N == 0), and after a frame without a box unless the "
+                                                "last box was over schedule_near_above_px",
                                             "frames", lo=1, hi=100000)
     # Learned gate (gate = "learned"): the model file.
     learned_model: str = param("weights/gate.json", "the learned gate's model (gate=learned), from python -m "
@@ -268,6 +269,11 @@ class _Pending:
         return self.computed_s + deadline_s
 
 
+def _side(box: list[float]) -> float:
+    """A ``[u, v, w, h]`` box's side, sqrt(w h), px: how deep the pad is in an expert's regime."""
+    return math.sqrt(max(box[2], 0.0) * max(box[3], 0.0))
+
+
 def _intrinsics(p: _Pending) -> dict[str, float]:
     """The frame's intrinsics as the experts reported them (every expert sees one frame)."""
     for det in p.dets.values():
@@ -315,7 +321,7 @@ class Fusion:
         self._prev_pick: list[float] | None = None  # the learned gate's previous box (its temporal context)
         self._misses = 0
         self._ambiguous: dict[int, bool] = {}  # the gated schedule's: seq -> an expert reported several boxes
-        self._window: list[float] = []  # the schedule's window: [u, v, side] of the pad's last box, frame px
+        self._window_box: list[float] = []  # the schedule window's: the pad's last raw box, frame px
         self._smoother.reset()
         if self._tracked is not None:
             self._tracked.reset()
@@ -544,7 +550,7 @@ class Fusion:
         ambiguous = self._ambiguous.pop(target.seq, False)
         self.counts["scheduled_ambiguous"] += ambiguous
         if target.valid and len(target.box) == 4 and not ambiguous:
-            side = math.sqrt(max(target.box[2], 0.0) * max(target.box[3], 0.0))
+            side = _side(target.box)
             # One expert alone hands the paper's gate that expert's best box unchallenged (no other expert's box
             # to weigh by D_k), so the band of both is kept wide; a rule by size alone with the far expert alone
             # to 55 px was flown and not kept, at 40 px it is schedule_rule = size: docs/results/schedule/README.md.
@@ -570,11 +576,12 @@ class Fusion:
         if not cfg.schedule_window:
             return []
         if target.valid and len(target.raw_box) == 4:
-            w, h = target.raw_box[2:]
-            self._window = [round(target.raw_box[0], 2), round(target.raw_box[1], 2), math.sqrt(max(w * h, 0.0))]
-        elif not target.unseen and self._window and self._window[2] <= cfg.schedule_near_above_px:
-            self._window = []
-        return [] if (target.seq + 1) % cfg.schedule_window_full_every == 0 else self._window[:2]
+            self._window_box = target.raw_box
+        elif not target.unseen and self._window_box and _side(self._window_box) <= cfg.schedule_near_above_px:
+            self._window_box = []
+        if not self._window_box or (target.seq + 1) % cfg.schedule_window_full_every == 0:
+            return []
+        return [round(self._window_box[0], 2), round(self._window_box[1], 2)]
 
     def _note_ambiguity(self, seq: int, every: list) -> None:
         """Whether an expert reported more than one box on ``seq`` (read once by :meth:`schedule_after`)."""

@@ -32,7 +32,7 @@ class Scripted:
     def __init__(self, expert: str):
         self.expert = expert
 
-    def detect(self, img, with_sigma=False):
+    def detect(self, img, with_sigma=False, window=None):
         k = int(img[0, 0, 0])
         if self.expert == "far":  # off centre but confident
             return np.array([[20.0 + k, 20.0, 8.0, 8.0, 0.95]])

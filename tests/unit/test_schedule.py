@@ -97,7 +97,7 @@ def test_a_skipped_answer_does_not_start_the_wait_for_the_expert_that_runs():
 class _Detector:
     input_size = 64
 
-    def detect(self, img, with_sigma=False):
+    def detect(self, img, with_sigma=False, window=None):
         raise AssertionError("a skipped frame must not be detected")
 
 

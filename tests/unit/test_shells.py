@@ -133,7 +133,7 @@ class _Detector:
 
     input_size = 64
 
-    def detect(self, img: np.ndarray, with_sigma: bool = False) -> np.ndarray:
+    def detect(self, img: np.ndarray, with_sigma: bool = False, window=None) -> np.ndarray:
         v, u = np.unravel_index(np.argmax(img[..., 0]), img.shape[:2])
         return np.array([[u, v, 4.0, 4.0, 0.9]])
 

@@ -110,7 +110,7 @@ class CountingDetector:
     def __init__(self):
         self.calls = 0
 
-    def detect(self, img, with_sigma=False):
+    def detect(self, img, with_sigma=False, window=None):
         self.calls += 1
         return np.zeros((0, 5))
 
