@@ -61,7 +61,9 @@ class OracleDetector:
 
         self.sim, self.noise, self.rng = sim, noise_px, np.random.default_rng(seed)
 
-    def detect(self, img):
+    def detect(self, img, with_sigma: bool = False, window=None):
+        """The true box (noisy) in frame px, as an expert's ``detect``; the sigma column and a window are not
+        modelled (no sigma column; the whole frame is always seen)."""
         import numpy as np
 
         from world.camera import pad_box

@@ -30,3 +30,12 @@ def test_backend_option_is_checked(capsys):
     with pytest.raises(SystemExit):
         parse_args(["--start", "0,0,30", "--backend", "tensorrt"])
     assert "--backend" in capsys.readouterr().err
+
+
+def test_the_oracle_replay_flies_the_loop_to_touchdown(capsys):
+    """--oracle (the true pad box for both experts) through the experts' real core: it takes the same
+    detect(img, with_sigma=..., window=...) call as a trained expert and the loop lands."""
+    from experiments.landing.replay import main
+
+    assert main(parse_args(["--oracle", "--start", "-78,73,45"])) == 0
+    assert capsys.readouterr().out.startswith("touchdown after ")
